@@ -1,0 +1,271 @@
+"""The NFD dynamics model: a shallow fully convolutional U-Net over density fields.
+
+Input channels ``[s_t, r(x_t), r(x_{t+1})]`` (field and the rendered pusher before and after
+the step), output ``s_{t+1}``. Two output heads are available (``head``):
+
+- ``"absolute"``: ``s_{t+1} = σ(z)``;
+- ``"gated"`` (a residual form): ``s_{t+1} = (1 - g)·s_t + g·c`` with ``g = σ(z_g)``,
+  ``c = σ(z_c)``; a convex combination of values in [0, 1], so the output stays in the field's
+  range exactly, and "leave this pixel unchanged" is the easy ``g → 0``.
+
+The net has two 2× max-pool levels, so it is exactly translation equivariant for shifts by
+multiples of 4 pixels (away from the zero-padded border); inputs whose sides are not a multiple
+of 4 are padded and cropped back.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .grid import Grid
+from .rasterize import default_softness, render_pusher
+
+CHECKPOINT_FORMAT = "nfd_taichi.NFDModel"
+CHECKPOINT_VERSION = 1
+DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "nfd_default.pt"
+HEADS = ("absolute", "gated")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Width of each U-Net level (full, 1/2, 1/4 resolution) and the output head."""
+
+    channels: tuple[int, int, int] = (6, 12, 24)
+    head: str = "gated"
+
+    def __post_init__(self) -> None:
+        if len(self.channels) != 3 or any(int(c) != c or c < 1 for c in self.channels):
+            raise ValueError(f"channels must be three positive integers, got {self.channels}")
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+
+
+def _double_conv(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, padding=1),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, padding=1),
+        nn.ReLU(inplace=True),
+    )
+
+
+class NFDModel(nn.Module):
+    """Shallow U-Net field dynamics ``f(s_t, r(x_t), r(x_{t+1})) -> s_{t+1}``.
+
+    ``grid`` and the pusher shape fix how ``step``/``rollout`` render poses; ``forward`` itself
+    is fully convolutional and runs on fields of any size.
+    """
+
+    def __init__(
+        self,
+        grid: Grid | None = None,
+        config: ModelConfig | None = None,
+        pusher_length: float = 0.05,
+        pusher_thickness: float = 0.01,
+        softness: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.grid = Grid() if grid is None else grid
+        self.config = ModelConfig() if config is None else config
+        if not (pusher_length > 0 and pusher_thickness > 0):
+            raise ValueError(
+                f"pusher length and thickness must be positive, got {pusher_length}, {pusher_thickness}"
+            )
+        self.pusher_length = float(pusher_length)
+        self.pusher_thickness = float(pusher_thickness)
+        self.softness = default_softness(self.grid) if softness is None else float(softness)
+        self.training_info: dict[str, Any] = {}
+        c0, c1, c2 = self.config.channels
+        self.enc0 = _double_conv(3, c0)
+        self.enc1 = _double_conv(c0, c1)
+        self.mid = _double_conv(c1, c2)
+        self.dec1 = _double_conv(c2 + c1, c1)
+        self.dec0 = _double_conv(c1 + c0, c0)
+        self.out = nn.Conv2d(c0, 2 if self.config.head == "gated" else 1, 1)
+
+    # -- the network ---------------------------------------------------------------------
+    def forward(self, s: torch.Tensor, r_t: torch.Tensor, r_t1: torch.Tensor) -> torch.Tensor:
+        """Predicted ``s_{t+1}`` ``[B, H, W]`` in [0, 1] from three ``[B, H, W]`` fields."""
+        if s.dim() != 3 or r_t.shape != s.shape or r_t1.shape != s.shape:
+            raise ValueError(
+                "forward expects s, r_t, r_t1 all [B, H, W] of one shape, got "
+                f"{tuple(s.shape)}, {tuple(r_t.shape)}, {tuple(r_t1.shape)}"
+            )
+        h, w = s.shape[-2:]
+        x = torch.stack([s, r_t, r_t1], dim=1)
+        ph, pw = (-h) % 4, (-w) % 4
+        if ph or pw:
+            x = F.pad(x, (0, pw, 0, ph))
+        e0 = self.enc0(x)
+        e1 = self.enc1(F.max_pool2d(e0, 2))
+        m = self.mid(F.max_pool2d(e1, 2))
+        d1 = self.dec1(torch.cat([F.interpolate(m, scale_factor=2.0, mode="nearest"), e1], 1))
+        d0 = self.dec0(torch.cat([F.interpolate(d1, scale_factor=2.0, mode="nearest"), e0], 1))
+        z = self.out(d0)[..., :h, :w]
+        if self.config.head == "absolute":
+            return torch.sigmoid(z[:, 0])
+        gate, value = torch.sigmoid(z[:, 0]), torch.sigmoid(z[:, 1])
+        return (1 - gate) * s + gate * value
+
+    # -- poses -> fields -----------------------------------------------------------------
+    def render(self, poses: torch.Tensor) -> torch.Tensor:
+        """The pusher rendered at ``poses [..., 3]`` on this model's grid, ``[..., H, W]``."""
+        return render_pusher(
+            poses, self.grid, self.pusher_length, self.pusher_thickness, self.softness
+        )
+
+    def _check_state(self, s: torch.Tensor, name: str) -> None:
+        if s.dim() != 3:
+            raise ValueError(f"{name} must be [B, H, W], got shape {tuple(s.shape)}")
+        self.grid.check_field(s, name)
+
+    def step(self, s: torch.Tensor, poses_t: torch.Tensor, poses_t1: torch.Tensor) -> torch.Tensor:
+        """One prediction ``[B, H, W]``: render ``poses_t``, ``poses_t1`` ``[B, 3]`` and apply."""
+        self._check_state(s, "s")
+        if poses_t.shape != (s.shape[0], 3) or poses_t1.shape != (s.shape[0], 3):
+            raise ValueError(
+                f"poses_t and poses_t1 must be [B, 3] with B = {s.shape[0]}, got "
+                f"{tuple(poses_t.shape)}, {tuple(poses_t1.shape)}"
+            )
+        r = self.render(torch.stack([poses_t, poses_t1], 1).to(s.dtype))
+        return self(s, r[:, 0], r[:, 1])
+
+    def rollout(self, s0: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Every predicted field ``[B, T, H, W]`` along ``poses [B, T+1, 3]`` from ``s0 [B, H, W]``.
+
+        Predictions are fed back; the result is differentiable w.r.t. ``poses`` and ``s0``.
+        """
+        self._check_state(s0, "s0")
+        if poses.dim() != 3 or poses.shape[0] != s0.shape[0] or poses.shape[2] != 3:
+            raise ValueError(
+                f"poses must be [B, T+1, 3] with B = {s0.shape[0]}, got {tuple(poses.shape)}"
+            )
+        if poses.shape[1] < 2:
+            raise ValueError(f"poses needs at least 2 waypoints (T >= 1), got {poses.shape[1]}")
+        r = self.render(poses.to(s0.dtype))  # all waypoints in one call: [B, T+1, H, W]
+        s, out = s0, []
+        for t in range(poses.shape[1] - 1):
+            s = self(s, r[:, t], r[:, t + 1])
+            out.append(s)
+        return torch.stack(out, 1)
+
+    # -- cost accounting -----------------------------------------------------------------
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def flops_per_prediction(self, grid: Grid | None = None) -> int:
+        """FLOPs (``torch.utils.flop_counter``: 2 per multiply-add) of one forward, batch 1."""
+        from torch.utils.flop_counter import FlopCounterMode
+
+        g = self.grid if grid is None else grid
+        p = next(self.parameters())
+        z = torch.zeros(1, *g.shape, dtype=p.dtype, device=p.device)
+        counter = FlopCounterMode(display=False)
+        with torch.no_grad(), counter:
+            self(z, z, z)
+        return int(counter.get_total_flops())
+
+    # -- checkpoints ---------------------------------------------------------------------
+    def checkpoint_dict(self) -> dict[str, Any]:
+        """Everything ``load`` needs: weights, model config, grid, pusher and training info."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": {"channels": list(self.config.channels), "head": self.config.head},
+            "grid": self.grid.to_dict(),
+            "pusher": {
+                "length": self.pusher_length,
+                "thickness": self.pusher_thickness,
+                "softness": self.softness,
+            },
+            "training": dict(self.training_info),
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+
+    def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> None:
+        """Write the checkpoint atomically (temp file in the same folder, then ``os.replace``)."""
+        ckpt = self.checkpoint_dict()
+        if extra:
+            ckpt.update(extra)
+        save_atomic(ckpt, path)
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict[str, Any], grid: Grid | None = None) -> NFDModel:
+        """Build a model from ``checkpoint_dict()`` output; ``grid`` must match if given."""
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError("not an NFDModel checkpoint (missing or wrong 'format' entry)")
+        if ckpt.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"NFDModel checkpoint version {ckpt.get('version')!r}, this code reads {CHECKPOINT_VERSION}"
+            )
+        try:
+            ck_grid = Grid.from_dict(ckpt["grid"])
+            config = ModelConfig(tuple(ckpt["config"]["channels"]), ckpt["config"]["head"])
+            pusher = ckpt["pusher"]
+            state = ckpt["state_dict"]
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"NFDModel checkpoint is missing an entry: {e}") from e
+        if grid is not None and grid != ck_grid:
+            raise ValueError(
+                f"checkpoint was trained for {ck_grid}, not for the requested {grid}; "
+                "train a model for this grid"
+            )
+        model = cls(ck_grid, config, pusher["length"], pusher["thickness"], pusher["softness"])
+        try:
+            model.load_state_dict(state)
+        except RuntimeError as e:
+            raise ValueError(f"NFDModel checkpoint weights do not fit the model: {e}") from e
+        model.training_info = dict(ckpt.get("training", {}))
+        return model
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, grid: Grid | None = None) -> NFDModel:
+        """Load a checkpoint; a damaged file or one made for another ``grid`` → ``ValueError``."""
+        return cls.from_checkpoint(read_checkpoint(path), grid).eval()
+
+    @classmethod
+    def pretrained(cls, grid: Grid | None = None) -> NFDModel:
+        """The default model shipped in ``nfd_taichi/checkpoints/nfd_default.pt`` (eval mode)."""
+        if not DEFAULT_CHECKPOINT.exists():
+            raise ValueError(f"the shipped checkpoint {DEFAULT_CHECKPOINT} is missing")
+        return cls.load(DEFAULT_CHECKPOINT, grid)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """``torch.load`` (weights only) with every failure turned into a ``ValueError``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        data = path.read_bytes()
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for damaged zips/pickles
+        raise ValueError(f"checkpoint {path} is damaged or not a torch file: {e}") from e
+
+
+def save_atomic(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temp file next to ``path``, then rename over it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+__all__ = ["NFDModel", "ModelConfig", "read_checkpoint", "save_atomic"]
