@@ -1,0 +1,191 @@
+"""Build the pybullet bodies of a pile scene: table, objects, pusher, obstacles, goal markers.
+
+Facts behind the choices (measured, see shared/design.md): a thick box table rather than a
+plane (cubes sink into planes), all objects of a pile in one batched ``createMultiBody`` with
+maximal coordinates, and a 1 kg floating pusher held by a fixed constraint that the caller
+moves with ``changeConstraint`` every step (a teleported mass-0 body lets cubes through).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+from pybullet_utils.bullet_client import BulletClient
+
+TABLE_HALF_EXTENTS = (1.0, 1.0, 0.05)
+PUSHER_HEIGHT = 0.04  # tall enough that a pile never climbs over the blade
+PUSHER_CLEARANCE = 0.001  # blade bottom above the table
+PUSHER_MASS = 1.0
+PUSHER_MAX_FORCE = 50.0
+DISK_HEIGHT = 0.01
+
+
+@dataclass
+class SceneBodies:
+    """Body ids of one built world."""
+
+    table: int
+    objects: list[int]
+    pusher: int
+    pusher_constraint: int
+    obstacles: list[int]
+
+
+def connect() -> BulletClient:
+    """A headless (DIRECT) pybullet client of its own, so several envs can live in one process."""
+    return BulletClient(connection_mode=pb.DIRECT)
+
+
+def configure_world(client: BulletClient, time_step: float, solver_iterations: int) -> None:
+    """Reset the world and set the deterministic, fast physics parameters."""
+    client.resetSimulation()
+    client.setPhysicsEngineParameter(
+        fixedTimeStep=time_step,
+        numSolverIterations=solver_iterations,
+        deterministicOverlappingPairs=1,
+    )
+    client.setGravity(0, 0, -9.81)
+
+
+def add_table(client: BulletClient, friction: float) -> int:
+    hx, hy, hz = TABLE_HALF_EXTENTS
+    col = client.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, hz])
+    table = client.createMultiBody(0, col, -1, basePosition=[0.5, 0.0, -hz])
+    client.changeDynamics(table, -1, lateralFriction=friction)
+    return table
+
+
+def octahedron_vertices(size: float) -> list[list[float]]:
+    """Six tips of a regular octahedron whose tip-to-tip extent is ``size``."""
+    r = size / 2
+    return [[r, 0, 0], [-r, 0, 0], [0, r, 0], [0, -r, 0], [0, 0, r], [0, 0, -r]]
+
+
+def object_shapes(client: BulletClient, kind: str, size: float) -> tuple[int, int]:
+    """(collision, visual) shape ids of one object of ``kind``; ``size`` = its largest extent."""
+    if kind == "cubes":
+        h = [size / 2] * 3
+        return (
+            client.createCollisionShape(pb.GEOM_BOX, halfExtents=h),
+            client.createVisualShape(pb.GEOM_BOX, halfExtents=h),
+        )
+    if kind == "octahedra":
+        verts = octahedron_vertices(size)
+        # no indices -> convex hull; a small margin keeps contacts stable for tiny hulls
+        col = client.createCollisionShape(pb.GEOM_MESH, vertices=verts)
+        vis = client.createVisualShape(
+            pb.GEOM_MESH,
+            vertices=verts,
+            indices=[0, 2, 4, 2, 1, 4, 1, 3, 4, 3, 0, 4, 2, 0, 5, 1, 2, 5, 3, 1, 5, 0, 3, 5],
+        )
+        return col, vis
+    if kind == "disk":
+        return (
+            client.createCollisionShape(pb.GEOM_CYLINDER, radius=size / 2, height=DISK_HEIGHT),
+            client.createVisualShape(pb.GEOM_CYLINDER, radius=size / 2, length=DISK_HEIGHT),
+        )
+    raise ValueError(f"unknown object kind {kind!r}; expected 'cubes', 'octahedra' or 'disk'")
+
+
+def object_half_height(kind: str, size: float) -> float:
+    return DISK_HEIGHT / 2 if kind == "disk" else size / 2
+
+
+def add_objects(
+    client: BulletClient,
+    kind: str,
+    size: float,
+    mass: float,
+    friction: float,
+    positions: np.ndarray,
+    orientations: np.ndarray,
+) -> list[int]:
+    """All objects in one batched body call (fast), then each body's dynamics set."""
+    col, vis = object_shapes(client, kind, size)
+    if len(positions) == 1:
+        ids = [
+            client.createMultiBody(
+                mass,
+                col,
+                vis,
+                basePosition=positions[0].tolist(),
+                baseOrientation=orientations[0].tolist(),
+                useMaximalCoordinates=True,
+            )
+        ]
+    else:
+        ids = list(
+            client.createMultiBody(
+                mass,
+                col,
+                vis,
+                batchPositions=positions.tolist(),
+                useMaximalCoordinates=True,
+            )
+        )
+        for body, orn in zip(ids, orientations, strict=True):
+            client.resetBasePositionAndOrientation(
+                body, client.getBasePositionAndOrientation(body)[0], orn.tolist()
+            )
+    for body in ids:
+        # with maximal coordinates the mass must be passed again (design.md)
+        client.changeDynamics(body, -1, mass=mass, lateralFriction=friction)
+        if kind == "octahedra":
+            client.changeDynamics(body, -1, collisionMargin=0.0005)
+    return ids
+
+
+def pusher_center_z() -> float:
+    return PUSHER_CLEARANCE + PUSHER_HEIGHT / 2
+
+
+def add_pusher(
+    client: BulletClient, length: float, thickness: float, friction: float, pose_z: float
+) -> tuple[int, int]:
+    """Blade box: local x = thickness (the push normal), local y = length. Returns (body, cid)."""
+    half = [thickness / 2, length / 2, PUSHER_HEIGHT / 2]
+    col = client.createCollisionShape(pb.GEOM_BOX, halfExtents=half)
+    vis = client.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.2, 0.2, 0.8, 1])
+    start = [0.5, 0.0, pose_z]
+    body = client.createMultiBody(PUSHER_MASS, col, vis, basePosition=start)
+    client.changeDynamics(body, -1, lateralFriction=friction)
+    cid = client.createConstraint(
+        body, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], start, [0, 0, 0, 1]
+    )
+    client.changeConstraint(cid, start, maxForce=PUSHER_MAX_FORCE)
+    return body, cid
+
+
+def add_obstacle(client: BulletClient, obstacle: dict) -> int:
+    """Fixed cylinder (``{"shape": "cylinder", "center", "radius", "height"}``) or box
+    (``{"shape": "box", "center", "half_size", "yaw", "height"}``)."""
+    shape = obstacle.get("shape")
+    height = float(obstacle.get("height", 0.1))
+    cx, cy = (float(v) for v in obstacle["center"])
+    if shape == "cylinder":
+        r = float(obstacle["radius"])
+        col = client.createCollisionShape(pb.GEOM_CYLINDER, radius=r, height=height)
+        vis = client.createVisualShape(pb.GEOM_CYLINDER, radius=r, length=height)
+        orn = [0, 0, 0, 1]
+    elif shape == "box":
+        hx, hy = (float(v) for v in obstacle["half_size"])
+        col = client.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, height / 2])
+        vis = client.createVisualShape(pb.GEOM_BOX, halfExtents=[hx, hy, height / 2])
+        orn = client.getQuaternionFromEuler([0, 0, float(obstacle.get("yaw", 0.0))])
+    else:
+        raise ValueError(f"obstacle shape must be 'cylinder' or 'box', got {shape!r}")
+    return client.createMultiBody(
+        0, col, vis, basePosition=[cx, cy, height / 2], baseOrientation=orn
+    )
+
+
+def add_goal_marker(client: BulletClient, goal: dict) -> int:
+    """Visual-only flat square on the table (no collision shape)."""
+    hx, hy = (float(v) for v in goal["half_size"])
+    vis = client.createVisualShape(
+        pb.GEOM_BOX, halfExtents=[hx, hy, 0.0002], rgbaColor=[0.1, 0.8, 0.1, 0.5]
+    )
+    cx, cy = (float(v) for v in goal["center"])
+    return client.createMultiBody(0, -1, vis, basePosition=[cx, cy, 0.0002])
