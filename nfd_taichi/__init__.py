@@ -27,6 +27,10 @@ _LAZY = {
     "EnvConfig": "sim.env",
     "NFDModel": "model",
     "TransitionDataset": "dataset",
+    "dataset_correlation": "correlation",
+    "model_correlation": "correlation",
+    "fit_correlation_length": "correlation",
+    "MLPDynamics": "correlation",
 }
 
 
