@@ -12,16 +12,28 @@ SoftRas-style sigmoid-edged rectangle
 with ``τ = softness`` (metres), set to exactly 0 outside the footprint box
 ``|u| ≤ L/2 + m, |v| ≤ T/2 + m`` with margin ``m = MARGIN_TAUS·τ`` (where r < 4e-4), so
 that a kernel need only touch the pixels in that box. ``render_pusher_dense`` computes the
-same formula on every pixel and is the reference.
+same formula on every pixel and is the reference; ``render_pusher`` runs the Taichi
+kernels of ``nfd_taichi.kernels.raster``, which visit only each pose's footprint window
+(about 20 × 20 of the 64 × 64 pixels at the defaults).
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
+from torch.autograd.function import once_differentiable
 
 from .grid import Grid
+from .ti_runtime import ensure_taichi
 
 MARGIN_TAUS = 8.0
+
+
+def _ti_float(dtype: torch.dtype):
+    import taichi as ti
+
+    return {torch.float32: ti.f32, torch.float64: ti.f64}[dtype]
 
 
 def _check_poses(poses: torch.Tensor) -> None:
@@ -74,6 +86,34 @@ def render_pusher_dense(
     return torch.where(inside, occ, torch.zeros_like(occ))
 
 
+class _RenderPusher(torch.autograd.Function):
+    """Sparse Taichi forward/backward over flat poses ``[B, 3]`` -> ``[B, H, W]``."""
+
+    @staticmethod
+    def forward(ctx, poses: torch.Tensor, grid: Grid, params: tuple) -> torch.Tensor:
+        from nfd_taichi.kernels import raster
+
+        flat = poses.detach().contiguous()  # a leaf with requires_grad must not reach Taichi
+        out = torch.zeros((flat.shape[0], *grid.shape), dtype=flat.dtype, device=flat.device)
+        if flat.shape[0] > 0:
+            raster.pusher_forward(flat, out, *params, _ti_float(flat.dtype))
+        ctx.save_for_backward(flat)
+        ctx.params = params
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: torch.Tensor):
+        from nfd_taichi.kernels import raster
+
+        (flat,) = ctx.saved_tensors
+        grad = torch.zeros_like(flat)  # fresh each call: repeated backwards never accumulate here
+        if flat.shape[0] > 0:
+            g = grad_out.detach().to(flat.dtype).contiguous()
+            raster.pusher_backward(flat, g, grad, *ctx.params, _ti_float(flat.dtype))
+        return grad, None, None
+
+
 def render_pusher(
     poses: torch.Tensor,
     grid: Grid,
@@ -83,7 +123,22 @@ def render_pusher(
 ) -> torch.Tensor:
     """Soft occupancy ``[..., H, W]`` in [0, 1] of the pusher at ``poses [..., 3]``.
 
-    Differentiable w.r.t. all three pose coordinates. (Placeholder: dense reference until the
-    sparse Taichi kernel lands.)
+    Same values as ``render_pusher_dense`` (up to float rounding), differentiable w.r.t. all
+    three pose coordinates; float32 or float64, any batch shape. Forward and backward are
+    Taichi kernels that visit only the pixels of each pose's footprint window.
     """
-    return render_pusher_dense(poses, grid, length, thickness, softness)
+    _check_poses(poses)
+    if poses.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"poses must be float32 or float64, got {poses.dtype}")
+    tau = default_softness(grid) if softness is None else float(softness)
+    _check_shape_params(length, thickness, tau)
+    ensure_taichi()
+    from nfd_taichi.kernels import raster
+
+    hl, ht, m = length / 2, thickness / 2, MARGIN_TAUS * tau
+    reach = math.hypot(hl + m, ht + m)
+    box = raster.footprint_box(reach, grid.resolution)
+    params = (grid.x_min, grid.y_min, grid.resolution, hl, ht, tau, m, reach, box)
+    batch = poses.shape[:-1]
+    out = _RenderPusher.apply(poses.reshape(-1, 3), grid, params)
+    return out.reshape(*batch, *grid.shape)
