@@ -92,6 +92,9 @@ class NFDModel(nn.Module):
         self.dec1 = _double_conv(c2 + c1, c1)
         self.dec0 = _double_conv(c1 + c0, c0)
         self.out = nn.Conv2d(c0, 2 if self.config.head == "gated" else 1, 1)
+        if self.config.head == "gated":
+            with torch.no_grad():  # start near the identity: most pixels do not change
+                self.out.bias[0] = -4.0
 
     # -- the network ---------------------------------------------------------------------
     def forward(self, s: torch.Tensor, r_t: torch.Tensor, r_t1: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,191 @@
+import math
+
+import pytest
+import torch
+
+from nfd_taichi import Grid
+from nfd_taichi.model import ModelConfig, NFDModel
+from nfd_taichi.rasterize import render_pusher_dense
+
+SMALL = Grid(size=0.1, n=8, center=(0.5, 0.0))
+
+
+def _poses(batch: int, steps: int, grid: Grid, seed: int = 0) -> torch.Tensor:
+    """Straight pushes of ``steps`` segments inside ``grid``, ``[B, steps + 1, 3]``."""
+    g = torch.Generator().manual_seed(seed)
+    start = torch.tensor(grid.center) + (torch.rand(batch, 2, generator=g) - 0.5) * grid.size * 0.4
+    yaw = (torch.rand(batch, generator=g) - 0.5) * 2 * math.pi
+    direction = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+    t = torch.linspace(0, grid.size * 0.2, steps + 1)
+    xy = start[:, None] + t[None, :, None] * direction[:, None]
+    return torch.cat([xy, yaw[:, None, None].expand(batch, steps + 1, 1)], -1)
+
+
+def _fields(batch: int, grid: Grid, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(batch, *grid.shape, generator=g) < 0.3).float()
+
+
+@pytest.mark.parametrize("head", ["gated", "absolute"])
+def test_shapes_range_and_batching(head):
+    torch.manual_seed(0)
+    model = NFDModel(config=ModelConfig(head=head)).eval()
+    grid = model.grid
+    s = _fields(5, grid)
+    poses = _poses(5, 3, grid)
+    with torch.no_grad():
+        out = model.rollout(s, poses)
+        assert out.shape == (5, 3, *grid.shape)
+        assert out.min() >= 0 and out.max() <= 1
+        one = model.step(s[2:3], poses[2:3, 0], poses[2:3, 1])
+        assert one.shape == (1, *grid.shape)
+        torch.testing.assert_close(one[0], out[2, 0], atol=1e-6, rtol=1e-5)
+        # extreme inputs stay in range: the head clamps differentiably (sigmoid / convex mix)
+        big = model(s, s * 50, -s * 50)  # (the gated head keeps s in [0, 1] in range)
+        assert big.min() >= 0 and big.max() <= 1
+
+
+def test_fully_convolutional_any_size():
+    torch.manual_seed(0)
+    model = NFDModel().eval()
+    for h, w in [(16, 16), (30, 42), (64, 64)]:
+        x = torch.rand(2, h, w)
+        assert model(x, x, x).shape == (2, h, w)
+
+
+def test_step_and_rollout_match_forward_on_the_reference_rendering():
+    torch.manual_seed(1)
+    model = NFDModel().eval()
+    grid = model.grid
+    s, poses = _fields(3, grid), _poses(3, 2, grid)
+    r = render_pusher_dense(poses, grid, model.pusher_length, model.pusher_thickness)
+    with torch.no_grad():
+        s1 = model(s, r[:, 0], r[:, 1])
+        s2 = model(s1, r[:, 1], r[:, 2])
+        torch.testing.assert_close(model.step(s, poses[:, 0], poses[:, 1]), s1)
+        torch.testing.assert_close(model.rollout(s, poses), torch.stack([s1, s2], 1))
+
+
+@pytest.mark.parametrize("shift", [(4, 0), (0, 8), (-4, 4)])
+def test_translation_equivariance(shift):
+    """Shift field and poses by whole pixels (multiples of the net's total stride 4)."""
+    torch.manual_seed(2)
+    model = NFDModel().eval()
+    big = Grid(size=0.8, n=128, center=(0.5, 0.0))  # same 6.25 mm pixels; room for the RF
+    assert big.resolution == model.grid.resolution
+    s = torch.zeros(1, 128, 128)
+    s[:, 52:76, 50:80] = (
+        torch.rand(1, 24, 30, generator=torch.Generator().manual_seed(0)) < 0.4
+    ).float()
+    p = torch.tensor([[[0.47, -0.01, 0.4], [0.49, 0.0, 0.4]]])
+    di, dj = shift
+    ps = p.clone()
+    ps[..., 0] += di * big.resolution
+    ps[..., 1] += dj * big.resolution
+    r, rs = render_pusher_dense(p, big), render_pusher_dense(ps, big)
+    with torch.no_grad():
+        out = model(s, r[:, 0], r[:, 1])
+        out_s = model(s.roll((di, dj), (-2, -1)), rs[:, 0], rs[:, 1])
+    m = 36  # > receptive-field radius + shift: no zero padding seen by either
+    torch.testing.assert_close(
+        out_s[:, m:-m, m:-m], out.roll((di, dj), (-2, -1))[:, m:-m, m:-m], atol=1e-5, rtol=1e-4
+    )
+    # and the prediction is not trivially constant there
+    assert out[:, m:-m, m:-m].std() > 1e-3
+
+
+def test_gradients_reach_poses_through_rollout():
+    torch.manual_seed(3)
+    model = NFDModel().eval()
+    grid = model.grid
+    s = torch.zeros(2, *grid.shape)
+    s[:, 28:36, 28:36] = 1.0
+    poses = torch.tensor([[0.46, 0.0, 0.0], [0.48, 0.0, 0.0], [0.50, 0.0, 0.0], [0.52, 0.0, 0.0]])
+    poses = poses.expand(2, 4, 3).clone().requires_grad_()
+    out = model.rollout(s, poses)
+    (out[:, -1] * grid.pixel_centers()[0]).sum().backward()
+    assert torch.isfinite(poses.grad).all()
+    assert (poses.grad[:, :, :2].abs().sum(-1) > 0).all()  # every waypoint moves the result
+
+
+def test_rollout_gradcheck_float64():
+    torch.manual_seed(4)
+    model = NFDModel(SMALL, ModelConfig(channels=(2, 3, 4))).double().eval()
+    s = _fields(1, SMALL).double()
+    poses = _poses(1, 2, SMALL).double().requires_grad_()
+    s0 = s.clone().requires_grad_()
+    assert torch.autograd.gradcheck(
+        lambda p, x: model.rollout(x, p), (poses, s0), atol=1e-6, fast_mode=True
+    )
+
+
+def test_parameters_and_flops_per_prediction():
+    model = NFDModel()
+    assert 1.2e4 < model.num_parameters() < 2.0e4  # the paper's net has 1.53e4
+    # FlopCounterMode counts 2 FLOPs per multiply-add of every convolution
+    n = model.grid.n
+    macs = 0
+    for name, conv in model.named_modules():
+        if isinstance(conv, torch.nn.Conv2d):
+            level = 2 if name.startswith("mid") else 1 if name.startswith(("enc1", "dec1")) else 0
+            pixels = (n // 2**level) ** 2
+            macs += conv.in_channels * conv.out_channels * conv.kernel_size[0] ** 2 * pixels
+    assert model.flops_per_prediction() == 2 * macs
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(5)
+    model = NFDModel(config=ModelConfig(channels=(4, 8, 8), head="absolute"), pusher_length=0.06)
+    model.training_info = {"val_mse": 1e-3}
+    path = tmp_path / "m.pt"
+    model.save(path)
+    loaded = NFDModel.load(path)
+    assert loaded.config == model.config and loaded.grid == model.grid
+    assert loaded.pusher_length == 0.06 and loaded.training_info == {"val_mse": 1e-3}
+    s, poses = _fields(2, model.grid), _poses(2, 2, model.grid)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.rollout(s, poses), model.eval().rollout(s, poses))
+    assert not list(tmp_path.glob(".*tmp"))  # the atomic write left no temp file
+
+
+def test_bad_checkpoints_raise_value_error(tmp_path):
+    model = NFDModel()
+    path = tmp_path / "m.pt"
+    model.save(path)
+    with pytest.raises(ValueError, match="trained for"):
+        NFDModel.load(path, grid=Grid(n=32))
+    truncated = tmp_path / "t.pt"
+    truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match="damaged"):
+        NFDModel.load(truncated)
+    with pytest.raises(ValueError, match="does not exist"):
+        NFDModel.load(tmp_path / "missing.pt")
+    other = tmp_path / "o.pt"
+    torch.save({"format": "something else"}, other)
+    with pytest.raises(ValueError, match="not an NFDModel"):
+        NFDModel.load(other)
+    ckpt = model.checkpoint_dict()
+    ckpt["config"]["channels"] = [3, 3, 3]
+    with pytest.raises(ValueError, match="do not fit"):
+        NFDModel.from_checkpoint(ckpt)
+
+
+def test_bad_inputs_raise_value_error():
+    model = NFDModel()
+    s = torch.zeros(2, 64, 64)
+    with pytest.raises(ValueError, match="grid shape"):
+        model.rollout(torch.zeros(2, 32, 32), torch.zeros(2, 3, 3))
+    with pytest.raises(ValueError, match=r"\[B, T\+1, 3\]"):
+        model.rollout(s, torch.zeros(3, 3, 3))
+    with pytest.raises(ValueError, match="at least 2"):
+        model.rollout(s, torch.zeros(2, 1, 3))
+    with pytest.raises(ValueError, match="head"):
+        ModelConfig(head="residual-ish")
+
+
+def test_pretrained_checkpoint_loads_for_the_default_grid():
+    model = NFDModel.pretrained()
+    assert model.grid == Grid()
+    assert "val_mse" in model.training_info
+    with pytest.raises(ValueError, match="trained for"):
+        NFDModel.pretrained(grid=Grid(n=48))
