@@ -39,14 +39,15 @@ class EnvConfig:
     pusher_length: float = 0.05
     pusher_thickness: float = 0.01
     push_speed: float = 0.1  # m/s along the path; blade tips turn no faster than this
-    lower_height: float = 0.05  # the pusher is lowered in / lifted out over this height
-    lower_speed: float = 0.25
+    lower_height: float = 0.03  # the pusher is lowered in / lifted out over this height
+    lower_speed: float = 0.3
     goals: list[dict] = field(default_factory=list)  # {"center": (x, y), "half_size": (hx, hy)}
     obstacles: list[dict] = field(default_factory=list)  # see scene.add_obstacle
     max_pushes: int = 10
     time_step: float = 1.0 / 240.0
     solver_iterations: int = 10
     settle_time: float = 1.0  # max seconds of settling after the pile is dropped
+    settle_speed: float = 0.005  # settled once no object moves faster (m/s)
     supersample: int = 4
     block_tolerance: float = 0.003  # pusher this far (m) behind its target = blocked
 
@@ -196,7 +197,7 @@ class PileEnv:
         max_steps = int(cfg.settle_time / cfg.time_step)
         for s in range(max_steps):
             self._physics_step()
-            if s % 24 == 23 and self._max_speed() < 1e-3:
+            if s % 24 == 23 and self._max_speed() < cfg.settle_speed:
                 break
 
     def _max_speed(self) -> float:
@@ -340,6 +341,7 @@ class PileEnv:
         self._vertical(start, z_high, z_low)
         fields = [self.observe()]
         reached = [self.pusher_pose()]
+        object_poses = [self.object_poses()]
         blocked = False
         half = cfg.pusher_length / 2
         for a, nxt in zip(w[:-1], w[1:], strict=True):
@@ -363,6 +365,7 @@ class PileEnv:
             else:
                 fields.append(fields[-1])
             reached.append(self.pusher_pose())
+            object_poses.append(self.object_poses())
         last = self.pusher_pose()
         self._vertical(last, z_low, z_high)
         park = self._park
@@ -372,7 +375,12 @@ class PileEnv:
         obs = self.observe()
         info = self._info(obs)
         prev = self._last_cost
-        info.update(blocked=blocked, fields=np.stack(fields), reached=np.stack(reached))
+        info.update(
+            blocked=blocked,
+            fields=np.stack(fields),
+            reached=np.stack(reached),
+            waypoint_object_poses=np.stack(object_poses),
+        )
         reward = 0.0 if not self.goals else float(prev - info["cost"])
         self._last_cost = info["cost"]
         terminated = bool(self.goals) and info["success"] == 1.0

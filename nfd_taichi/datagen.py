@@ -1,0 +1,318 @@
+"""Random-push dataset generation: pushes that go through the pile, faults dropped.
+
+Every episode ``e`` (one scene reset) is seeded from ``(seed, e)`` alone and the parent
+process writes finished episodes in index order, so the file's bytes depend only on the
+seed and the settings, not on the worker count or on interruptions (``resume``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .sim.env import EnvConfig, PileEnv
+
+
+@dataclass
+class PushConfig:
+    """Random pushes; lengths in metres."""
+
+    waypoint_spacing: float = 0.015
+    pushes_per_episode: int = 5
+    curved_fraction: float = 0.5
+    length_range: tuple[float, float] = (0.06, 0.20)
+    behind_range: tuple[float, float] = (0.02, 0.06)  # start this far behind a pile object
+    bend: float = 0.4  # Bezier control points off the chord by up to bend × length
+    pile_center_margin: float = 0.1  # pile centres drawn this far inside the workspace
+    max_deviation: float = 0.01  # a blocked pusher this far off its path is a fault
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    pushes_kept: int = 0
+    faults: Counter = field(default_factory=Counter)
+
+    @property
+    def transitions(self) -> int:
+        return len(self.arrays["s_t"]) if self.arrays else 0
+
+
+def episode_rng(seed: int, episode: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(episode)]))
+
+
+def bezier_points(control: np.ndarray, num: int) -> np.ndarray:
+    """``[num, 2]`` points of the cubic Bezier with ``control [4, 2]`` (Bernstein form)."""
+    u = np.linspace(0.0, 1.0, num)[:, None]
+    basis = np.hstack([(1 - u) ** 3, 3 * u * (1 - u) ** 2, 3 * u**2 * (1 - u), u**3])
+    return basis @ control
+
+
+def resample_path(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Poses ``[T, 3]`` every ``spacing`` metres of arc length along a dense polyline, yaw
+    along the tangent (the blade faces where it goes)."""
+    seg = np.hypot(*np.diff(points, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.arange(0.0, arc[-1] + 1e-9, spacing)
+    xy = np.stack([np.interp(s, arc, points[:, k]) for k in range(2)], axis=1)
+    tangent = np.gradient(points, arc, axis=0) if len(points) > 2 else np.diff(points, axis=0)
+    tx = np.interp(s, arc[: len(tangent)], tangent[:, 0])
+    ty = np.interp(s, arc[: len(tangent)], tangent[:, 1])
+    return np.concatenate([xy, np.arctan2(ty, tx)[:, None]], axis=1)
+
+
+def sample_push(
+    rng: np.random.Generator, object_xy: np.ndarray, env_cfg: EnvConfig, push_cfg: PushConfig
+) -> np.ndarray | None:
+    """Waypoints ``[T, 3]`` of a random straight or curved push that starts in free space
+    behind a random object and runs through it; None if no valid push was found."""
+    grid = env_cfg.grid
+    half_len, half_t = env_cfg.pusher_length / 2, env_cfg.pusher_thickness / 2
+    inside = object_xy[grid.contains(object_xy, margin=half_len)]
+    if len(inside) == 0:
+        return None
+    clear = env_cfg.object_size
+    for _ in range(20):
+        target = inside[rng.integers(len(inside))]
+        theta = rng.uniform(-np.pi, np.pi)
+        d = np.array([math.cos(theta), math.sin(theta)])
+        n = np.array([-d[1], d[0]])
+        behind = rng.uniform(*push_cfg.behind_range)
+        start = target - behind * d
+        for _step in range(
+            10
+        ):  # back off until the blade can be lowered without landing on objects
+            rel = object_xy - start
+            u, v = rel @ n, rel @ d
+            if not np.any((np.abs(u) <= half_len + clear) & (np.abs(v) <= half_t + clear)):
+                break
+            start = start - 0.01 * d
+        else:
+            continue
+        length = rng.uniform(*push_cfg.length_range)
+        if rng.uniform() < push_cfg.curved_fraction:
+            off = rng.uniform(-push_cfg.bend, push_cfg.bend, size=3) * length
+            control = np.stack(
+                [start]
+                + [
+                    start + d * length * f + n * o
+                    for f, o in zip((1 / 3, 2 / 3, 1.0), off, strict=True)
+                ]
+            )
+            dense = bezier_points(control, 256)
+        else:
+            dense = np.stack([start, start + d * length])
+        poses = resample_path(dense, push_cfg.waypoint_spacing)
+        ok = grid.contains(poses[:, :2], margin=half_len)
+        if not ok[0]:
+            continue
+        last = len(ok) if ok.all() else int(np.argmin(ok))  # cut where it leaves the workspace
+        if last >= 3:
+            return poses[:last]
+    return None
+
+
+def push_fault(info: dict, waypoints: np.ndarray, env: PileEnv, push_cfg: PushConfig) -> str | None:
+    """Why a finished push must not be recorded, or None."""
+    fields, poses = info["fields"], info["waypoint_object_poses"]
+    if not (np.isfinite(fields).all() and np.isfinite(poses).all()):
+        return "nan"
+    states = info["object_states"]
+    if (~env.grid.contains(states[:, :2])).any() or (states[:, 2] < -0.005).any():
+        return "left_workspace"
+    if info["blocked"]:
+        dev = np.hypot(*(info["reached"][:, :2] - waypoints[:, :2]).T).max()
+        if dev > push_cfg.max_deviation:
+            return "blocked"
+    return None
+
+
+_ENV: PileEnv | None = None
+_ENV_KEY: str | None = None
+
+
+def _env_for(env_cfg: EnvConfig) -> PileEnv:
+    """One env per process, reused across episodes (reset rebuilds the world anyway)."""
+    global _ENV, _ENV_KEY
+    key = repr(env_cfg)
+    if _ENV is None or _ENV_KEY != key:
+        if _ENV is not None:
+            _ENV.close()
+        _ENV, _ENV_KEY = PileEnv(env_cfg), key
+    return _ENV
+
+
+def generate_episode(
+    episode: int, seed: int, env_cfg: EnvConfig, push_cfg: PushConfig
+) -> EpisodeResult:
+    """Reset a scene for ``episode`` and record its random pushes as transitions."""
+    rng = episode_rng(seed, episode)
+    env = _env_for(env_cfg)
+    grid = env_cfg.grid
+    m = push_cfg.pile_center_margin
+    center = (
+        rng.uniform(grid.x_min + m, grid.x_max - m),
+        rng.uniform(grid.y_min + m, grid.y_max - m),
+    )
+    _, info = env.reset(seed=int(rng.integers(2**31)), options={"pile_center": center})
+    result = EpisodeResult(episode)
+    chunks: list[dict[str, np.ndarray]] = []
+    for p in range(push_cfg.pushes_per_episode):
+        w = sample_push(rng, info["object_poses"][:, :2], env_cfg, push_cfg)
+        if w is None:
+            result.faults["no_push_found"] += 1
+            break
+        _, _, _, _, info = env.step(w)
+        fault = push_fault(info, w, env, push_cfg)
+        if fault is not None:
+            result.faults[fault] += 1
+            break  # the scene is suspect from here on: end the episode
+        f, x, obj = info["fields"], info["reached"], info["waypoint_object_poses"]
+        t = len(w) - 1
+        chunks.append(
+            {
+                "s_t": f[:-1],
+                "s_t1": f[1:],
+                "x_t": x[:-1],
+                "x_t1": x[1:],
+                "episode": np.full(t, episode),
+                "push": np.full(t, episode * push_cfg.pushes_per_episode + p),
+                "step": np.arange(t),
+                "objects_t1": obj[1:],
+            }
+        )
+        result.pushes_kept += 1
+    if chunks:
+        result.arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    return result
+
+
+def _episode_task(args: tuple) -> EpisodeResult:
+    return generate_episode(*args)
+
+
+def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int, workers: int) -> dict:
+    import pybullet
+
+    return {
+        "grid": env_cfg.grid.to_dict(),
+        "pusher": {
+            "length": env_cfg.pusher_length,
+            "thickness": env_cfg.pusher_thickness,
+            "speed": env_cfg.push_speed,
+            "waypoint_spacing": push_cfg.waypoint_spacing,
+        },
+        "objects": {
+            "kind": env_cfg.objects,
+            "num_objects": env_cfg.num_objects,
+            "size": env_cfg.object_size,
+            "mass": env_cfg.mass,
+            "friction": env_cfg.friction,
+        },
+        "sim": {
+            "engine": "pybullet",
+            "api_version": pybullet.getAPIVersion(),
+            "time_step": env_cfg.time_step,
+            "solver_iterations": env_cfg.solver_iterations,
+            "supersample": env_cfg.supersample,
+            "pile_spread": env_cfg.pile_spread,
+            "settle_time": env_cfg.settle_time,
+        },
+        "pushes": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(push_cfg).items()},
+        "seed": int(seed),
+        "workers": int(workers),
+    }
+
+
+def generate_dataset(
+    out: str,
+    transitions: int,
+    seed: int = 0,
+    workers: int = 1,
+    resume: bool = False,
+    env_cfg: EnvConfig | None = None,
+    push_cfg: PushConfig | None = None,
+    progress: bool = True,
+    max_episodes: int | None = None,
+) -> dict:
+    """Write at least ``transitions`` rows (whole episodes) to ``out``; returns run stats.
+
+    Writes into ``out + ".partial"`` and renames it to ``out`` when done; ``resume`` continues
+    a partial file (or extends a finished one)."""
+    from tqdm import tqdm
+
+    from .dataset import TransitionWriter
+
+    if transitions < 1:
+        raise ValueError(f"transitions must be positive, got {transitions}")
+    if workers < 1:
+        raise ValueError(f"workers must be positive, got {workers}")
+    env_cfg = env_cfg or EnvConfig()
+    push_cfg = push_cfg or PushConfig()
+    partial = out + ".partial"
+    if not resume and (os.path.exists(out) or os.path.exists(partial)):
+        raise ValueError(f"{out} (or its .partial) exists: pass resume=True/--resume or remove it")
+    if resume and os.path.exists(out) and not os.path.exists(partial):
+        os.replace(out, partial)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    meta = dataset_meta(env_cfg, push_cfg, seed, workers)
+    writer = TransitionWriter(partial, meta, resume=resume)
+    faults: Counter = Counter()
+    start_rows, first = writer.rows, writer.next_episode
+    t0 = time.time()
+    bar = tqdm(total=transitions, initial=min(start_rows, transitions), disable=not progress,
+               unit="tr", smoothing=0.05)  # fmt: skip
+    rows, episode = start_rows, first
+    pool = None
+    try:
+        if rows < transitions:
+            limit = max_episodes if max_episodes is not None else 10**9
+            tasks = ((e, seed, env_cfg, push_cfg) for e in range(first, limit))
+            if workers > 1:
+                import multiprocessing as mp
+
+                pool = mp.get_context("spawn").Pool(workers)
+                results = pool.imap(_episode_task, tasks)
+            else:
+                results = map(_episode_task, tasks)
+            for res in results:
+                writer.append_episode(
+                    res.episode, res.arrays, res.pushes_kept, sum(res.faults.values())
+                )
+                faults.update(res.faults)
+                rows += res.transitions
+                episode = res.episode + 1
+                bar.update(min(rows, transitions) - bar.n)
+                bar.set_postfix(episodes=episode, dropped=sum(faults.values()))
+                if rows >= transitions:
+                    break
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+    elapsed = time.time() - t0
+    table = writer.done_table()
+    # only counts go into the file, so the same seed gives the same bytes
+    stats = {
+        "transitions": rows,
+        "episodes": episode,
+        "pushes_kept": int(table[:, 2].sum()),
+        "pushes_dropped": int(table[:, 3].sum()),
+    }
+    writer.finish(stats)
+    os.replace(partial, out)
+    return {
+        **stats,
+        "faults_this_run": dict(faults),
+        "new_transitions": rows - start_rows,
+        "seconds_this_run": round(elapsed, 1),
+        "transitions_per_s": round((rows - start_rows) / max(elapsed, 1e-9), 2),
+    }

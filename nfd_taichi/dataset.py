@@ -1,0 +1,214 @@
+"""HDF5 transition dataset: an append-only, crash-safe writer and a validating reader.
+
+Layout (docs/CONTRACT.md): chunked along axis 0, ``s_t``/``s_t1`` float32 ``[N, H, W]``,
+``x_t``/``x_t1`` float32 ``[N, 3]``, ``episode``/``push`` int64 ``[N]``, ``step`` int32
+``[N]``, ``objects_t1`` float32 ``[N, K, 3]``; root attribute ``meta`` (JSON).
+
+Crash safety: the writer runs in HDF5's single-writer/multiple-reader mode, whose ordered
+metadata writes keep the file readable if the process dies; each finished episode is then
+recorded in ``episodes_done`` (episode id, end row, pushes kept, pushes dropped) *after* its
+rows are flushed. On resume every array is cut back to the last recorded end row, so a
+killed run loses at most the episode in flight.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import h5py
+import numpy as np
+
+from .grid import Grid
+
+FIELD_CHUNK = 32  # rows per chunk of the [N, H, W] arrays (~0.5 MB raw at 64²)
+ROW_CHUNK = 1024
+ARRAY_NAMES = ("s_t", "s_t1", "x_t", "x_t1", "episode", "push", "step", "objects_t1")
+DONE_COLUMNS = ("episode", "end_row", "pushes_kept", "pushes_dropped")
+
+
+def _specs(n: int, k: int) -> dict[str, tuple[tuple[int, ...], type, int]]:
+    """name -> (row shape, dtype, chunk rows)."""
+    return {
+        "s_t": ((n, n), np.float32, FIELD_CHUNK),
+        "s_t1": ((n, n), np.float32, FIELD_CHUNK),
+        "x_t": ((3,), np.float32, ROW_CHUNK),
+        "x_t1": ((3,), np.float32, ROW_CHUNK),
+        "episode": ((), np.int64, ROW_CHUNK),
+        "push": ((), np.int64, ROW_CHUNK),
+        "step": ((), np.int32, ROW_CHUNK),
+        "objects_t1": ((k, 3), np.float32, FIELD_CHUNK),
+    }
+
+
+class TransitionWriter:
+    """Appends whole episodes to ``path``; ``resume=True`` continues a file a killed run left."""
+
+    def __init__(self, path: str, meta: dict, resume: bool = False) -> None:
+        self.path = path
+        grid = Grid.from_dict(meta["grid"])
+        k = int(meta["objects"]["num_objects"])
+        self.specs = _specs(grid.n, k)
+        if resume and os.path.exists(path):
+            self._open_existing(meta)
+        else:
+            self._create(meta)
+        self.f.swmr_mode = True
+
+    def _create(self, meta: dict) -> None:
+        tmp = self.path + ".tmp"
+        with h5py.File(tmp, "w", libver="latest") as f:
+            f.attrs["meta"] = json.dumps(meta, sort_keys=True)
+            for name, (shape, dtype, chunk) in self.specs.items():
+                big = len(shape) >= 2
+                f.create_dataset(
+                    name,
+                    shape=(0, *shape),
+                    maxshape=(None, *shape),
+                    dtype=dtype,
+                    chunks=(chunk, *shape),
+                    compression="gzip" if big else None,
+                    compression_opts=4 if big else None,
+                    shuffle=big,
+                )
+            f.create_dataset(
+                "episodes_done", shape=(0, len(DONE_COLUMNS)), maxshape=(None, len(DONE_COLUMNS)),
+                dtype=np.int64, chunks=(256, len(DONE_COLUMNS)),
+            )  # fmt: skip
+        os.replace(tmp, self.path)
+        self.f = h5py.File(self.path, "r+", libver="latest")
+
+    def _open_existing(self, meta: dict) -> None:
+        try:
+            self.f = h5py.File(self.path, "r+", libver="latest")
+        except OSError as e:
+            raise ValueError(f"cannot resume {self.path}: not a readable HDF5 file ({e})") from e
+        old = json.loads(self.f.attrs["meta"])
+        mine = {k: v for k, v in meta.items() if k != "workers"}
+        theirs = {k: v for k, v in old.items() if k != "workers"}
+        if mine != theirs:
+            self.f.close()
+            raise ValueError(
+                f"cannot resume {self.path}: it was written with different settings "
+                f"(differing keys: {sorted(k for k in mine if mine.get(k) != theirs.get(k))})"
+            )
+        done = self.f["episodes_done"]
+        end = int(done[-1, 1]) if len(done) else 0
+        for name in ARRAY_NAMES:
+            self.f[name].resize(end, axis=0)  # drop the rows of an episode in flight
+
+    @property
+    def rows(self) -> int:
+        return int(self.f["episodes_done"][-1, 1]) if len(self.f["episodes_done"]) else 0
+
+    @property
+    def next_episode(self) -> int:
+        done = self.f["episodes_done"]
+        return int(done[-1, 0]) + 1 if len(done) else 0
+
+    def done_table(self) -> np.ndarray:
+        return self.f["episodes_done"][...]
+
+    def append_episode(
+        self, episode: int, arrays: dict[str, np.ndarray], pushes_kept: int, pushes_dropped: int
+    ) -> None:
+        """Write one episode's rows (possibly none), flush, then mark the episode done."""
+        start = self.rows
+        m = len(arrays["s_t"]) if arrays else 0
+        if m:
+            for name in ARRAY_NAMES:
+                shape, dtype, _ = self.specs[name]
+                a = np.asarray(arrays[name], dtype=dtype)
+                if a.shape != (m, *shape):
+                    raise ValueError(f"{name} must have shape {(m, *shape)}, got {a.shape}")
+                ds = self.f[name]
+                ds.resize(start + m, axis=0)
+                ds[start:] = a
+                ds.flush()
+        done = self.f["episodes_done"]
+        e = len(done)
+        done.resize(e + 1, axis=0)
+        done[e] = (episode, start + m, pushes_kept, pushes_dropped)
+        done.flush()
+
+    def finish(self, stats: dict) -> None:
+        """Close and record run statistics (needs a normal, non-SWMR reopen)."""
+        self.f.close()
+        with h5py.File(self.path, "r+") as f:
+            f.attrs["stats"] = json.dumps(stats, sort_keys=True)
+
+    def close(self) -> None:
+        if self.f.id.valid:
+            self.f.close()
+
+
+class TransitionDataset:
+    """Reads a transition file and checks it is whole (ValueError if truncated or corrupt).
+
+    Arrays load on first access (``ds.s_t``, ``ds["x_t"]``) and are cached."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        try:
+            with h5py.File(path, "r") as f:
+                self.meta = json.loads(f.attrs["meta"])
+                lengths = {name: f[name].shape[0] for name in ARRAY_NAMES}
+                done = f["episodes_done"][...]
+                self.stats = json.loads(f.attrs["stats"]) if "stats" in f.attrs else None
+        except (OSError, KeyError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path} is not a readable transition dataset: {e}") from e
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"{path} is truncated: arrays have different lengths {lengths}")
+        self.n = lengths["s_t"]
+        end = int(done[-1, 1]) if len(done) else 0
+        if end != self.n:
+            raise ValueError(
+                f"{path} is truncated: {self.n} rows but completed episodes end at row {end}"
+            )
+        self.grid = Grid.from_dict(self.meta["grid"])
+        self._cache: dict[str, np.ndarray] = {}
+        try:
+            self.episode  # noqa: B018 (reads every chunk of one array: catches bad data early)
+        except OSError as e:
+            raise ValueError(f"{path} is corrupt: {e}") from e
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in ARRAY_NAMES:
+            raise KeyError(f"no array {name!r}; arrays are {ARRAY_NAMES}")
+        if name not in self._cache:
+            try:
+                with h5py.File(self.path, "r") as f:
+                    self._cache[name] = f[name][...]
+            except OSError as e:
+                raise ValueError(f"{self.path} is corrupt: cannot read {name}: {e}") from e
+        return self._cache[name]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name in ARRAY_NAMES:
+            return self[name]
+        raise AttributeError(name)
+
+    def split_by_episode(self, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Row indices ``(train, val)``; whole episodes go to one side, chosen at random."""
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+        episodes = np.unique(self.episode)
+        rng = np.random.default_rng(seed)
+        n_val = int(round(val_fraction * len(episodes)))
+        if val_fraction > 0 and len(episodes) > 1:
+            n_val = min(max(n_val, 1), len(episodes) - 1)
+        val_eps = rng.choice(episodes, size=n_val, replace=False)
+        is_val = np.isin(self.episode, val_eps)
+        return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+    def pushes(self, indices: np.ndarray | None = None) -> list[np.ndarray]:
+        """Row indices of each push (restricted to ``indices``), each ordered by step."""
+        rows = np.arange(self.n) if indices is None else np.asarray(indices, dtype=np.int64)
+        push, step = self.push[rows], self.step[rows]
+        order = np.lexsort((step, push))
+        rows, push = rows[order], push[order]
+        cuts = np.flatnonzero(np.diff(push)) + 1
+        return [r for r in np.split(rows, cuts) if len(r)]
