@@ -434,6 +434,27 @@ def model_correlation(
     return mean
 
 
+def dataset_inputs(dataset, indices: np.ndarray) -> InputSampler:
+    """Inputs ``(s_t, r(x_t), r(x_{t+1}))`` drawn at random from the given dataset rows (for the
+    trained model, whose Jacobian only means something on the data it was trained on)."""
+    from .rasterize import render_pusher
+
+    indices = np.asarray(indices, dtype=np.int64)
+    if len(indices) == 0:
+        raise ValueError("dataset_inputs needs at least one row")
+    pusher = dataset.meta.get("pusher", {})
+    length = float(pusher.get("length", 0.05))
+    thickness = float(pusher.get("thickness", 0.01))
+
+    def sample(n: int, gen: torch.Generator):
+        rows = indices[torch.randint(0, len(indices), (n,), generator=gen).numpy()]
+        poses = torch.from_numpy(np.stack([dataset.x_t[rows], dataset.x_t1[rows]], 1))
+        r = render_pusher(poses.float(), dataset.grid, length, thickness)
+        return torch.from_numpy(np.asarray(dataset.s_t[rows], dtype=np.float32)), r[:, 0], r[:, 1]
+
+    return sample
+
+
 # --------------------------------------------------------------------------------------------
 # exp(-d/ξ) fit
 # --------------------------------------------------------------------------------------------
@@ -557,7 +578,7 @@ def plot_curves(path: str | Path, curves: list[CorrelationCurve], fits: list[Exp
         "top", functions=(lambda d: d / curves[0].workspace, lambda f: f * curves[0].workspace)
     )
     top.set_xlabel("d / workspace side")
-    ax.legend(fontsize=7, frameon=False)
+    ax.legend(fontsize=7, frameon=False, loc="upper right")
     fig.tight_layout()
     _atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png"), ".png")
     plt.close(fig)
@@ -575,3 +596,97 @@ def format_table(curves: list[CorrelationCurve], fits: list[ExpFit]) -> str:
         e = "never" if not math.isfinite(f.one_over_e) else f"{f.one_over_e:.4f}"
         rows.append(f"| {c.name} | {xi} | {frac} | {e} | {f.rmse:.3f} |")
     return "\n".join(rows)
+
+
+# --------------------------------------------------------------------------------------------
+# the whole analysis (scripts/correlation.py)
+# --------------------------------------------------------------------------------------------
+def small_dataset(path: str | Path, transitions: int = 300, seed: int = 0) -> str:
+    """A small random-push dataset at ``path`` made with pybullet unless it is already there
+    (a killed run resumes), so the analysis works on a fresh install."""
+    from .datagen import generate_dataset
+
+    path = str(path)
+    if not os.path.exists(path):
+        generate_dataset(
+            path, transitions, seed=seed, resume=os.path.exists(path + ".partial"), progress=True
+        )
+    return path
+
+
+def analyse(
+    dataset,
+    samples: int | None = None,
+    bins: int = 32,
+    seed: int = 0,
+    seeds: int = 3,
+    model_samples: int = 256,
+    mlp_samples: int = 1024,
+    checkpoint: str | Path | None = None,
+    max_distance: float | None = None,
+    progress: bool = True,
+) -> tuple[list[CorrelationCurve], list[ExpFit]]:
+    """Dataset ``C(d)`` and ``Ĉ(d)`` of the untrained FCN, the untrained MLP and (with
+    ``checkpoint``) the trained NFD model, with their ``exp(-d/ξ)`` fits.
+
+    ``samples`` transitions are drawn at random (``seed``) from ``dataset`` (None: all of them);
+    each model curve averages ``seeds`` random initialisations (seeds ``seed .. seed+seeds-1``)
+    with ``model_samples`` Jacobian rows each (``mlp_samples`` for the cheap MLP, whose C(0)
+    needs more rows for the same noise).
+    """
+    from tqdm import tqdm
+
+    from .model import NFDModel
+
+    grid = dataset.grid
+    edges = distance_bin_edges(grid, bins, max_distance)
+    rng = np.random.default_rng(seed)
+    n = len(dataset)
+    if samples is not None and not (int(samples) == samples and samples >= 1):
+        raise ValueError(f"samples must be a positive integer or None (all), got {samples}")
+    if n == 0:
+        raise ValueError("the dataset has no transitions")
+    take = n if samples is None else min(int(samples), n)
+    indices = np.sort(rng.choice(n, size=take, replace=False))
+
+    acc = PairAccumulator(grid.shape)
+    batch = 512
+    with tqdm(total=take, desc="C(d) dataset", unit="tr", disable=not progress) as bar:
+        for a_dot, s_dot in transition_changes(dataset, indices, batch):
+            acc.add(a_dot, s_dot)
+            bar.update(len(a_dot))
+    curves = [acc.curve(grid, edges, "dataset")]
+
+    seed_list = list(range(seed, seed + int(seeds)))
+    uniform = uniform_inputs(grid.shape)
+
+    def fcn(k: int) -> nn.Module:
+        torch.manual_seed(k)
+        return NFDModel(grid=grid)
+
+    def mlp(k: int) -> nn.Module:
+        torch.manual_seed(k)
+        return MLPDynamics(grid.shape)
+
+    jobs = [("FCN (untrained)", fcn, uniform, model_samples, seed_list)]
+    jobs.append(("MLP (untrained)", mlp, uniform, mlp_samples, seed_list))
+    if checkpoint is not None:
+        trained = NFDModel.load(checkpoint, grid)
+        jobs.append(
+            (
+                "NFD (trained)",
+                lambda k: trained,
+                dataset_inputs(dataset, indices),
+                model_samples,
+                seed_list,
+            )
+        )
+    with tqdm(
+        total=sum(len(j[4]) for j in jobs), desc="Ĉ(d) models", unit="seed", disable=not progress
+    ) as bar:
+        for name, make, inputs, rows, model_seeds in jobs:
+            curves.append(
+                model_correlation(make, inputs, grid, edges, model_seeds, rows, name, bar.update)
+            )
+    fits = [fit_correlation_length(c.distance, c.value) for c in curves]
+    return curves, fits
