@@ -228,3 +228,35 @@ def test_outputs_are_written(tmp_path):
     plot_curves(tmp_path / "c.png", [curve], [fit])
     assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "c.png"]
+
+
+def test_script_on_one_real_pybullet_episode(tmp_path):
+    """End to end: a real (one-episode) dataset, all four curves, the table, PNG and JSON."""
+    import importlib.util
+    from pathlib import Path
+
+    from nfd_taichi.datagen import generate_dataset
+    from nfd_taichi.model import NFDModel
+
+    data = tmp_path / "one_episode.h5"
+    generate_dataset(str(data), 10, seed=0, progress=False)  # stops after the first episode
+    ckpt = tmp_path / "model.pt"
+    torch.manual_seed(0)
+    NFDModel().save(ckpt)
+    path = Path(__file__).resolve().parents[1] / "scripts" / "correlation.py"
+    spec = importlib.util.spec_from_file_location("correlation_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "out"
+    argv = ["--data", str(data), "--out", str(out), "--bins", "24", "--seeds", "1"]
+    argv += ["--model-samples", "16", "--checkpoint", str(ckpt), "--no-progress"]
+    assert script.main(argv) == 0
+    doc = json.loads((out / "correlation.json").read_text())
+    names = [c["name"] for c in doc["curves"]]
+    assert names == ["dataset", "FCN (untrained)", "MLP (untrained)", "NFD (trained)"]
+    c = doc["curves"][0]
+    assert c["info"]["transitions_used"] > 0 and c["value"][0] == 1.0
+    far = np.array(c["distance_m"]) > 0.1
+    assert np.all(np.array(c["value"])[far] < 0.1), c["value"]  # pushes act locally
+    assert 0.005 < c["fit"]["xi_m"] < 0.1
+    assert (out / "correlation.png").stat().st_size > 10_000
