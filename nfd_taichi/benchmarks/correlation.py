@@ -1,8 +1,9 @@
 """Benchmark: sparse Taichi pair accumulation vs the dense numpy FFT reference for C(d).
 
 Inputs mimic the dataset's sparsity: ȧ = r(x_{t+1}) - r(x_t) rendered by ``render_pusher`` for
-random 1 cm blade steps on the 64² grid, and ṡ non-zero on ~60% of a 20×20-pixel window ahead
-of the blade (a push moves the pile only there). Both methods get the same normalised fields;
+random 1 cm blade steps on the 64² grid (~180 non-zero pixels), and ṡ non-zero on 40% of a
+12×12-pixel window ahead of the blade (~58 pixels; one real pybullet episode gave 60 non-zero
+ṡ pixels and 192 non-zero ȧ pixels per transition on average). Both methods get the same normalised fields;
 the sparse timing includes extracting the non-zero entries. Best of ``repeats`` runs each.
 """
 
@@ -34,11 +35,11 @@ def synthetic_changes(n: int, grid: Grid, seed: int = 0) -> tuple[np.ndarray, np
     x1[:, 1] += 0.01 * np.sin(x0[:, 2])
     r = render_pusher(torch.from_numpy(np.stack([x0, x1], 1)), grid).numpy()
     ahead = x1[:, :2] + 0.02 * np.stack([np.cos(x0[:, 2]), np.sin(x0[:, 2])], 1)
-    centre = np.clip(grid.world_to_pixel(ahead).astype(int), 10, grid.n - 10)
+    centre = np.clip(grid.world_to_pixel(ahead).astype(int), 6, grid.n - 6)
     s = np.zeros_like(r[:, 0])
     for t, (i, j) in enumerate(centre):
-        window = rng.normal(size=(20, 20)) * (rng.random((20, 20)) < 0.6)
-        s[t, i - 10 : i + 10, j - 10 : j + 10] = window
+        window = rng.normal(size=(12, 12)) * (rng.random((12, 12)) < 0.4)
+        s[t, i - 6 : i + 6, j - 6 : j + 6] = window
     return r[:, 1] - r[:, 0], s
 
 
