@@ -212,7 +212,11 @@ class PileEnv:
 
     def observe(self) -> np.ndarray:
         """Density field ``[H, W]`` float32 of the objects seen from above."""
-        return self.camera.density(self.client, self.bodies.objects)
+        c = self.client
+        xy = [c.getBasePositionAndOrientation(b)[0][:2] for b in self.bodies.objects]
+        # half the space diagonal bounds every supported shape's reach from its centre
+        reach = 0.87 * self.config.object_size
+        return self.camera.density(c, self.bodies.objects, np.asarray(xy), reach)
 
     def object_states(self) -> np.ndarray:
         """``[K, 7]`` float64 positions + quaternions (enough to rebuild the scene)."""

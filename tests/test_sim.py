@@ -1,0 +1,227 @@
+"""The pybullet pile environment on the real scene (small object counts to stay fast)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nfd_taichi import Grid
+from nfd_taichi.sim import metrics
+from nfd_taichi.sim.env import EnvConfig, PileEnv
+
+CUBE = 0.01
+
+
+def flat_states(xy, yaw=None, z: float = CUBE / 2) -> np.ndarray:
+    """``[K, 7]`` object states resting flat on the table at the given centres."""
+    xy = np.asarray(xy, dtype=np.float64)
+    yaw = np.zeros(len(xy)) if yaw is None else np.asarray(yaw, dtype=np.float64)
+    q = np.stack([0 * yaw, 0 * yaw, np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
+    return np.concatenate([xy, np.full((len(xy), 1), z), q], axis=1)
+
+
+def straight(x0: float, x1: float, y: float = 0.0, spacing: float = 0.015) -> np.ndarray:
+    xs = np.arange(x0, x1 + 1e-9, spacing)
+    return np.stack([xs, np.full_like(xs, y), np.zeros_like(xs)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = PileEnv(EnvConfig(num_objects=3))
+    yield e
+    e.close()
+
+
+def test_render_axes_match_grid_convention(env):
+    # an asymmetric pair of markers: rows must follow world x, columns world y
+    pts = [(0.40, 0.10), (0.62, -0.05)]
+    obs, _ = env.reset(options={"object_states": flat_states(pts + [(0.55, 0.15)])})
+    grid = env.grid
+    for x, y in pts:
+        i, j = (int(v) for v in grid.world_to_pixel(np.array([x, y])))
+        window = obs[i - 2 : i + 3, j - 2 : j + 3]
+        assert window.sum() == pytest.approx(CUBE**2 / grid.resolution**2, rel=0.25)
+        # the transposed position holds nothing
+        ti, tj = (int(v) for v in grid.world_to_pixel(np.array([0.5 + y, x - 0.5])))
+        assert obs[ti - 1 : ti + 2, tj - 1 : tj + 2].sum() == 0
+
+
+def test_mass_matches_cube_footprint():
+    rng = np.random.default_rng(0)
+    gx, gy = np.meshgrid(np.linspace(0.36, 0.64, 5), np.linspace(-0.12, 0.12, 4), indexing="ij")
+    xy = np.stack([gx.ravel(), gy.ravel()], axis=1) + rng.uniform(-0.004, 0.004, (20, 2))
+    e = PileEnv(EnvConfig(num_objects=20))
+    obs, _ = e.reset(options={"object_states": flat_states(xy, rng.uniform(-np.pi, np.pi, 20))})
+    e.close()
+    mass = obs.sum() * e.grid.resolution**2
+    assert mass == pytest.approx(20 * CUBE**2, rel=0.03)
+    assert obs.dtype == np.float32 and obs.min() >= 0 and obs.max() <= 1
+
+
+def test_mass_matches_disk_footprint():
+    e = PileEnv(EnvConfig(objects="disk", num_objects=1, pile_spread=0.0))
+    obs, info = e.reset(seed=0)
+    e.close()
+    r = e.config.object_size / 2
+    assert obs.sum() * e.grid.resolution**2 == pytest.approx(math.pi * r**2, rel=0.02)
+    # the disk settled where it was dropped and lies flat
+    assert np.hypot(*(info["object_poses"][0, :2] - np.array([0.5, 0.0]))) < 0.002
+
+
+def test_settled_pile_observation(env):
+    e = PileEnv(EnvConfig(num_objects=12, pile_spread=0.03))
+    obs, info = e.reset(seed=3)
+    e.close()
+    assert info["object_poses"].shape == (12, 3)
+    # stacked cubes hide each other from above, so at most the footprint, and most of it
+    frac = obs.sum() * e.grid.resolution**2 / (12 * CUBE**2)
+    assert 0.7 < frac < 1.03
+
+
+def test_straight_push_moves_cubes_in_path_only(env):
+    start = flat_states([(0.45, 0.0), (0.47, 0.012), (0.50, 0.12)])
+    obs0, info0 = env.reset(options={"object_states": start})
+    w = straight(0.39, 0.60)
+    obs, _, _, _, info = env.step(w)
+    before, after = info0["object_poses"], info["object_poses"]
+    moved = np.hypot(*(after[:, :2] - before[:, :2]).T)
+    assert after[0, 0] > 0.57 and after[1, 0] > 0.57  # pushed along +x ahead of the blade
+    assert moved[2] < 5e-4  # the far cube did not move
+    assert not info["blocked"]
+    np.testing.assert_allclose(info["reached"][:, :2], w[:, :2], atol=3e-4)
+    assert info["fields"].shape == (len(w), 64, 64)
+    np.testing.assert_array_equal(info["fields"][0], obs0)
+    # the field around the far cube is unchanged, the mass moved to larger x
+    i, j = (int(v) for v in env.grid.world_to_pixel(np.array([0.50, 0.12])))
+    np.testing.assert_array_equal(
+        obs[i - 3 : i + 4, j - 3 : j + 4], obs0[i - 3 : i + 4, j - 3 : j + 4]
+    )
+    X = env.grid.pixel_centers()[0].numpy()
+    assert (obs * X).sum() / obs.sum() > (obs0 * X).sum() / obs0.sum() + 0.03
+    assert info["waypoint_object_poses"].shape == (len(w), 3, 3)
+
+
+def test_obstacle_stops_pusher():
+    cfg = EnvConfig(
+        num_objects=1,
+        obstacles=[{"shape": "box", "center": (0.52, 0.0), "half_size": (0.01, 0.05)}],
+    )
+    e = PileEnv(cfg)
+    _, info0 = e.reset(options={"object_states": flat_states([(0.45, 0.15)])})
+    assert info0["obstacle_mask"].sum() > 0
+    i, j = (int(v) for v in e.grid.world_to_pixel(np.array([0.52, 0.0])))
+    assert info0["obstacle_mask"][i, j] and not info0["obstacle_mask"][i + 5, j]
+    w = straight(0.40, 0.62)
+    _, _, _, _, info = e.step(w)
+    e.close()
+    assert info["blocked"]
+    # the blade's front face (x + thickness/2) stopped at the obstacle's face (0.51)
+    assert info["reached"][-1, 0] == pytest.approx(0.51 - 0.005, abs=0.004)
+    assert np.all(np.diff(info["reached"][:, 0]) >= -1e-4)
+
+
+def test_cylinder_obstacle_mask_and_block():
+    cfg = EnvConfig(
+        num_objects=1, obstacles=[{"shape": "cylinder", "center": (0.5, 0.0), "radius": 0.03}]
+    )
+    e = PileEnv(cfg)
+    _, info0 = e.reset(options={"object_states": flat_states([(0.45, 0.15)])})
+    ref = Grid().disk_mask((0.5, 0.0), 0.03).numpy()
+    np.testing.assert_array_equal(info0["obstacle_mask"], ref)
+    _, _, _, _, info = e.step(straight(0.40, 0.60))
+    e.close()
+    assert info["blocked"] and info["reached"][-1, 0] < 0.47 - 0.005 + 0.004
+
+
+def test_same_seed_same_observation():
+    cfg = EnvConfig(num_objects=10, pile_spread=0.03)
+    a, b = PileEnv(cfg), PileEnv(cfg)
+    oa, _ = a.reset(seed=7)
+    b.reset(seed=1)  # a different episode first: the rebuild must not carry state over
+    ob, _ = b.reset(seed=7)
+    np.testing.assert_array_equal(oa, ob)
+    w = straight(0.40, 0.58, y=0.005)
+    ra, rb = a.step(w), b.step(w)
+    np.testing.assert_array_equal(ra[4]["fields"], rb[4]["fields"])
+    np.testing.assert_array_equal(ra[4]["object_states"], rb[4]["object_states"])
+    oc, _ = a.reset(seed=8)
+    assert not np.array_equal(oa, oc)
+    a.close()
+    b.close()
+
+
+def test_goal_metrics_against_references(env):
+    goal = {"center": (0.60, 0.10), "half_size": (0.06, 0.06)}
+    states = flat_states([(0.59, 0.11), (0.45, -0.1), (0.62, 0.05)])
+    obs, info = env.reset(options={"object_states": states, "goals": [goal]})
+    assert info["success"] == pytest.approx(2 / 3)
+    from scipy.ndimage import distance_transform_edt
+
+    mask = Grid().box_mask(goal["center"], goal["half_size"]).numpy()
+    np.testing.assert_array_equal(info["goal_mask"], mask)
+    assert info["goal_masks"].shape == (1, 64, 64)
+    ref_cost = float((distance_transform_edt(~mask) * obs).sum())
+    assert info["cost"] == pytest.approx(ref_cost, rel=1e-5)
+    assert info["normalized_cost"] == pytest.approx(1.0)
+    _, reward, _, _, info2 = env.step(straight(0.40, 0.52, y=-0.1))
+    assert info2["normalized_cost"] == pytest.approx(info2["cost"] / ref_cost)
+    assert reward == pytest.approx(ref_cost - info2["cost"])
+
+
+def test_goal_metric_helpers():
+    goals = [{"center": (0.0, 0.0), "half_size": (0.1, 0.1)}]
+    xy = np.array([[0.05, 0.0], [0.2, 0.0], [-0.1, 0.1]])
+    np.testing.assert_array_equal(metrics.objects_in_goals(xy, goals), [True, False, True])
+    assert math.isnan(metrics.success_fraction(xy, []))
+    with pytest.raises(ValueError, match="empty"):
+        metrics.goal_distance_pixels(np.zeros((64, 64), bool), Grid())
+
+
+@pytest.mark.parametrize(
+    "waypoints, message",
+    [
+        (np.zeros((0, 3)), "empty"),
+        (np.array([[0.5, 0.0, np.nan], [0.51, 0.0, 0.0]]), "NaN"),
+        (np.array([[0.5, 0.0, 0.0], [0.75, 0.0, 0.0]]), "outside the workspace"),
+        (np.array([[0.5, 0.0], [0.51, 0.0]]), "shape"),
+    ],
+)
+def test_bad_waypoints_raise(env, waypoints, message):
+    env.reset(options={"object_states": flat_states([(0.4, 0.1), (0.4, 0.0), (0.4, -0.1)])})
+    with pytest.raises(ValueError, match=message):
+        env.step(waypoints)
+
+
+def test_torch_waypoints_accepted(env):
+    import torch
+
+    env.reset(options={"object_states": flat_states([(0.4, 0.1), (0.4, 0.0), (0.4, -0.1)])})
+    _, _, _, truncated, info = env.step(torch.tensor(straight(0.45, 0.5)))
+    assert info["reached"].shape == (4, 3) and not truncated
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"objects": "spheres"}, {"num_objects": 0}, {"pusher_length": -0.05}, {"mass": float("nan")}],
+)
+def test_bad_config_raises(kwargs):
+    with pytest.raises(ValueError):
+        EnvConfig(**kwargs)
+
+
+def test_bad_reset_options_raise(env):
+    with pytest.raises(ValueError, match="object_states"):
+        env.reset(options={"object_states": np.zeros((3, 6))})
+    with pytest.raises(ValueError, match="goal"):
+        env.reset(options={"goals": [{"center": (0.5, 0.0)}]})
+
+
+def test_windowed_render_equals_full_render():
+    e = PileEnv(EnvConfig(num_objects=15, pile_spread=0.05, pile_center=(0.42, 0.08)))
+    obs, _ = e.reset(seed=2)
+    full = e.camera.density(e.client, e.bodies.objects)  # whole square, no window
+    e.close()
+    np.testing.assert_array_equal(obs, full)
+    assert obs.sum() > 0
