@@ -13,7 +13,8 @@ value at ``d = 0`` and fitted with ``exp(-d/ξ)``:
   pile and positive where the pile is heaped, so signed products cancel when binned by
   |distance|; magnitudes give the positive, decaying curve the paper plots.
 - **Model** ``Ĉ(d)``: the mean over pairs at distance ``d`` of ``|∂ŝ_{t+1,i} / ∂ȧ_j|``. We
-  perturb ȧ holding ``r(x_t)`` fixed, so ``∂/∂ȧ = ∂/∂r(x_{t+1})``. One vector-Jacobian
+  perturb ȧ holding ``r(x_t)`` fixed, so ``∂/∂ȧ = ∂/∂r(x_{t+1})`` (``wrt="r_t"`` takes the
+  appendix's literal ``∂f/∂r(x_t)`` instead). One vector-Jacobian
   product per random output pixel ``i`` gives the whole row ``j``; rows are sampled at random.
   Absolute values again: at random weights the signed mean is zero for every model.
 
@@ -368,6 +369,7 @@ def jacobian_displacement_maps(
     samples: int,
     seed: int,
     batch_size: int = 128,
+    wrt: str = "r_t1",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Summed ``|∂ŝ_i/∂r_{t+1,j}|`` by displacement ``j - i`` and the pair counts behind it.
 
@@ -377,6 +379,8 @@ def jacobian_displacement_maps(
     """
     if int(samples) != samples or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples}")
+    if wrt not in ("r_t1", "r_t"):
+        raise ValueError(f"wrt must be 'r_t1' or 'r_t', got {wrt!r}")
     gen = torch.Generator().manual_seed(int(seed))
     model.eval()
     sum_map = count_map = None
@@ -389,9 +393,15 @@ def jacobian_displacement_maps(
             sum_map = np.zeros((2 * h - 1, 2 * w - 1))
             count_map = np.zeros_like(sum_map)
         pix = torch.randint(0, h * w, (n,), generator=gen)
-        r_t1 = r_t1.detach().clone().requires_grad_(True)
+        r_t, r_t1 = r_t.detach().clone(), r_t1.detach().clone()
+        x = r_t1 if wrt == "r_t1" else r_t
+        x.requires_grad_(True)
         out = model(s, r_t, r_t1).reshape(n, -1)
-        (grad,) = torch.autograd.grad(out[torch.arange(n), pix].sum(), r_t1)
+        picked = out[torch.arange(n), pix].sum()
+        grad = None
+        if picked.requires_grad:  # a model may ignore the input entirely: zero Jacobian
+            (grad,) = torch.autograd.grad(picked, x, allow_unused=True)
+        grad = torch.zeros_like(x) if grad is None else grad
         g = grad.detach().abs().double().numpy()
         for b, p in enumerate(pix.tolist()):
             i, j = divmod(p, w)
@@ -410,6 +420,7 @@ def model_correlation(
     samples: int,
     name: str = "model",
     progress: Callable[[], None] | None = None,
+    wrt: str = "r_t1",
 ) -> CorrelationCurve:
     """``Ĉ(d)``: mean over seeds of each seed's normalised curve; ``spread`` = std over seeds.
 
@@ -419,7 +430,7 @@ def model_correlation(
     curves = []
     for seed in seeds:
         model = make_model(int(seed))
-        sums, counts = jacobian_displacement_maps(model, inputs, samples, seed)
+        sums, counts = jacobian_displacement_maps(model, inputs, samples, seed, wrt=wrt)
         curves.append(binned_curve(sums, counts, grid, edges, name))
         if progress is not None:
             progress()
@@ -430,7 +441,7 @@ def model_correlation(
     mean.value = values.mean(0)
     mean.spread = values.std(0)
     mean.pairs = np.sum([c.pairs for c in curves], axis=0)
-    mean.info.update(seeds=len(curves), samples_per_seed=int(samples))
+    mean.info.update(seeds=len(curves), samples_per_seed=int(samples), wrt=wrt)
     return mean
 
 
@@ -622,6 +633,7 @@ def analyse(
     seeds: int = 3,
     model_samples: int = 256,
     mlp_samples: int = 1024,
+    wrt: str = "r_t1",
     checkpoint: str | Path | None = None,
     max_distance: float | None = None,
     progress: bool = True,
@@ -686,7 +698,9 @@ def analyse(
     ) as bar:
         for name, make, inputs, rows, model_seeds in jobs:
             curves.append(
-                model_correlation(make, inputs, grid, edges, model_seeds, rows, name, bar.update)
+                model_correlation(
+                    make, inputs, grid, edges, model_seeds, rows, name, bar.update, wrt
+                )
             )
     fits = [fit_correlation_length(c.distance, c.value) for c in curves]
     return curves, fits

@@ -34,6 +34,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seeds", type=int, default=3, help="random initialisations per model")
     parser.add_argument("--model-samples", type=int, default=256, help="Jacobian rows per seed")
+    parser.add_argument(
+        "--wrt",
+        choices=("r_t1", "r_t"),
+        default="r_t1",
+        help="model Jacobian input: r(x_t+1) (= ∂/∂ȧ at fixed r(x_t), default) or r(x_t)",
+    )
     parser.add_argument("--out", default="correlation_out", help="output folder")
     parser.add_argument(
         "--checkpoint", help=f"trained NFD model (default: {DEFAULT_CHECKPOINT.name} if shipped)"
@@ -58,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         model_samples=args.model_samples,
         checkpoint=checkpoint,
         max_distance=args.max_distance,
+        wrt=args.wrt,
         progress=not args.no_progress,
     )
     print(format_table(curves, fits))

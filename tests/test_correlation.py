@@ -183,6 +183,11 @@ def test_sampled_jacobian_rows_equal_the_known_kernel():
     expect[7:10, 7:10] = np.abs(k.numpy())  # conv2d is a correlation: ∂ŝ_i/∂r_{i+δ} = k[δ]
     np.testing.assert_allclose(ratio, expect, atol=1e-6)
     assert counts.sum() == 200 * 81
+    # the model ignores r_t: its Jacobian w.r.t. r_t is zero
+    sums_t, _ = jacobian_displacement_maps(FixedConv(k), uniform_inputs((9, 9)), 8, 0, wrt="r_t")
+    assert not sums_t.any()
+    with pytest.raises(ValueError, match="wrt"):
+        jacobian_displacement_maps(FixedConv(k), uniform_inputs((9, 9)), 8, 0, wrt="s")
 
 
 def test_untrained_mlp_is_flat_and_untrained_fcn_decays():
