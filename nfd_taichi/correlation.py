@@ -229,21 +229,21 @@ def unit_norm_magnitudes(changes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 # dataset C(d)
 # --------------------------------------------------------------------------------------------
-@dataclass
 class PairAccumulator:
-    """Running ``Σ`` of displacement maps and pair counts over batches of transitions."""
+    """Running ``Σ`` of normalised displacement maps over batches of transitions.
 
-    shape: tuple[int, int]
-    method: str = "taichi"
-    sum_map: np.ndarray = None  # type: ignore[assignment]
-    used: int = 0
-    skipped: int = 0
+    ``method``: ``"taichi"`` (sparse kernel) or ``"fft"`` (dense numpy reference).
+    """
 
-    def __post_init__(self) -> None:
-        if self.method not in ("taichi", "fft"):
-            raise ValueError(f"method must be 'taichi' or 'fft', got {self.method!r}")
-        h, w = _check_shape(self.shape)
+    def __init__(self, shape: tuple[int, int], method: str = "taichi") -> None:
+        if method not in ("taichi", "fft"):
+            raise ValueError(f"method must be 'taichi' or 'fft', got {method!r}")
+        h, w = _check_shape(shape)
+        self.shape = (h, w)
+        self.method = method
         self.sum_map = np.zeros((2 * h - 1, 2 * w - 1))
+        self.used = 0  # transitions with both changes non-zero
+        self.skipped = 0
 
     def add(self, a_dot: np.ndarray, s_dot: np.ndarray) -> None:
         """Add transitions given as raw changes ``ȧ``, ``ṡ`` ``[N, H, W]`` (normalised here)."""
@@ -589,7 +589,7 @@ def plot_curves(path: str | Path, curves: list[CorrelationCurve], fits: list[Exp
         "top", functions=(lambda d: d / curves[0].workspace, lambda f: f * curves[0].workspace)
     )
     top.set_xlabel("d / workspace side")
-    ax.legend(fontsize=7, frameon=False, loc="upper right")
+    ax.legend(fontsize=7, frameon=False, loc="center right")
     fig.tight_layout()
     _atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png"), ".png")
     plt.close(fig)
