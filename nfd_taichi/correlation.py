@@ -371,7 +371,7 @@ def jacobian_displacement_maps(
     batch_size: int = 128,
     wrt: str = "r_t1",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Summed ``|∂ŝ_i/∂r_{t+1,j}|`` by displacement ``j - i`` and the pair counts behind it.
+    """Summed ``|∂ŝ_i/∂x_j|`` (``x`` = the ``wrt`` input) by displacement ``j - i``, and pair counts.
 
     ``samples`` rows of the Jacobian, each for a random input batch element and a uniformly
     random output pixel ``i``; one backward pass per batch (samples in a batch are
