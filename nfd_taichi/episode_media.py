@@ -1,0 +1,116 @@
+"""Pictures of a pushing episode: a PNG of fields, goals and executed pushes, and a GIF.
+
+Both take the record of ``planning.run_episode`` (with ``keep_frames=True`` for the GIF) and
+write atomically (temp file in the target folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .grid import Grid
+
+
+def _atomic_target(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> None:
+    """Initial and final field with the goal zones, obstacles and every executed push."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    frames = record.get("frames")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.6))
+    titles = ("start", f"after {len(record['pushes'])} pushes")
+    for ax, title, idx in zip(axes, titles, (0, -1), strict=True):
+        if frames:
+            ax.imshow(
+                np.asarray(frames[idx]).T,
+                origin="lower",
+                extent=grid.extent,
+                cmap="Greys",
+                vmin=0,
+                vmax=1,
+            )
+        for g in record["goals"]:
+            (cx, cy), (hx, hy) = g["center"], g["half_size"]
+            ax.add_patch(
+                Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec="tab:green", lw=2)
+            )
+        for o in record["scene"].get("obstacles", []):
+            if o.get("shape") == "cylinder":
+                ax.add_patch(Circle(o["center"], o["radius"], color="tab:red", alpha=0.6))
+        cmap = plt.get_cmap("viridis")
+        n = max(len(record["pushes"]), 1)
+        for k, p in enumerate(record["pushes"]):
+            w = np.asarray(p["waypoints"])
+            ax.plot(w[:, 0], w[:, 1], "-", color=cmap(k / n), lw=1.5)
+            ax.plot(w[0, 0], w[0, 1], "o", color=cmap(k / n), ms=3)
+        obj = np.asarray(
+            record["initial"]["object_poses"] if idx == 0 else record["final_object_poses"]
+        )
+        ax.plot(obj[:, 0], obj[:, 1], ".", color="tab:orange", ms=2)
+        ax.set_xlim(grid.x_min, grid.x_max)
+        ax.set_ylim(grid.y_min, grid.y_max)
+        ax.set_aspect("equal")
+        ax.set_title(title)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    last = record["pushes"][-1] if record["pushes"] else None
+    if last is not None:
+        fig.suptitle(
+            f"{record['task']} / {record['planner']['planner']}: normalized cost "
+            f"{last['normalized_cost']:.3f}, success {last['success']:.2f}"
+        )
+    fig.tight_layout()
+    _atomic_target(Path(path), lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+    plt.close(fig)
+
+
+def episode_frames_rgb(record: dict, grid: Grid, scale: int = 4) -> list[np.ndarray]:
+    """uint8 RGB frames (world x to the right, y up): field in grey, goals green, obstacles red."""
+    goal = np.zeros(grid.shape, dtype=bool)
+    for g in record["goals"]:
+        goal |= grid.box_mask(g["center"], g["half_size"]).numpy()
+    obstacle = np.zeros(grid.shape, dtype=bool)
+    for o in record["scene"].get("obstacles", []):
+        if o.get("shape") == "cylinder":
+            obstacle |= grid.disk_mask(o["center"], o["radius"]).numpy()
+    out = []
+    for f in record["frames"]:
+        v = 1.0 - np.clip(np.asarray(f, dtype=np.float64), 0, 1)  # mass dark on white
+        rgb = np.stack([v, v, v], -1)
+        rgb[goal] *= np.array([0.75, 1.0, 0.75])
+        rgb[obstacle] = np.array([0.9, 0.2, 0.2])
+        img = (rgb.transpose(1, 0, 2)[::-1] * 255).astype(np.uint8)  # rows = y, top = y_max
+        out.append(np.kron(img, np.ones((scale, scale, 1), dtype=np.uint8)))
+    return out
+
+
+def save_episode_gif(record: dict, grid: Grid, path: str | os.PathLike, fps: float = 10.0) -> None:
+    """Animation of every field observed during the episode (needs ``record["frames"]``)."""
+    import imageio.v2 as imageio
+
+    if not record.get("frames"):
+        raise ValueError("the episode record has no frames (run it with keep_frames=True)")
+    frames = episode_frames_rgb(record, grid)
+    _atomic_target(
+        Path(path), lambda tmp: imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps)
+    )

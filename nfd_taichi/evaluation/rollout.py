@@ -1,0 +1,218 @@
+"""Closed-loop rollout evaluation (paper Tables 2 and 4, Fig. 6): random piles and goals,
+10 pushes each, planners × settings; mean final normalized cost, success and the median
+planning time per push.
+
+    python scripts/evaluate.py --rollout --trials 20 --out results/rollout
+    nohup python scripts/evaluate.py --rollout --trials 20 > rollout.log 2>&1 &
+
+Every finished trial is appended as one JSON line to ``OUT/trials.jsonl``; a rerun skips the
+trials already there (resumable). Trials run trial-major (trial 0 of every configuration,
+then trial 1, ...), so a run stopped early still covers every configuration. ``summary.json``
+and ``table.md`` are rewritten atomically after every trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+# (task, obstacle) settings; split/spread use the planners given by --other-planners
+SETTINGS = {
+    "gather": ("gather", False),
+    "gather+obstacle": ("gather", True),
+    "split": ("split", False),
+    "spread": ("spread", False),
+}
+PAPER = {  # Table 2 (w/o obstacle) and Table 4 (w/ obstacle): (cost, success)
+    ("gather", "opt"): (0.0197, 0.966),
+    ("gather", "curve"): (0.0416, 0.936),
+    ("gather+obstacle", "curve"): (0.1318, 0.838),
+    ("gather+obstacle", "opt"): (0.3820, 0.455),  # the paper's "Linear" row
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..planning import PlannerConfig
+
+    d = PlannerConfig()
+    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--pushes", type=int, default=10)
+    parser.add_argument("--planners", default="rs,opt,curve", help="for gather (± obstacle)")
+    parser.add_argument("--other-planners", default="curve", help="for split and spread")
+    parser.add_argument(
+        "--settings", default=",".join(SETTINGS), help=f"subset of {list(SETTINGS)}"
+    )
+    parser.add_argument("--samples", type=int, default=d.samples)
+    parser.add_argument("--refine", type=int, default=d.refine)
+    parser.add_argument("--iters", type=int, default=d.iters)
+    parser.add_argument("--num-objects", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
+    parser.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
+    parser.add_argument("--out", default="results/rollout")
+    parser.add_argument("--summarize-only", action="store_true", help="just rebuild the tables")
+
+
+def run_key(setting: str, planner: str, samples: int, refine: int, iters: int, trial: int) -> str:
+    return f"{setting}/{planner}/s{samples}r{refine}i{iters}/trial{trial}"
+
+
+def read_trials(path: Path) -> list[dict]:
+    """Records of ``trials.jsonl``; a torn last line (a crash mid-write) is ignored."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def append_trial(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def summarize(records: list[dict]) -> list[dict]:
+    """One row per (setting, planner, budget): means over trials of the last push's metrics."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["setting"], r["planner_name"], r["budget"]), []).append(r)
+    rows = []
+    for (setting, planner, budget), rs in sorted(groups.items()):
+        last = [r["pushes"][-1] for r in rs]
+        times = [p["planning_time"] for r in rs for p in r["pushes"]]
+        paper = PAPER.get((setting, planner))
+        rows.append(
+            {
+                "setting": setting,
+                "planner": planner,
+                "budget": budget,
+                "trials": len(rs),
+                "mean_normalized_cost": float(np.mean([p["normalized_cost"] for p in last])),
+                "mean_success": float(np.mean([p["success"] for p in last])),
+                "median_planning_time": float(np.median(times)),
+                "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
+                "paper_cost": paper[0] if paper else None,
+                "paper_success": paper[1] if paper else None,
+            }
+        )
+    return rows
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = (
+        "| setting | planner | samples/refine/iters | trials | norm. cost | success | "
+        "median plan time (s) | paper cost / success |\n|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for r in rows:
+        paper = (
+            f"{r['paper_cost']:.4f} / {r['paper_success']:.3f}"
+            if r["paper_cost"] is not None
+            else "–"
+        )
+        lines.append(
+            f"| {r['setting']} | {r['planner']} | {r['budget']} | {r['trials']} | "
+            f"{r['mean_normalized_cost']:.4f} | {r['mean_success']:.3f} | "
+            f"{r['median_planning_time']:.2f} | {paper} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def write_summary(out: Path, records: list[dict]) -> list[dict]:
+    rows = summarize(records)
+    write_atomic(out / "summary.json", json.dumps(rows, indent=1))
+    write_atomic(out / "table.md", markdown_table(rows))
+    return rows
+
+
+def main(args: argparse.Namespace) -> int:
+    import sys
+
+    out = Path(args.out)
+    settings = [s for s in args.settings.split(",") if s]
+    bad = [s for s in settings if s not in SETTINGS]
+    if bad:
+        print(f"--settings: unknown {bad}; choose from {list(SETTINGS)}", file=sys.stderr)
+        return 2
+    from ..planning import PLANNERS, PlannerConfig, run_episode
+
+    gather_planners = [p for p in args.planners.split(",") if p]
+    other_planners = [p for p in args.other_planners.split(",") if p]
+    bad = [p for p in gather_planners + other_planners if p not in PLANNERS]
+    if bad or args.trials < 1 or args.pushes < 1:
+        print(f"bad planners {bad} or non-positive --trials/--pushes", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    jsonl = out / "trials.jsonl"
+    records = read_trials(jsonl)
+    if args.summarize_only:
+        print(markdown_table(write_summary(out, records)))
+        return 0
+    from ..model import NFDModel
+    from ..sim.env import EnvConfig, PileEnv
+
+    try:
+        model = NFDModel.load(args.checkpoint) if args.checkpoint else NFDModel.pretrained()
+    except ValueError as e:
+        print(f"evaluate.py --rollout: {e}", file=sys.stderr)
+        return 2
+    for p in model.parameters():
+        p.requires_grad_(False)
+    done = {r["key"] for r in records}
+    env = PileEnv(
+        EnvConfig(
+            grid=model.grid,
+            num_objects=args.num_objects,
+            pusher_length=model.pusher_length,
+            pusher_thickness=model.pusher_thickness,
+        )
+    )
+    budget = f"{args.samples}/{args.refine}/{args.iters}"
+    for trial in range(args.trials):
+        for setting in settings:
+            kind, obstacle = SETTINGS[setting]
+            for planner in gather_planners if kind == "gather" else other_planners:
+                key = run_key(setting, planner, args.samples, args.refine, args.iters, trial)
+                if key in done:
+                    continue
+                cfg = PlannerConfig(
+                    planner=planner,
+                    samples=args.samples,
+                    refine=args.refine,
+                    iters=args.iters,
+                    seed=trial,
+                )
+                rec = run_episode(env, model, kind, cfg, args.seed + trial, args.pushes, obstacle)
+                rec.update(
+                    key=key, setting=setting, planner_name=planner, budget=budget, trial=trial
+                )
+                append_trial(jsonl, rec)
+                records.append(rec)
+                last = rec["pushes"][-1]
+                print(
+                    f"{key}: normalized cost {last['normalized_cost']:.4f} success "
+                    f"{last['success']:.3f} median plan "
+                    f"{np.median([p['planning_time'] for p in rec['pushes']]):.2f} s",
+                    flush=True,
+                )
+                write_summary(out, records)
+    env.close()
+    print(markdown_table(write_summary(out, records)))
+    return 0

@@ -1,0 +1,326 @@
+"""Push planners through the learned field dynamics, and the closed pushing loop.
+
+Planners (paper §3.4, Tables 2 and 4):
+
+- ``rs``: random shooting of straight pushes — forward passes only (NFD-RS);
+- ``opt``: Adam on the start/end points of straight pushes (NFD-Opt);
+- ``curve``: Adam on the control points of cubic Bezier pushes (NFD-Curve).
+
+All planners draw ``samples`` random pushes that start behind mass (a density-weighted occupied
+pixel, offset backwards from the direction towards the goal), so that the pusher touches the
+pile and the gradient is rarely zero. ``opt``/``curve`` then refine the ``refine`` best of
+those (all of them when ``refine >= samples``, as in the paper) for ``iters`` Adam steps on
+the objective of ``Task.plan_cost`` through ``model.rollout``. After every step the control
+points are projected back into the workspace (so the curve, inside their convex hull, is
+too) and the push length into ``[min_length, max_length]``. The best sample seen over all
+iterations is returned, preferring pushes whose blade never overlaps an obstacle.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from .tasks import Task
+from .trajectory import CurveBasis, bezier_basis, path_length
+
+PLANNERS = ("rs", "opt", "curve")
+FEASIBLE_OVERLAP = 0.5  # pixels of blade over an obstacle that still count as "clear"
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner choice and budget. Lengths in metres; ``lr`` is Adam's step in metres.
+
+    The defaults fit a ~10 s budget per push on a 2-core CPU (see the README). ``num_points``
+    waypoints (8 steps) over pushes of 8–12 cm keep the waypoint spacing at 1.0–1.5 cm, inside
+    the training pushes' range (resampled every 1.5 cm of arc, with a shorter last step).
+    """
+
+    planner: str = "opt"
+    samples: int = 128
+    refine: int = 16
+    iters: int = 6
+    lr: float = 0.01
+    num_points: int = 9
+    min_length: float = 0.08
+    max_length: float = 0.12
+    degree: int = 3
+    chunk: int = 64
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"unknown planner {self.planner!r}: expected one of {PLANNERS}")
+        for name in ("samples", "refine", "num_points", "degree", "chunk"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"PlannerConfig.{name} must be a positive integer, got {v}")
+        if int(self.iters) != self.iters or self.iters < 0:
+            raise ValueError(
+                f"PlannerConfig.iters must be a non-negative integer, got {self.iters}"
+            )
+        if self.num_points < 2:
+            raise ValueError(f"a push needs at least 2 waypoints, got num_points={self.num_points}")
+        if not (0 < self.min_length <= self.max_length) or not (self.lr > 0):
+            raise ValueError(
+                "need 0 < min_length <= max_length and lr > 0, got "
+                f"{self.min_length}, {self.max_length}, {self.lr}"
+            )
+
+    @property
+    def spacing_range(self) -> tuple[float, float]:
+        """Waypoint spacing (m) of the shortest and longest straight push allowed."""
+        steps = self.num_points - 1
+        return self.min_length / steps, self.max_length / steps
+
+
+@dataclass
+class Plan:
+    """The chosen push and how the search went (costs are the model's predictions)."""
+
+    waypoints: torch.Tensor  # [T, 3]
+    control_points: torch.Tensor  # [M, 2]
+    predicted_cost: float
+    initial_cost: float  # best predicted cost among the random draws
+    history: list[float] = field(default_factory=list)  # best cost after each Adam step
+    planning_time: float = 0.0
+    feasible: bool = True
+
+
+def training_spacing(model) -> float | None:
+    """The waypoint spacing recorded anywhere in ``model.training_info`` (None if absent)."""
+
+    def find(d):
+        if isinstance(d, dict):
+            if "waypoint_spacing" in d:
+                return float(d["waypoint_spacing"])
+            for v in d.values():
+                if (found := find(v)) is not None:
+                    return found
+        return None
+
+    return find(getattr(model, "training_info", {}))
+
+
+def config_for_spacing(spacing: float, **kwargs) -> PlannerConfig:
+    """A config whose straight pushes have waypoint spacing in ``[2/3, 1] × spacing``."""
+    steps = PlannerConfig().num_points - 1
+    return PlannerConfig(
+        **{"min_length": steps * spacing * 2 / 3, "max_length": steps * spacing, **kwargs}
+    )
+
+
+def curve_basis(cfg: PlannerConfig) -> CurveBasis:
+    degree = 1 if cfg.planner in ("rs", "opt") else cfg.degree
+    return bezier_basis(degree, cfg.num_points)
+
+
+def _push_directions(task: Task, mass_xy: torch.Tensor, centroid: torch.Tensor, g: torch.Generator):
+    """Unit directions ``[N, 2]``: towards a goal (gather/split) or away from the pile's centre
+    (spread), with angular noise; a fifth of them uniform."""
+    n = mass_xy.shape[0]
+    if task.goals:
+        centers = torch.tensor([goal["center"] for goal in task.goals], dtype=mass_xy.dtype)
+        pick = torch.randint(len(task.goals), (n,), generator=g)
+        aim = centers[pick] - mass_xy
+    else:
+        aim = mass_xy - centroid
+    base = torch.atan2(aim[:, 1], aim[:, 0])
+    noise = 0.5 * torch.randn(n, generator=g, dtype=mass_xy.dtype)
+    uniform = torch.rand(n, generator=g, dtype=mass_xy.dtype) * 2 * math.pi
+    angle = torch.where(torch.rand(n, generator=g) < 0.2, uniform, base + noise)
+    return torch.stack([angle.cos(), angle.sin()], -1)
+
+
+def initial_controls(
+    field_: torch.Tensor, task: Task, cfg: PlannerConfig, margin: float, g: torch.Generator
+) -> torch.Tensor:
+    """Random control points ``[samples, M, 2]`` of pushes that start behind mass."""
+    grid = task.grid
+    s = field_.detach().double().clamp(min=0).flatten()
+    n = cfg.samples
+    X, Y = grid.pixel_centers(torch.float64)
+    xy = torch.stack([X.flatten(), Y.flatten()], -1)
+    if s.sum() <= 1e-6:  # nothing seen: push anywhere
+        idx = torch.randint(len(s), (n,), generator=g)
+        centroid = xy.mean(0)
+    else:
+        idx = torch.multinomial(s, n, replacement=True, generator=g)
+        centroid = (xy * s[:, None]).sum(0) / s.sum()
+    mass = xy[idx] + (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * grid.resolution
+    d = _push_directions(task, mass, centroid, g)
+    back = 0.01 + 0.04 * torch.rand(n, 1, generator=g, dtype=torch.float64)
+    length = cfg.min_length + (cfg.max_length - cfg.min_length) * torch.rand(
+        n, 1, generator=g, dtype=torch.float64
+    )
+    start = mass - back * d
+    end = start + length * d
+    m = 2 if cfg.planner in ("rs", "opt") else cfg.degree + 1
+    u = torch.linspace(0, 1, m, dtype=torch.float64)[None, :, None]
+    ctrl = start[:, None] + u * (end - start)[:, None]
+    if m > 2:  # bend the interior control points sideways
+        side = torch.stack([-d[:, 1], d[:, 0]], -1)[:, None]
+        bend = 0.3 * length[:, None] * torch.randn(n, m - 2, 1, generator=g, dtype=torch.float64)
+        ctrl[:, 1:-1] += bend * side
+    return project(ctrl.float(), task, cfg, curve_basis(cfg), margin)
+
+
+def project(
+    ctrl: torch.Tensor, task: Task, cfg: PlannerConfig, basis: CurveBasis, margin: float
+) -> torch.Tensor:
+    """Control points with the push length scaled into range (about the start point), then
+    clamped into the workspace shrunk by ``margin`` (no gradient flows through this)."""
+    with torch.no_grad():
+        length = path_length(basis.points(ctrl)).clamp(min=1e-6)[:, None, None]
+        scale = length.clamp(cfg.min_length, cfg.max_length) / length
+        ctrl = ctrl[:, :1] + (ctrl - ctrl[:, :1]) * scale
+        g = task.grid
+        lo = ctrl.new_tensor([g.x_min + margin, g.y_min + margin])
+        hi = ctrl.new_tensor([g.x_max - margin, g.y_max - margin])
+        return torch.maximum(torch.minimum(ctrl, hi), lo)
+
+
+def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task):
+    """Plan cost ``[B]`` and blade-over-obstacle overlap ``[B]`` of poses ``[B, T+1, 3]``."""
+    fields = model.rollout(s0.expand(poses.shape[0], *s0.shape[-2:]), poses)
+    pusher = model.render(poses) if task.has_obstacles else None
+    cost = task.plan_cost(fields, pusher)
+    overlap = task.pusher_overlap(pusher) if pusher is not None else cost.new_zeros(len(cost))
+    return cost, overlap
+
+
+def _evaluate_chunked(model, s0, poses, task, chunk):
+    with torch.no_grad():
+        parts = [
+            _evaluate(model, s0, poses[i : i + chunk], task) for i in range(0, len(poses), chunk)
+        ]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
+def _rank(cost: torch.Tensor, overlap: torch.Tensor) -> torch.Tensor:
+    """Sort key: clear pushes first, then by cost."""
+    return cost + torch.where(overlap > FEASIBLE_OVERLAP, torch.inf, 0.0).to(cost.dtype)
+
+
+def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
+    """Plan one push for the observed field ``[H, W]``; deterministic for ``(cfg.seed, seed)``."""
+    t0 = time.perf_counter()
+    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
+    task.grid.check_field(s0, "field")
+    if s0.dim() != 2:
+        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
+    if model.grid != task.grid:
+        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
+    g = torch.Generator().manual_seed(
+        int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
+    )
+    margin = model.pusher_length / 2 + 0.005
+    basis = curve_basis(cfg)
+    ctrl = initial_controls(s0, task, cfg, margin, g)
+    cost, overlap = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, cfg.chunk)
+    key = _rank(cost, overlap)
+    initial_cost = float(cost[torch.argmin(key)])
+    best_key, best_ctrl, best_cost = key.min(), ctrl[torch.argmin(key)], initial_cost
+    history = []
+    if cfg.planner != "rs" and cfg.iters > 0:
+        keep = torch.argsort(key)[: min(cfg.refine, cfg.samples)]
+        x = ctrl[keep].clone().requires_grad_(True)
+        opt = torch.optim.Adam([x], lr=cfg.lr)
+        for it in range(cfg.iters + 1):
+            c, ov = _evaluate(model, s0[None], basis.poses(x), task)
+            k = _rank(c.detach(), ov.detach())
+            i = torch.argmin(k)
+            if k[i] < best_key:
+                best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i].detach())
+            if it > 0:
+                history.append(best_cost)
+            if it == cfg.iters:  # the last evaluation only scores the final step
+                break
+            opt.zero_grad()
+            c.sum().backward()  # samples are independent: the sum's gradient is per sample
+            opt.step()
+            with torch.no_grad():
+                x.copy_(project(x, task, cfg, basis, margin))
+    waypoints = basis.poses(best_ctrl[None])[0].detach()
+    return Plan(
+        waypoints=waypoints,
+        control_points=best_ctrl.detach(),
+        predicted_cost=best_cost,
+        initial_cost=initial_cost,
+        history=history,
+        planning_time=time.perf_counter() - t0,
+        feasible=bool(torch.isfinite(best_key)),
+    )
+
+
+def run_episode(
+    env,
+    model,
+    kind: str,
+    cfg: PlannerConfig,
+    seed: int,
+    pushes: int = 10,
+    obstacle: bool = False,
+    keep_frames: bool = False,
+    goals: list[dict] | None = None,
+) -> dict:
+    """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute).
+
+    Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
+    executed and reached waypoints, the metrics after the push, and the final object poses.
+    ``keep_frames`` adds ``"frames"`` (numpy fields seen during the pushes) for animations;
+    ``goals`` replaces the random goal zones.
+    """
+    from .tasks import sample_scene
+
+    scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, goals)
+    obs, info = env.reset(seed=seed, options=scene)
+    task = Task.from_info(kind, info, env.grid)
+    cost0 = float(task.eval_cost(torch.from_numpy(obs).double()))
+    record = {
+        "seed": int(seed),
+        "task": kind,
+        "planner": asdict(cfg),
+        "scene": scene,
+        "goals": [
+            {"center": list(g["center"]), "half_size": list(g["half_size"])} for g in task.goals
+        ],
+        "initial": {
+            "cost": cost0,
+            "success": task.success(info["object_poses"][:, :2]),
+            "object_poses": info["object_poses"].tolist(),
+        },
+        "pushes": [],
+    }
+    frames = [obs] if keep_frames else None
+    for k in range(pushes):
+        plan = plan_push(model, obs, task, cfg, seed=seed * 1000 + k)
+        obs, _, _, _, info = env.step(plan.waypoints.numpy())
+        cost = float(task.eval_cost(torch.from_numpy(obs).double()))
+        record["pushes"].append(
+            {
+                "push": k,
+                "planning_time": plan.planning_time,
+                "predicted_cost": plan.predicted_cost,
+                "initial_predicted_cost": plan.initial_cost,
+                "feasible": plan.feasible,
+                "waypoints": plan.waypoints.tolist(),
+                "reached": np.asarray(info["reached"]).tolist(),
+                "blocked": bool(info["blocked"]),
+                "cost": cost,
+                "normalized_cost": cost / cost0 if cost0 > 0 else float("nan"),
+                "success": task.success(info["object_poses"][:, :2]),
+            }
+        )
+        if keep_frames:
+            frames.extend(list(info["fields"][1:]))
+            frames.append(obs)
+    record["final_object_poses"] = info["object_poses"].tolist()
+    if keep_frames:
+        record["frames"] = frames
+    return record
