@@ -23,6 +23,7 @@ _LAZY = {
     "split_cost": "costs",
     "spread_cost": "costs",
     "obstacle_cost": "costs",
+    "cell_masses": "costs",
     "PileEnv": "sim.env",
     "EnvConfig": "sim.env",
     "NFDModel": "model",
