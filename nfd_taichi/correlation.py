@@ -612,7 +612,9 @@ def format_table(curves: list[CorrelationCurve], fits: list[ExpFit]) -> str:
 # --------------------------------------------------------------------------------------------
 # the whole analysis (scripts/correlation.py)
 # --------------------------------------------------------------------------------------------
-def small_dataset(path: str | Path, transitions: int = 300, seed: int = 0) -> str:
+def small_dataset(
+    path: str | Path, transitions: int = 300, seed: int = 0, progress: bool = True
+) -> str:
     """A small random-push dataset at ``path`` made with pybullet unless it is already there
     (a killed run resumes), so the analysis works on a fresh install."""
     from .datagen import generate_dataset
@@ -620,7 +622,11 @@ def small_dataset(path: str | Path, transitions: int = 300, seed: int = 0) -> st
     path = str(path)
     if not os.path.exists(path):
         generate_dataset(
-            path, transitions, seed=seed, resume=os.path.exists(path + ".partial"), progress=True
+            path,
+            transitions,
+            seed=seed,
+            resume=os.path.exists(path + ".partial"),
+            progress=progress,
         )
     return path
 

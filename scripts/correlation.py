@@ -49,7 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     out = Path(args.out)
-    data = args.data or small_dataset(out / "generated_small.h5", seed=args.seed)
+    data = args.data or small_dataset(
+        out / "generated_small.h5", seed=args.seed, progress=not args.no_progress
+    )
     checkpoint = args.checkpoint
     if checkpoint is None and not args.no_trained and DEFAULT_CHECKPOINT.exists():
         checkpoint = DEFAULT_CHECKPOINT
