@@ -1,0 +1,123 @@
+"""Benchmark of the Taichi field kernels against their references, measured in the same run.
+
+- pusher rasterizer, forward + backward, B poses at the grid size: sparse Taichi
+  ``render_pusher`` vs the dense torch ``render_pusher_dense`` (upstream gradient fixed, so
+  only the rasterizer is timed);
+- exact distance field of M masks: Taichi ``distance_field`` vs
+  ``scipy.ndimage.distance_transform_edt`` called on each mask.
+
+Kernels are compiled by a warm-up call first; each figure is the median of several repeats.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from nfd_taichi.distance import distance_field
+from nfd_taichi.grid import Grid
+from nfd_taichi.rasterize import render_pusher, render_pusher_dense
+from nfd_taichi.ti_runtime import ensure_taichi
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls, after one untimed warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def benchmark_poses(n: int, grid: Grid, seed: int = 0) -> torch.Tensor:
+    """``n`` float32 poses spread over the workspace with random yaw."""
+    gen = torch.Generator().manual_seed(seed)
+    u = torch.rand(n, 3, generator=gen)
+    lo = torch.tensor([grid.x_min, grid.y_min, -math.pi])
+    span = torch.tensor([grid.size, grid.size, 2 * math.pi])
+    return lo + u * span
+
+
+def benchmark_masks(n: int, grid: Grid, seed: int = 0) -> np.ndarray:
+    """``n`` goal-like masks: one random box each, plus a few scattered pixels."""
+    rng = np.random.default_rng(seed)
+    masks = rng.random((n, *grid.shape)) < 2e-3
+    for k in range(n):
+        i, j = rng.integers(0, grid.n - 8, size=2)
+        hi, hj = rng.integers(1, 20, size=2)
+        masks[k, i : i + hi, j : j + hj] = True
+    return masks
+
+
+def rasterizer_fwd_bwd(render, poses: torch.Tensor, grid: Grid, upstream: torch.Tensor) -> None:
+    leaf = poses.detach().clone().requires_grad_()
+    render(leaf, grid).backward(upstream)
+
+
+def run(quick: bool = False) -> dict:
+    ensure_taichi()
+    grid = Grid()
+    n_poses, n_masks, repeats = (256, 32, 3) if quick else (2560, 256, 7)
+    results: dict = {
+        "grid": list(grid.shape),
+        "repeats": repeats,
+        "threads": torch.get_num_threads(),
+    }
+
+    poses = benchmark_poses(n_poses, grid)
+    upstream = torch.randn(n_poses, *grid.shape, generator=torch.Generator().manual_seed(1))
+    max_diff = float((render_pusher(poses, grid) - render_pusher_dense(poses, grid)).abs().max())
+    t_taichi = median_seconds(
+        lambda: rasterizer_fwd_bwd(render_pusher, poses, grid, upstream), repeats
+    )
+    t_dense = median_seconds(
+        lambda: rasterizer_fwd_bwd(render_pusher_dense, poses, grid, upstream), repeats
+    )
+    results["rasterizer"] = {
+        "poses": n_poses,
+        "taichi_s": t_taichi,
+        "dense_torch_s": t_dense,
+        "speedup": t_dense / t_taichi,
+        "max_abs_diff": max_diff,
+    }
+    print(
+        f"render_pusher fwd+bwd, B={n_poses} at {grid.n}x{grid.n} (float32): "
+        f"taichi {t_taichi * 1e3:.1f} ms, dense torch {t_dense * 1e3:.1f} ms, "
+        f"ratio {t_dense / t_taichi:.1f}x (max |diff| {max_diff:.1e})",
+        flush=True,
+    )
+
+    from scipy.ndimage import distance_transform_edt
+
+    masks = benchmark_masks(n_masks, grid)
+    masks_t = torch.from_numpy(masks)
+
+    def scipy_edt() -> np.ndarray:
+        return np.stack([distance_transform_edt(~m, sampling=grid.resolution) for m in masks])
+
+    max_diff = float(
+        np.abs(distance_field(masks_t, grid, torch.float64).numpy() - scipy_edt()).max()
+    )
+    t_taichi = median_seconds(lambda: distance_field(masks_t, grid), repeats)
+    t_scipy = median_seconds(scipy_edt, repeats)
+    results["distance_field"] = {
+        "masks": n_masks,
+        "taichi_s": t_taichi,
+        "scipy_s": t_scipy,
+        "speedup": t_scipy / t_taichi,
+        "max_abs_diff_m": max_diff,
+    }
+    print(
+        f"distance_field, {n_masks} masks at {grid.n}x{grid.n}: taichi {t_taichi * 1e3:.1f} ms, "
+        f"scipy {t_scipy * 1e3:.1f} ms, ratio {t_scipy / t_taichi:.1f}x "
+        f"(max |diff| {max_diff:.1e} m)",
+        flush=True,
+    )
+    return results
