@@ -68,48 +68,55 @@ def resample_path(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate([xy, np.arctan2(ty, tx)[:, None]], axis=1)
 
 
+def blade_clear(pose: np.ndarray, object_xy: np.ndarray, env_cfg: EnvConfig) -> bool:
+    """Whether no object centre lies within an object size of the blade's footprint."""
+    d = np.array([math.cos(pose[2]), math.sin(pose[2])])
+    rel = object_xy - pose[:2]
+    u, v = rel @ np.array([-d[1], d[0]]), rel @ d
+    clear = env_cfg.object_size
+    hit = (np.abs(u) <= env_cfg.pusher_length / 2 + clear) & (
+        np.abs(v) <= env_cfg.pusher_thickness / 2 + clear
+    )
+    return not hit.any()
+
+
 def sample_push(
     rng: np.random.Generator, object_xy: np.ndarray, env_cfg: EnvConfig, push_cfg: PushConfig
 ) -> np.ndarray | None:
     """Waypoints ``[T, 3]`` of a random straight or curved push that starts in free space
     behind a random object and runs through it; None if no valid push was found."""
     grid = env_cfg.grid
-    half_len, half_t = env_cfg.pusher_length / 2, env_cfg.pusher_thickness / 2
+    half_len = env_cfg.pusher_length / 2
     inside = object_xy[grid.contains(object_xy, margin=half_len)]
     if len(inside) == 0:
         return None
-    clear = env_cfg.object_size
+    spacing = push_cfg.waypoint_spacing
     for _ in range(20):
         target = inside[rng.integers(len(inside))]
         theta = rng.uniform(-np.pi, np.pi)
         d = np.array([math.cos(theta), math.sin(theta)])
         n = np.array([-d[1], d[0]])
-        behind = rng.uniform(*push_cfg.behind_range)
-        start = target - behind * d
-        for _step in range(
-            10
-        ):  # back off until the blade can be lowered without landing on objects
-            rel = object_xy - start
-            u, v = rel @ n, rel @ d
-            if not np.any((np.abs(u) <= half_len + clear) & (np.abs(v) <= half_t + clear)):
-                break
-            start = start - 0.01 * d
-        else:
-            continue
+        start = target - rng.uniform(*push_cfg.behind_range) * d
         length = rng.uniform(*push_cfg.length_range)
         if rng.uniform() < push_cfg.curved_fraction:
             off = rng.uniform(-push_cfg.bend, push_cfg.bend, size=3) * length
+            fracs = (1 / 3, 2 / 3, 1.0)
             control = np.stack(
-                [start]
-                + [
-                    start + d * length * f + n * o
-                    for f, o in zip((1 / 3, 2 / 3, 1.0), off, strict=True)
-                ]
+                [start] + [start + d * length * f + n * o for f, o in zip(fracs, off, strict=True)]
             )
             dense = bezier_points(control, 256)
         else:
             dense = np.stack([start, start + d * length])
-        poses = resample_path(dense, push_cfg.waypoint_spacing)
+        poses = resample_path(dense, spacing)
+        # back the start off along its heading until the blade can be lowered onto bare table
+        for _back in range(10):
+            if blade_clear(poses[0], object_xy, env_cfg):
+                break
+            h = poses[0, 2]
+            lead = poses[0, :2] - spacing * np.array([math.cos(h), math.sin(h)])
+            poses = np.concatenate([[[lead[0], lead[1], h]], poses])
+        else:
+            continue
         ok = grid.contains(poses[:, :2], margin=half_len)
         if not ok[0]:
             continue

@@ -7,8 +7,8 @@ Layout (docs/CONTRACT.md): chunked along axis 0, ``s_t``/``s_t1`` float32 ``[N, 
 Crash safety: the writer runs in HDF5's single-writer/multiple-reader mode, whose ordered
 metadata writes keep the file readable if the process dies; each finished episode is then
 recorded in ``episodes_done`` (episode id, end row, pushes kept, pushes dropped) *after* its
-rows are flushed. On resume every array is cut back to the last recorded end row, so a
-killed run loses at most the episode in flight.
+rows are flushed. On resume the file is rebuilt with every array cut back to the last
+recorded end row, so a killed run loses at most the episode in flight.
 """
 
 from __future__ import annotations
@@ -79,23 +79,38 @@ class TransitionWriter:
         self.f = h5py.File(self.path, "r+", libver="latest")
 
     def _open_existing(self, meta: dict) -> None:
+        """Rebuild the file from its completed episodes. A killed SWMR writer leaves the
+        file marked as open for writing, so it is read as an SWMR reader and its committed
+        rows are copied (chunks as stored) into a fresh file that replaces it."""
         try:
-            self.f = h5py.File(self.path, "r+", libver="latest")
+            src = h5py.File(self.path, "r", libver="latest", swmr=True)
         except OSError as e:
             raise ValueError(f"cannot resume {self.path}: not a readable HDF5 file ({e})") from e
-        old = json.loads(self.f.attrs["meta"])
-        mine = {k: v for k, v in meta.items() if k != "workers"}
-        theirs = {k: v for k, v in old.items() if k != "workers"}
-        if mine != theirs:
-            self.f.close()
-            raise ValueError(
-                f"cannot resume {self.path}: it was written with different settings "
-                f"(differing keys: {sorted(k for k in mine if mine.get(k) != theirs.get(k))})"
-            )
-        done = self.f["episodes_done"]
-        end = int(done[-1, 1]) if len(done) else 0
-        for name in ARRAY_NAMES:
-            self.f[name].resize(end, axis=0)  # drop the rows of an episode in flight
+        tmp = self.path + ".tmp"
+        with src:
+            old = json.loads(src.attrs["meta"])
+            mine = {k: v for k, v in meta.items() if k != "workers"}
+            theirs = {k: v for k, v in old.items() if k != "workers"}
+            if mine != theirs:
+                diff = sorted(
+                    k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k)
+                )
+                raise ValueError(
+                    f"cannot resume {self.path}: it was written with different settings ({diff})"
+                )
+            done = src["episodes_done"][...]
+            end = int(done[-1, 1]) if len(done) else 0
+            with h5py.File(tmp, "w", libver="latest") as dst:
+                for key, value in src.attrs.items():
+                    dst.attrs[key] = value
+                for name in (*ARRAY_NAMES, "episodes_done"):
+                    src.copy(src[name], dst, name=name)
+                for name in ARRAY_NAMES:
+                    if dst[name].shape[0] < end:
+                        raise ValueError(f"cannot resume {self.path}: {name} lost committed rows")
+                    dst[name].resize(end, axis=0)  # drop the rows of an episode in flight
+        os.replace(tmp, self.path)
+        self.f = h5py.File(self.path, "r+", libver="latest")
 
     @property
     def rows(self) -> int:

@@ -28,13 +28,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue a killed or finished run")
     parser.add_argument("--objects", default="cubes", choices=("cubes", "octahedra", "disk"))
     parser.add_argument("--num-objects", type=int, default=50)
+    parser.add_argument("--pile-spread", type=float, default=0.04, help="pile radius (m)")
     parser.add_argument("--pusher-length", type=float, default=0.05)
     parser.add_argument("--pushes-per-episode", type=int, default=5)
     parser.add_argument("--spacing", type=float, default=0.015, help="waypoint spacing (m)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     env_cfg = EnvConfig(
-        objects=args.objects, num_objects=args.num_objects, pusher_length=args.pusher_length
+        objects=args.objects,
+        num_objects=args.num_objects,
+        pile_spread=args.pile_spread,
+        pusher_length=args.pusher_length,
     )
     push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode)
     stats = generate_dataset(

@@ -1,0 +1,220 @@
+"""Random-push datagen and the HDF5 transition dataset, on the real pybullet scene."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from nfd_taichi.datagen import (
+    PushConfig,
+    bezier_points,
+    dataset_meta,
+    generate_dataset,
+    resample_path,
+    sample_push,
+)
+from nfd_taichi.dataset import ARRAY_NAMES, TransitionDataset, TransitionWriter
+from nfd_taichi.sim.env import EnvConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(num_objects=6, pile_spread=0.025)
+PUSHES = dict(pushes_per_episode=2)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """One uninterrupted 40-transition run (the reference for the resume test)."""
+    out = str(tmp_path_factory.mktemp("gen") / "ref.h5")
+    stats = generate_dataset(
+        out, 40, seed=11, env_cfg=EnvConfig(**SMALL), push_cfg=PushConfig(**PUSHES), progress=False
+    )
+    return out, stats
+
+
+def test_dataset_layout_and_consistency(small_run):
+    path, stats = small_run
+    ds = TransitionDataset(path)
+    n = len(ds)
+    assert n >= 40 and n == stats["transitions"]
+    assert ds.s_t.shape == ds.s_t1.shape == (n, 64, 64) and ds.s_t.dtype == np.float32
+    assert ds.x_t.shape == (n, 3) and ds.objects_t1.shape == (n, 6, 3)
+    assert ds.episode.dtype == np.int64 and ds.step.dtype == np.int32
+    assert ds.meta["grid"] == ds.grid.to_dict() and ds.meta["seed"] == 11
+    assert ds.meta["pusher"]["waypoint_spacing"] == 0.015
+    with h5py.File(path) as f:
+        assert f["s_t"].chunks[0] == 32 and f["s_t"].compression == "gzip"
+    pushes = ds.pushes()
+    assert sum(len(p) for p in pushes) == n
+    for rows in pushes:
+        np.testing.assert_array_equal(ds.step[rows], np.arange(len(rows)))
+        # consecutive transitions of a push chain: s_{t+1} of one is s_t of the next
+        np.testing.assert_array_equal(ds.s_t1[rows[:-1]], ds.s_t[rows[1:]])
+        np.testing.assert_array_equal(ds.x_t1[rows[:-1]], ds.x_t[rows[1:]])
+        step_len = np.hypot(*(ds.x_t1[rows] - ds.x_t[rows])[:, :2].T)
+        assert np.all(step_len < 0.0155) and np.median(step_len) > 0.014
+    # pushes go through the pile: most transitions change the field
+    changed = np.abs(ds.s_t1 - ds.s_t).sum(axis=(1, 2)) > 0.5
+    assert changed.mean() > 0.3
+    # the field mass stays that of 6 cubes (nothing left the workspace)
+    mass = ds.s_t.sum(axis=(1, 2)) * ds.grid.resolution**2 / (6 * 0.01**2)
+    assert np.all((mass > 0.6) & (mass < 1.05))
+
+
+def test_split_by_episode(small_run):
+    ds = TransitionDataset(small_run[0])
+    train, val = ds.split_by_episode(0.4, seed=0)
+    assert len(np.intersect1d(train, val)) == 0 and len(train) + len(val) == len(ds)
+    assert not set(ds.episode[train]) & set(ds.episode[val]) and len(val) > 0
+    again = ds.split_by_episode(0.4, seed=0)
+    np.testing.assert_array_equal(again[1], val)
+    sub = ds.pushes(val)
+    assert sum(len(p) for p in sub) == len(val) and all(np.isin(p, val).all() for p in sub)
+    with pytest.raises(ValueError, match="val_fraction"):
+        ds.split_by_episode(1.5)
+
+
+def test_same_seed_same_bytes(small_run, tmp_path):
+    path, _ = small_run
+    again = str(tmp_path / "again.h5")
+    generate_dataset(
+        again,
+        40,
+        seed=11,
+        env_cfg=EnvConfig(**SMALL),
+        push_cfg=PushConfig(**PUSHES),
+        progress=False,
+    )
+    assert Path(path).read_bytes() == Path(again).read_bytes()
+
+
+def test_killed_run_resumes_whole(small_run, tmp_path):
+    ref_path, _ = small_run
+    out = tmp_path / "killed.h5"
+    partial = Path(str(out) + ".partial")
+    cmd = [sys.executable, str(ROOT / "scripts" / "generate_data.py"), "--out", str(out),
+           "--transitions", "40", "--seed", "11", "--num-objects", "6", "--pushes-per-episode",
+           "2", "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(cmd + ["--pile-spread", "0.025"], cwd=ROOT)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if partial.exists():
+                try:
+                    with h5py.File(partial, "r", libver="latest", swmr=True) as f:
+                        done = len(f["episodes_done"])
+                except OSError:
+                    done = 0
+                if done >= 1:
+                    break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert partial.exists() and not out.exists()
+    with pytest.raises(ValueError, match="exists"):
+        generate_dataset(str(out), 40, seed=11, progress=False)
+    stats = generate_dataset(
+        str(out), 40, seed=11, resume=True, env_cfg=EnvConfig(**SMALL),
+        push_cfg=PushConfig(**PUSHES), progress=False,
+    )  # fmt: skip
+    assert stats["new_transitions"] < stats["transitions"]  # it did continue, not restart
+    a, b = TransitionDataset(str(out)), TransitionDataset(ref_path)
+    assert len(a) == len(b)
+    for name in ARRAY_NAMES:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_resume_rejects_other_settings(small_run, tmp_path):
+    out = str(tmp_path / "x.h5")
+    shutil.copy(small_run[0], out)
+    with pytest.raises(ValueError, match="different settings"):
+        generate_dataset(out, 80, seed=12, resume=True, env_cfg=EnvConfig(**SMALL),
+                         push_cfg=PushConfig(**PUSHES), progress=False)  # fmt: skip
+
+
+def test_truncated_file_raises(small_run, tmp_path):
+    data = Path(small_run[0]).read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="cut.h5"):
+        TransitionDataset(str(cut))
+    garbage = tmp_path / "garbage.h5"
+    garbage.write_bytes(b"not hdf5 at all" * 100)
+    with pytest.raises(ValueError):
+        TransitionDataset(str(garbage))
+
+
+def test_rows_past_last_episode_raise(small_run, tmp_path):
+    out = tmp_path / "extra.h5"
+    shutil.copy(small_run[0], out)
+    with h5py.File(out, "r+") as f:
+        f["s_t"].resize(f["s_t"].shape[0] - 1, axis=0)
+    with pytest.raises(ValueError, match="different lengths"):
+        TransitionDataset(str(out))
+    with h5py.File(out, "r+") as f:
+        for name in ARRAY_NAMES:
+            f[name].resize(f["s_t"].shape[0], axis=0)
+    with pytest.raises(ValueError, match="truncated"):
+        TransitionDataset(str(out))
+
+
+def test_writer_rejects_bad_shapes(tmp_path):
+    meta = dataset_meta(EnvConfig(**SMALL), PushConfig(**PUSHES), seed=0, workers=1)
+    w = TransitionWriter(str(tmp_path / "w.h5"), meta)
+    arrays = {name: np.zeros((2, 64, 64)) for name in ARRAY_NAMES}
+    with pytest.raises(ValueError, match="x_t"):
+        w.append_episode(0, arrays, 1, 0)
+    w.close()
+
+
+def test_bad_generate_arguments(tmp_path):
+    with pytest.raises(ValueError, match="transitions"):
+        generate_dataset(str(tmp_path / "a.h5"), 0)
+    with pytest.raises(ValueError, match="workers"):
+        generate_dataset(str(tmp_path / "a.h5"), 10, workers=0)
+
+
+def test_push_sampler_starts_clear_and_crosses_pile():
+    cfg, pcfg = EnvConfig(), PushConfig()
+    rng = np.random.default_rng(0)
+    pile = np.array([0.5, 0.0]) + rng.uniform(-0.03, 0.03, (30, 2))
+    hits = 0
+    for _ in range(100):
+        w = sample_push(rng, pile, cfg, pcfg)
+        assert w is not None and len(w) >= 3
+        assert cfg.grid.contains(w[:, :2], margin=cfg.pusher_length / 2).all()
+        steps = np.hypot(*np.diff(w[:, :2], axis=0).T)
+        np.testing.assert_allclose(steps, pcfg.waypoint_spacing, rtol=0.05)
+        # nothing under the blade where it is lowered
+        d = np.array([np.cos(w[0, 2]), np.sin(w[0, 2])])
+        rel = pile - w[0, :2]
+        u, v = rel @ np.array([-d[1], d[0]]), rel @ d
+        assert not np.any((np.abs(u) <= 0.025 + 0.01) & (np.abs(v) <= 0.005 + 0.01))
+        # the blade's swept band comes within reach of some object
+        dist = np.min(np.hypot(*(w[:, None, :2] - pile[None]).transpose(2, 0, 1)), axis=0)
+        hits += dist.min() < 0.02
+    assert hits > 80
+
+
+def test_bezier_and_resample_references():
+    control = np.array([[0.0, 0.0], [0.1, 0.1], [0.2, -0.1], [0.3, 0.0]])
+    # de Casteljau at u = 0.3 as the reference
+    u = 0.3
+    pts = control.copy()
+    for _ in range(3):
+        pts = (1 - u) * pts[:-1] + u * pts[1:]
+    np.testing.assert_allclose(bezier_points(control, 11)[3], pts[0], atol=1e-12)
+    line = resample_path(np.array([[0.0, 0.0], [0.1, 0.1]]), 0.015)
+    np.testing.assert_allclose(line[:, 2], np.pi / 4)
+    np.testing.assert_allclose(np.hypot(*np.diff(line[:, :2], axis=0).T), 0.015, atol=1e-12)
