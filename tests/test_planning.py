@@ -1,0 +1,212 @@
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import distance_transform_edt
+
+from nfd_taichi.grid import Grid
+from nfd_taichi.model import DEFAULT_CHECKPOINT, NFDModel
+from nfd_taichi.planning import (
+    FEASIBLE_OVERLAP,
+    PlannerConfig,
+    curve_basis,
+    initial_controls,
+    plan_push,
+)
+from nfd_taichi.tasks import Task, check_goal, sample_scene
+from nfd_taichi.trajectory import path_length
+
+GRID = Grid()
+GOAL = {"center": (0.58, 0.08), "half_size": (0.06, 0.06)}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """One intra-op thread: on a shared 2-core machine 2 threads spin against each other."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The shipped checkpoint; before it exists, a seeded randomly initialised NFDModel."""
+    try:
+        m = NFDModel.pretrained()
+    except ValueError:
+        torch.manual_seed(0)
+        m = NFDModel().eval()
+    for p in m.parameters():
+        p.requires_grad_(False)
+    return m
+
+
+def blob(center=(0.45, -0.06), radius=0.03) -> torch.Tensor:
+    return GRID.disk_mask(center, radius).float() * 0.8
+
+
+# ---- tasks --------------------------------------------------------------------------------
+
+
+def test_gather_plan_cost_matches_scipy_reference():
+    rng = np.random.default_rng(0)
+    s = torch.from_numpy(rng.uniform(0, 1, size=(3, 4, 64, 64)))
+    r = torch.from_numpy(rng.uniform(0, 1, size=(3, 5, 64, 64)))
+    obstacle = GRID.disk_mask((0.5, 0.0), 0.03)
+    task = Task("gather", GRID, [GOAL], obstacle)
+    goal = GRID.box_mask(GOAL["center"], GOAL["half_size"]).numpy()
+    edf = distance_transform_edt(~goal)
+    o = obstacle.numpy()
+    sn, rn = s.numpy(), r.numpy()
+    ref = (
+        (sn[:, -1] * (edf - 2.0 * goal)).sum((-2, -1))
+        + 1.0 * (sn * o).sum((-3, -2, -1))
+        + 2.0 * (rn * o).sum((-3, -2, -1))
+    )
+    np.testing.assert_allclose(task.plan_cost(s, r).numpy(), ref, rtol=1e-10)
+    np.testing.assert_allclose(
+        task.eval_cost(s[:, -1]).numpy(), (sn[:, -1] * edf).sum((-2, -1)), rtol=1e-10
+    )
+
+
+@pytest.mark.parametrize("kind", ["gather", "split", "spread"])
+def test_plan_cost_gradcheck_float64(kind):
+    goals = {
+        "gather": [GOAL],
+        "split": [GOAL, {"center": (0.42, -0.12), "half_size": (0.05, 0.05)}],
+        "spread": [],
+    }[kind]
+    task = Task(kind, GRID, goals, GRID.disk_mask((0.5, 0.0), 0.03))
+    g = torch.Generator().manual_seed(1)
+    s = torch.rand(1, 2, 64, 64, dtype=torch.float64, generator=g).requires_grad_(True)
+    r = torch.rand(1, 3, 64, 64, dtype=torch.float64, generator=g).requires_grad_(True)
+    assert torch.autograd.gradcheck(task.plan_cost, (s, r), fast_mode=True)
+
+
+def test_task_validation():
+    with pytest.raises(ValueError, match="unknown task"):
+        Task("sweep", GRID, [GOAL])
+    with pytest.raises(ValueError, match="exactly 1"):
+        Task("gather", GRID, [])
+    with pytest.raises(ValueError, match="at least 2"):
+        Task("split", GRID, [GOAL])
+    with pytest.raises(ValueError, match="outside the workspace"):
+        check_goal({"center": (0.68, 0.0), "half_size": (0.06, 0.06)}, GRID)
+    with pytest.raises(ValueError, match="center"):
+        check_goal({"centre": (0.5, 0.0)}, GRID)
+
+
+def test_success_counts_objects_in_zones():
+    task = Task("gather", GRID, [GOAL])
+    xy = np.array([[0.58, 0.08], [0.63, 0.13], [0.50, 0.0], [0.65, 0.08]])
+    assert task.success(xy) == 0.5
+    spread = Task("spread", GRID, [])
+    uniform = np.stack(np.meshgrid(np.linspace(0.35, 0.65, 8), np.linspace(-0.15, 0.15, 8)), -1)
+    assert spread.success(uniform.reshape(-1, 2)) == 1.0
+    assert spread.success(np.full((64, 2), [0.5, 0.0])) == 1 / 16
+
+
+@pytest.mark.parametrize("kind", ["gather", "split", "spread"])
+def test_sample_scene_is_deterministic_and_valid(kind):
+    a = sample_scene(kind, np.random.default_rng(7), GRID, obstacle=True)
+    b = sample_scene(kind, np.random.default_rng(7), GRID, obstacle=True)
+    assert a == b
+    pile = np.array(a["pile_center"])
+    for g in a["goals"]:
+        check_goal(g, GRID)
+        # the whole pile disc (radius 4 cm) lies outside the zone
+        assert np.abs(np.array(g["center"]) - pile).max() > g["half_size"][0] + 0.04
+    (ob,) = a["obstacles"]
+    if a["goals"]:  # halfway between pile and first goal
+        mid = (pile + np.array(a["goals"][0]["center"])) / 2
+        np.testing.assert_allclose(ob["center"], mid)
+
+
+# ---- planners -----------------------------------------------------------------------------
+
+
+def test_initial_pushes_start_behind_mass_and_touch_it():
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    cfg = PlannerConfig(planner="opt", samples=64)
+    ctrl = initial_controls(s, task, cfg, 0.03, torch.Generator().manual_seed(0))
+    poses = curve_basis(cfg).poses(ctrl)
+    r = NFDModel().render(poses)
+    touched = ((r * s).sum((-2, -1)) > 0.5).any(-1).float().mean()
+    assert touched >= 0.8
+    # most pushes head towards the goal
+    d = ctrl[:, 1] - ctrl[:, 0]
+    to_goal = torch.tensor(GOAL["center"]) - ctrl[:, 0]
+    assert (torch.nn.functional.cosine_similarity(d, to_goal) > 0).float().mean() >= 0.7
+
+
+@pytest.mark.parametrize("planner", ["opt", "curve"])
+def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    cfg = PlannerConfig(planner=planner, samples=8, refine=4, iters=4, seed=3)
+    plan = plan_push(model, s, task, cfg)
+    assert plan.predicted_cost < plan.initial_cost
+    assert all(b <= a for a, b in zip(plan.history, plan.history[1:], strict=False))
+    # the returned cost is the model's prediction for the returned waypoints
+    with torch.no_grad():
+        again = task.plan_cost(model.rollout(s[None], plan.waypoints[None]), None)
+    assert abs(float(again) - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
+    w = plan.waypoints
+    assert GRID.contains(w[:, :2], margin=model.pusher_length / 2).all()
+    assert cfg.min_length - 1e-4 <= float(path_length(w[:, :2])) <= cfg.max_length + 1e-4
+    step = w[1:, :2] - w[:-1, :2]
+    normal = torch.stack([w[:-1, 2].cos(), w[:-1, 2].sin()], -1)
+    if planner == "opt":  # straight: the blade normal is the motion direction
+        assert torch.allclose(
+            torch.nn.functional.cosine_similarity(step, normal), torch.ones(8), atol=1e-4
+        )
+
+
+def test_same_seed_same_plan(model):
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    cfg = PlannerConfig(planner="curve", samples=6, refine=2, iters=1, seed=5)
+    a = plan_push(model, s, task, cfg, seed=2)
+    b = plan_push(model, s, task, cfg, seed=2)
+    c = plan_push(model, s, task, cfg, seed=3)
+    assert torch.equal(a.waypoints, b.waypoints)
+    assert not torch.equal(a.waypoints, c.waypoints)
+
+
+def test_rs_prefers_pushes_clear_of_obstacle(model):
+    s = blob((0.45, -0.02))
+    obstacle = GRID.disk_mask((0.53, 0.03), 0.02)
+    task = Task("gather", GRID, [GOAL], obstacle)
+    plan = plan_push(model, s, task, PlannerConfig(planner="rs", samples=32, seed=0))
+    assert plan.feasible
+    overlap = task.pusher_overlap(model.render(plan.waypoints[None]))
+    assert float(overlap) <= FEASIBLE_OVERLAP
+
+
+def test_planner_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="unknown planner"):
+        PlannerConfig(planner="cem")
+    with pytest.raises(ValueError, match="samples"):
+        PlannerConfig(samples=0)
+    with pytest.raises(ValueError, match="min_length"):
+        PlannerConfig(min_length=0.2, max_length=0.1)
+
+
+# ---- closed loop in pybullet --------------------------------------------------------------
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="needs the shipped checkpoint")
+def test_planned_push_moves_mass_toward_goal_in_pybullet(model):
+    from nfd_taichi.planning import run_episode
+    from nfd_taichi.sim.env import EnvConfig, PileEnv
+
+    env = PileEnv(EnvConfig(num_objects=12))
+    try:
+        cfg = PlannerConfig(planner="opt", samples=16, refine=4, iters=2, seed=0)
+        rec = run_episode(env, model, "gather", cfg, seed=11, pushes=1)
+    finally:
+        env.close()
+    push = rec["pushes"][0]
+    assert push["normalized_cost"] < 0.97  # the observed ⟨EDF, s⟩ fell by more than 3 %
+    assert push["planning_time"] > 0
