@@ -20,7 +20,7 @@ from torch.autograd.function import once_differentiable
 
 from .distance import as_region_masks, distance_field, voronoi_labels
 from .grid import Grid
-from .rasterize import _ti_float
+from .rasterize import taichi_float
 from .ti_runtime import ensure_taichi
 
 
@@ -63,7 +63,7 @@ class _CellMasses(torch.autograd.Function):
         g = grad_sums.detach().to(ctx.dtype).contiguous()
         grad = torch.empty((g.shape[0], *labels.shape), dtype=ctx.dtype)  # fresh every call
         if g.shape[0] > 0:
-            partition.cell_sums_adjoint(g, labels, grad, _ti_float(ctx.dtype))
+            partition.cell_sums_adjoint(g, labels, grad, taichi_float(ctx.dtype))
         return grad, None, None
 
 

@@ -30,7 +30,8 @@ from .ti_runtime import ensure_taichi
 MARGIN_TAUS = 8.0
 
 
-def _ti_float(dtype: torch.dtype):
+def taichi_float(dtype: torch.dtype):
+    """The Taichi float type matching a torch float32/float64 dtype (kernels' ``fp`` argument)."""
     import taichi as ti
 
     return {torch.float32: ti.f32, torch.float64: ti.f64}[dtype]
@@ -47,8 +48,8 @@ def _check_poses(poses: torch.Tensor) -> None:
 
 def _check_shape_params(length: float, thickness: float, softness: float) -> None:
     for name, value in (("length", length), ("thickness", thickness), ("softness", softness)):
-        if not (value > 0):
-            raise ValueError(f"pusher {name} must be positive, got {value}")
+        if not (value > 0 and math.isfinite(value)):
+            raise ValueError(f"pusher {name} must be positive and finite, got {value}")
 
 
 def default_softness(grid: Grid) -> float:
@@ -96,7 +97,7 @@ class _RenderPusher(torch.autograd.Function):
         flat = poses.detach().contiguous()  # a leaf with requires_grad must not reach Taichi
         out = torch.zeros((flat.shape[0], *grid.shape), dtype=flat.dtype, device=flat.device)
         if flat.shape[0] > 0:
-            raster.pusher_forward(flat, out, *params, _ti_float(flat.dtype))
+            raster.pusher_forward(flat, out, *params, taichi_float(flat.dtype))
         ctx.save_for_backward(flat)
         ctx.params = params
         return out
@@ -110,7 +111,7 @@ class _RenderPusher(torch.autograd.Function):
         grad = torch.zeros_like(flat)  # fresh each call: repeated backwards never accumulate here
         if flat.shape[0] > 0:
             g = grad_out.detach().to(flat.dtype).contiguous()
-            raster.pusher_backward(flat, g, grad, *ctx.params, _ti_float(flat.dtype))
+            raster.pusher_backward(flat, g, grad, *ctx.params, taichi_float(flat.dtype))
         return grad, None, None
 
 

@@ -145,7 +145,16 @@ def test_bad_poses_raise(poses, match):
         render_pusher(poses, GRID)
 
 
-@pytest.mark.parametrize("kw", [{"length": 0.0}, {"thickness": -0.01}, {"softness": 0.0}])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"length": 0.0},
+        {"thickness": -0.01},
+        {"softness": 0.0},
+        {"length": math.inf},
+        {"softness": math.nan},
+    ],
+)
 def test_bad_pusher_shape_raises(kw):
     with pytest.raises(ValueError, match="must be positive"):
         render_pusher(torch.zeros(3, dtype=torch.float64), GRID, **kw)
