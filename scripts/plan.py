@@ -49,6 +49,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
     p.add_argument("--out", default="plan_out", help="folder for the PNG and GIF")
     p.add_argument("--json", help="write all episodes to this JSON file")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (1 is faster on a busy 2-core machine)",
+    )
     return p.parse_args(argv)
 
 
@@ -60,15 +66,19 @@ def fail(message: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import numpy as np
+    import torch
 
     from nfd_taichi.episode_media import save_episode_figure, save_episode_gif
     from nfd_taichi.model import NFDModel
     from nfd_taichi.sim.env import EnvConfig, PileEnv
     from nfd_taichi.tasks import Task, check_goal
 
-    for name in ("samples", "refine", "episodes", "pushes", "num_objects"):
+    for name in ("samples", "refine", "episodes", "pushes", "num_objects", "threads"):
         if getattr(args, name) < 1:
             return fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.iters < 0:
+        return fail(f"--iters must be non-negative, got {args.iters}")
+    torch.set_num_threads(args.threads)
     try:
         cfg = PlannerConfig(
             planner=args.planner,

@@ -54,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
     parser.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
     parser.add_argument("--out", default="results/rollout")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--summarize-only", action="store_true", help="just rebuild the tables")
 
 
@@ -75,8 +76,14 @@ def read_trials(path: Path) -> list[dict]:
 
 
 def append_trial(path: Path, record: dict) -> None:
+    """Append one record as a JSON line, after ending a torn last line if a crash left one."""
+    torn = False
+    if path.exists() and path.stat().st_size > 0:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
     with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+        f.write(("\n" if torn else "") + json.dumps(record) + "\n")
         f.flush()
         os.fsync(f.fileno())
 
@@ -165,8 +172,12 @@ def main(args: argparse.Namespace) -> int:
     if args.summarize_only:
         print(markdown_table(write_summary(out, records)))
         return 0
+    import torch
+
     from ..model import NFDModel
     from ..sim.env import EnvConfig, PileEnv
+
+    torch.set_num_threads(max(1, args.threads))
 
     try:
         model = NFDModel.load(args.checkpoint) if args.checkpoint else NFDModel.pretrained()

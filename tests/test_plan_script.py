@@ -1,0 +1,171 @@
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nfd_taichi.model import DEFAULT_CHECKPOINT, NFDModel
+from nfd_taichi.tasks import Task
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "plan.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("plan_script", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> str:
+    """The shipped checkpoint, or (before it ships) a seeded random model saved to disk."""
+    if DEFAULT_CHECKPOINT.exists():
+        return str(DEFAULT_CHECKPOINT)
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
+    NFDModel().save(path)
+    return str(path)
+
+
+@pytest.fixture(autouse=True)
+def restore_threads():
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+SMALL = ["--samples", "4", "--refine", "2", "--iters", "1", "--pushes", "2", "--num-objects", "8"]
+
+
+def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys):
+    out, js = tmp_path / "out", tmp_path / "run.json"
+    argv = [
+        *SMALL,
+        "--checkpoint",
+        checkpoint,
+        "--obstacles",
+        "--planner",
+        "curve",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+        "--json",
+        str(js),
+    ]
+    assert load_script().main(argv) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("normalized cost") == 2 and "planning" in printed
+    assert (out / "episode_0.png").stat().st_size > 1000
+    assert (out / "episode_0.gif").stat().st_size > 1000
+    data = json.loads(js.read_text())
+    (ep,) = data["episodes"]
+    assert ep["planner"]["planner"] == "curve" and ep["planner"]["samples"] == 4
+    assert len(ep["pushes"]) == 2
+    for p in ep["pushes"]:
+        for key in (
+            "planning_time",
+            "normalized_cost",
+            "success",
+            "waypoints",
+            "reached",
+            "blocked",
+            "predicted_cost",
+        ):
+            assert key in p
+        w = np.array(p["waypoints"])
+        assert w.shape == (9, 3) and np.isfinite(w).all()
+        assert p["planning_time"] > 0
+    (goal,) = ep["goals"]
+    assert len(goal["center"]) == 2 and goal["half_size"] == [0.06, 0.06]
+    assert len(ep["scene"]["obstacles"]) == 1
+    final = np.array(ep["final_object_poses"])
+    assert final.shape == (8, 3)
+    # success can be recomputed from the stored goal zones and final object positions
+    from nfd_taichi.grid import Grid
+
+    task = Task("gather", Grid.from_dict(data["grid"]), ep["goals"])
+    assert task.success(final[:, :2]) == ep["pushes"][-1]["success"]
+    assert data["mean_final_success"] == ep["pushes"][-1]["success"]
+
+
+@pytest.mark.parametrize(
+    "bad,message",
+    [
+        (["--goal", "0.9", "0.0"], "outside the workspace"),
+        (["--checkpoint", "/nonexistent/model.pt"], "does not exist"),
+        (["--samples", "0"], "--samples"),
+        (["--task", "split", "--goal", "0.5", "0.1"], "at least 2"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, checkpoint, capsys, bad, message):
+    out, js = tmp_path / "out", tmp_path / "run.json"
+    argv = [*SMALL, "--checkpoint", checkpoint, "--out", str(out), "--json", str(js), *bad]
+    assert load_script().main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() and not js.exists()
+
+
+def test_damaged_checkpoint_and_unknown_task_exit_2(tmp_path, capsys):
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    assert load_script().main(["--checkpoint", str(broken), "--out", str(tmp_path / "o")]) == 2
+    assert "damaged" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        load_script().main(["--task", "sweep"])
+    assert e.value.code == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
+    from nfd_taichi.evaluation import rollout
+
+    spec = importlib.util.spec_from_file_location(
+        "evaluate_script", SCRIPT.with_name("evaluate.py")
+    )
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+    out = tmp_path / "rollout"
+    argv = [
+        "--rollout",
+        "--trials",
+        "1",
+        "--pushes",
+        "1",
+        "--settings",
+        "gather,spread",
+        "--planners",
+        "rs",
+        "--other-planners",
+        "rs",
+        "--samples",
+        "4",
+        "--refine",
+        "1",
+        "--iters",
+        "0",
+        "--num-objects",
+        "6",
+        "--checkpoint",
+        checkpoint,
+        "--out",
+        str(out),
+    ]
+    assert evaluate.main(argv) == 0
+    lines = (out / "trials.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    with open(out / "trials.jsonl", "a") as f:
+        f.write('{"torn": ')  # a crash mid-write leaves a partial line
+    argv[2] = "2"  # one more trial: only the new ones run
+    assert evaluate.main(argv) == 0
+    records = rollout.read_trials(out / "trials.jsonl")
+    assert sorted(r["key"] for r in records) == sorted(
+        f"{s}/rs/s4r1i0/trial{t}" for s in ("gather", "spread") for t in (0, 1)
+    )
+    rows = json.loads((out / "summary.json").read_text())
+    assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}
+    assert "| gather | rs |" in (out / "table.md").read_text()
+    assert evaluate.main([*argv[:-2], "--out", str(out), "--settings", "nope"]) == 2
