@@ -109,10 +109,10 @@ def test_killed_run_resumes_whole(small_run, tmp_path):
             if partial.exists():
                 try:
                     with h5py.File(partial, "r", libver="latest", swmr=True) as f:
-                        done = len(f["episodes_done"])
+                        done = f["episodes_done"][...]
                 except OSError:
-                    done = 0
-                if done >= 1:
+                    done = np.zeros((0, 4))
+                if len(done) and done[-1, 1] > 0:  # some rows committed
                     break
             time.sleep(0.05)
         assert proc.poll() is None, "the run finished before it could be killed"

@@ -12,19 +12,14 @@ def goal_distance_pixels(goal_mask: np.ndarray, grid: Grid) -> np.ndarray:
     mask = np.asarray(goal_mask, dtype=bool)
     if not mask.any():
         raise ValueError("goal mask is empty: no pixel centre lies inside any goal zone")
-    try:
-        from ..distance import distance_field
-    except ImportError:  # the package's kernel has not landed yet
-        from scipy.ndimage import distance_transform_edt
+    import torch  # local: only the cost needs the Taichi distance kernel
 
-        return distance_transform_edt(~mask).astype(np.float64)
-    import torch
-
+    from ..distance import distance_field
     from ..ti_runtime import ensure_taichi
 
     ensure_taichi()
-    edf = distance_field(torch.from_numpy(mask), grid)
-    return edf.double().numpy() / grid.resolution
+    edf = distance_field(torch.from_numpy(mask), grid, dtype=torch.float64)
+    return edf.numpy() / grid.resolution
 
 
 def field_cost(field: np.ndarray, goal_distance: np.ndarray) -> float:
