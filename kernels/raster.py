@@ -39,6 +39,40 @@ def _window_origin(p, lo, res, reach, n, box):
     return start, hit
 
 
+@ti.func
+def _clip_span(lo, hi, beta, alpha, half):
+    """Intersect ``[lo, hi]`` with ``{d : |beta·d + alpha| ≤ half}`` (empty -> lo > hi)."""
+    if ti.abs(beta) > 1e-9:
+        e1 = (-half - alpha) / beta
+        e2 = (half - alpha) / beta
+        lo = ti.max(lo, ti.min(e1, e2))
+        hi = ti.min(hi, ti.max(e1, e2))
+    elif ti.abs(alpha) > half + 1e-9:  # |beta·d| < 1e-10 over the window: the test is |alpha|
+        lo = 1.0
+        hi = -1.0
+    return lo, hi
+
+
+@ti.func
+def _row_columns(dx, cs, sn, half_u, half_v, py, y_min, res, reach, j0, box, W):
+    """Columns ``[start, stop)`` of one window row (offset ``dx`` from the pose) that can lie
+    in the footprint ``|u| ≤ half_u, |v| ≤ half_v``: the exact span widened by a pixel each
+    side (the per-pixel test stays exact), clipped to the window and the image."""
+    # every window pixel has |dy| ≤ reach + res, so start from that span (keeps casts finite)
+    lo, hi = _clip_span(-reach - res, reach + res, cs, -sn * dx, half_u)  # u = cs·dy - sn·dx
+    lo, hi = _clip_span(lo, hi, sn, cs * dx, half_v)  # v = sn·dy + cs·dx
+    start = ti.max(j0, 0)
+    stop = ti.min(j0 + box, W)
+    if lo > hi:
+        stop = start
+    else:
+        f_lo = ti.ceil((lo + py - y_min) / res - 1.5)
+        f_hi = ti.floor((hi + py - y_min) / res + 0.5) + 1.0
+        start = ti.max(start, ti.cast(ti.max(f_lo, ti.cast(j0, ti.f64)), ti.i32))
+        stop = ti.min(stop, ti.cast(ti.min(f_hi, ti.cast(j0 + box, ti.f64)), ti.i32))
+    return start, stop
+
+
 @ti.kernel
 def pusher_forward(
     poses: ti.types.ndarray(ndim=2),
@@ -58,7 +92,8 @@ def pusher_forward(
     H = out.shape[1]
     W = out.shape[2]
     # one thread per pose, serial over its window: the trig and window origin are computed
-    # once a pose (a thread per pixel spent more time on those than on the sigmoids)
+    # once a pose (a thread per pixel spent more time on those than on the sigmoids); each
+    # window row visits only the columns its footprint scanline can reach
     for b in range(poses.shape[0]):
         px = ti.cast(poses[b, 0], ti.f64)
         py = ti.cast(poses[b, 1], ti.f64)
@@ -70,11 +105,12 @@ def pusher_forward(
         i0, hit_i = _window_origin(px, x_min, res, reach, H, box)
         j0, hit_j = _window_origin(py, y_min, res, reach, W, box)
         if hit_i and hit_j:
-            for a, c in ti.ndrange(box, box):
-                i = i0 + a
-                j = j0 + c
-                if 0 <= i < H and 0 <= j < W:
-                    dx = x_min + (i + 0.5) * res - px
+            for i in range(ti.max(i0, 0), ti.min(i0 + box, H)):
+                dx = x_min + (i + 0.5) * res - px
+                start, stop = _row_columns(
+                    dx, cs, sn, hl + margin, ht + margin, py, y_min, res, reach, j0, box, W
+                )
+                for j in range(start, stop):
                     dy = y_min + (j + 0.5) * res - py
                     u = -sn * dx + cs * dy
                     v = cs * dx + sn * dy
@@ -121,12 +157,13 @@ def pusher_backward(
         gy = 0.0
         gyaw = 0.0
         if hit_i and hit_j:
-            for a, c in ti.ndrange(box, box):
-                i = i0 + a
-                j = j0 + c
-                if 0 <= i < H and 0 <= j < W:
+            for i in range(ti.max(i0, 0), ti.min(i0 + box, H)):
+                dx = x_min + (i + 0.5) * res - px
+                start, stop = _row_columns(
+                    dx, cs, sn, hl + margin, ht + margin, py, y_min, res, reach, j0, box, W
+                )
+                for j in range(start, stop):
                     g = ti.cast(grad_out[b, i, j], ti.f64)
-                    dx = x_min + (i + 0.5) * res - px
                     dy = y_min + (j + 0.5) * res - py
                     u = -sn * dx + cs * dy
                     v = cs * dx + sn * dy

@@ -53,6 +53,16 @@ def test_sparse_matches_dense_float32_any_batch_shape(seed):
     assert float((sparse - dense).abs().mean()) < 1e-6
 
 
+@pytest.mark.parametrize("yaw", [0.0, 1e-12, math.pi / 2, math.pi, -math.pi / 2, 3 * math.pi / 4])
+def test_axis_aligned_and_diagonal_yaws_match_dense(yaw):
+    # the scanline bounds have a separate branch when the blade is axis-aligned
+    xs = torch.linspace(GRID.x_min - 0.02, GRID.x_max + 0.02, 9, dtype=torch.float64)
+    poses = torch.stack([xs, xs - 0.5, torch.full_like(xs, yaw)], -1)
+    sparse, dense = render_pusher(poses, GRID), render_pusher_dense(poses, GRID)
+    torch.testing.assert_close(sparse, dense, rtol=0, atol=1e-12)
+    assert torch.equal(sparse == 0, dense == 0)
+
+
 def test_occupancy_is_the_blade_rectangle_facing_yaw():
     # yaw = 0: the blade faces +x, so it is thin along x (rows) and long along y (columns)
     img = render_pusher(torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64), GRID)
