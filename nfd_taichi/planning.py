@@ -13,7 +13,8 @@ those (all of them when ``refine >= samples``, as in the paper) for ``iters`` Ad
 the objective of ``Task.plan_cost`` through ``model.rollout``. After every step the control
 points are projected back into the workspace (so the curve, inside their convex hull, is
 too) and the push length into ``[min_length, max_length]``. The best sample seen over all
-iterations is returned, preferring pushes whose blade never overlaps an obstacle.
+iterations is returned, preferring pushes whose blade never overlaps an obstacle and is
+lowered in on bare table.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from .tasks import Task
 from .trajectory import CurveBasis, bezier_basis, path_length
 
 PLANNERS = ("rs", "opt", "curve")
-FEASIBLE_OVERLAP = 0.5  # pixels of blade over an obstacle that still count as "clear"
+FEASIBLE_OVERLAP = 0.5  # pixels of blade over an obstacle (or mass, at the start) still "clear"
 
 
 @dataclass(frozen=True)
@@ -138,27 +139,44 @@ def _push_directions(task: Task, mass_xy: torch.Tensor, centroid: torch.Tensor, 
 
 
 def initial_controls(
-    field_: torch.Tensor, task: Task, cfg: PlannerConfig, margin: float, g: torch.Generator
+    field_: torch.Tensor,
+    task: Task,
+    cfg: PlannerConfig,
+    model,
+    margin: float,
+    g: torch.Generator,
 ) -> torch.Tensor:
-    """Random control points ``[samples, M, 2]`` of pushes that start behind mass."""
+    """Random control points ``[samples, M, 2]`` of pushes that start behind mass.
+
+    A target pixel is drawn with probability ∝ ``task.seed_weights`` (mass still to be moved),
+    the push heads from it towards a goal, and its start is backed off from the target in
+    1 cm steps (1–8 cm) until the blade can be lowered onto bare table, as in the training
+    pushes.
+    """
     grid = task.grid
-    s = field_.detach().double().clamp(min=0).flatten()
+    s2 = field_.detach().float().clamp(min=0)
+    w = task.seed_weights(s2).double().flatten()
     n = cfg.samples
     X, Y = grid.pixel_centers(torch.float64)
     xy = torch.stack([X.flatten(), Y.flatten()], -1)
-    if s.sum() <= 1e-6:  # nothing seen: push anywhere
-        idx = torch.randint(len(s), (n,), generator=g)
-        centroid = xy.mean(0)
+    if w.sum() <= 1e-6:  # nothing left to move: push anywhere
+        idx = torch.randint(len(w), (n,), generator=g)
     else:
-        idx = torch.multinomial(s, n, replacement=True, generator=g)
-        centroid = (xy * s[:, None]).sum(0) / s.sum()
+        idx = torch.multinomial(w, n, replacement=True, generator=g)
+    sd = s2.double().flatten()
+    centroid = (xy * sd[:, None]).sum(0) / sd.sum() if sd.sum() > 1e-6 else xy.mean(0)
     mass = xy[idx] + (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * grid.resolution
     d = _push_directions(task, mass, centroid, g)
-    back = 0.01 + 0.04 * torch.rand(n, 1, generator=g, dtype=torch.float64)
+    backs = 0.01 * torch.arange(1, 9, dtype=torch.float64)
+    starts = mass[:, None] - backs[None, :, None] * d[:, None]  # [N, 8, 2]
+    yaw = torch.atan2(d[:, 1], d[:, 0])[:, None, None].expand(n, len(backs), 1)
+    with torch.no_grad():
+        on_mass = (model.render(torch.cat([starts, yaw], -1).float()) * s2).sum((-2, -1))
+    first_clear = torch.argmax((on_mass <= FEASIBLE_OVERLAP).int(), dim=1)
+    start = starts[torch.arange(n), first_clear]
     length = cfg.min_length + (cfg.max_length - cfg.min_length) * torch.rand(
         n, 1, generator=g, dtype=torch.float64
     )
-    start = mass - back * d
     end = start + length * d
     m = 2 if cfg.planner in ("rs", "opt") else cfg.degree + 1
     u = torch.linspace(0, 1, m, dtype=torch.float64)[None, :, None]
@@ -186,12 +204,14 @@ def project(
 
 
 def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task):
-    """Plan cost ``[B]`` and blade-over-obstacle overlap ``[B]`` of poses ``[B, T+1, 3]``."""
+    """Plan cost ``[B]`` and constraint violation ``[B]`` of poses ``[B, T+1, 3]``: the
+    blade's overlap with obstacles over all waypoints plus its overlap with mass where it is
+    lowered in (the first waypoint; training pushes always start on bare table)."""
     fields = model.rollout(s0.expand(poses.shape[0], *s0.shape[-2:]), poses)
-    pusher = model.render(poses) if task.has_obstacles else None
+    pusher = model.render(poses)
     cost = task.plan_cost(fields, pusher)
-    overlap = task.pusher_overlap(pusher) if pusher is not None else cost.new_zeros(len(cost))
-    return cost, overlap
+    violation = task.pusher_overlap(pusher) + (pusher[:, 0] * s0).sum((-2, -1))
+    return cost, violation
 
 
 def _evaluate_chunked(model, s0, poses, task, chunk):
@@ -202,9 +222,9 @@ def _evaluate_chunked(model, s0, poses, task, chunk):
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
-def _rank(cost: torch.Tensor, overlap: torch.Tensor) -> torch.Tensor:
-    """Sort key: clear pushes first, then by cost."""
-    return cost + torch.where(overlap > FEASIBLE_OVERLAP, torch.inf, 0.0).to(cost.dtype)
+def _rank(cost: torch.Tensor, violation: torch.Tensor) -> torch.Tensor:
+    """Sort key: pushes that keep the constraints first, then by cost."""
+    return cost + torch.where(violation > FEASIBLE_OVERLAP, torch.inf, 0.0).to(cost.dtype)
 
 
 def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
@@ -221,7 +241,7 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     )
     margin = model.pusher_length / 2 + 0.005
     basis = curve_basis(cfg)
-    ctrl = initial_controls(s0, task, cfg, margin, g)
+    ctrl = initial_controls(s0, task, cfg, model, margin, g)
     cost, overlap = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, cfg.chunk)
     key = _rank(cost, overlap)
     initial_cost = float(cost[torch.argmin(key)])

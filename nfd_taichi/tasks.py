@@ -127,6 +127,16 @@ class Task:
         o = self.obstacle_mask.to(pusher_fields.dtype)
         return costs.obstacle_cost(pusher_fields, o).sum(1)
 
+    def seed_weights(self, s: torch.Tensor) -> torch.Tensor:
+        """Where mass still has to move, ``[H, W]``: mass × (1 + EDF) outside the goals (none
+        inside them) for gather/split, the mass itself for spread. Planners draw pushes here."""
+        s = s.detach().clamp(min=0)
+        if self.kind == "spread":
+            return s
+        edf, inside = costs.goal_distance_pixels(self.goal_masks, self.grid, s.dtype)
+        w = s * (1.0 + edf) * (1.0 - inside)
+        return w if float(w.sum()) > 1e-6 else s
+
     # ---- evaluation ----------------------------------------------------------------------
 
     def eval_cost(self, s: torch.Tensor) -> torch.Tensor:

@@ -125,19 +125,30 @@ def test_sample_scene_is_deterministic_and_valid(kind):
 # ---- planners -----------------------------------------------------------------------------
 
 
-def test_initial_pushes_start_behind_mass_and_touch_it():
+def test_initial_pushes_start_on_bare_table_behind_mass_and_touch_it():
     s = blob()
     task = Task("gather", GRID, [GOAL])
     cfg = PlannerConfig(planner="opt", samples=64)
-    ctrl = initial_controls(s, task, cfg, 0.03, torch.Generator().manual_seed(0))
+    renderer = NFDModel()
+    ctrl = initial_controls(s, task, cfg, renderer, 0.03, torch.Generator().manual_seed(0))
     poses = curve_basis(cfg).poses(ctrl)
-    r = NFDModel().render(poses)
-    touched = ((r * s).sum((-2, -1)) > 0.5).any(-1).float().mean()
-    assert touched >= 0.8
+    r = renderer.render(poses)
+    overlap = (r * s).sum((-2, -1))  # [N, T]
+    assert (overlap[:, 1:] > 0.5).any(-1).float().mean() >= 0.8  # the blade meets the pile
+    assert (overlap[:, 0] <= FEASIBLE_OVERLAP).float().mean() >= 0.9  # lowered in beside it
     # most pushes head towards the goal
     d = ctrl[:, 1] - ctrl[:, 0]
     to_goal = torch.tensor(GOAL["center"]) - ctrl[:, 0]
     assert (torch.nn.functional.cosine_similarity(d, to_goal) > 0).float().mean() >= 0.7
+
+
+def test_seed_weights_skip_mass_already_in_goal():
+    task = Task("gather", GRID, [GOAL])
+    s = blob() + GRID.box_mask(GOAL["center"], (0.02, 0.02)).float()
+    w = task.seed_weights(s)
+    assert float(w[GRID.box_mask(GOAL["center"], GOAL["half_size"])].sum()) == 0
+    assert float(w[blob() > 0].min()) > 0
+    assert torch.equal(Task("spread", GRID, []).seed_weights(s), s)
 
 
 @pytest.mark.parametrize("planner", ["opt", "curve"])
