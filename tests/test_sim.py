@@ -226,3 +226,26 @@ def test_windowed_render_equals_full_render():
     e.close()
     np.testing.assert_array_equal(obs, full)
     assert obs.sum() > 0
+
+
+def test_octahedra_mass_matches_rendered_silhouettes():
+    from scipy.spatial import ConvexHull
+    from scipy.spatial.transform import Rotation
+
+    from nfd_taichi.sim.scene import octahedron_vertices
+
+    size = 0.02  # large enough that pixel quantisation stays well under the tolerance
+    rng = np.random.default_rng(1)
+    gx, gy = np.meshgrid(np.linspace(0.38, 0.62, 4), np.linspace(-0.1, 0.1, 3), indexing="ij")
+    xy = np.stack([gx.ravel(), gy.ravel()], axis=1) + rng.uniform(-0.005, 0.005, (12, 2))
+    e = PileEnv(EnvConfig(objects="octahedra", num_objects=12, object_size=size))
+    states = flat_states(xy, rng.uniform(-np.pi, np.pi, 12), z=size / 2 + 0.002)
+    e.reset(options={"object_states": states})
+    for _ in range(240):  # let them tip onto a face
+        e._physics_step()
+    obs, st = e.observe(), e.object_states()
+    e.close()
+    verts = np.asarray(octahedron_vertices(size))
+    area = sum(ConvexHull(Rotation.from_quat(q).apply(verts)[:, :2]).volume for q in st[:, 3:])
+    assert obs.sum() * e.grid.resolution**2 == pytest.approx(area, rel=0.03)
+    assert np.all(st[:, 2] > 0)
