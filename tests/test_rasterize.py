@@ -168,3 +168,16 @@ def test_bad_poses_raise(poses, match):
 def test_bad_pusher_shape_raises(kw):
     with pytest.raises(ValueError, match="must be positive"):
         render_pusher(torch.zeros(3, dtype=torch.float64), GRID, **kw)
+
+
+def test_kernels_benchmark_quick_run_reports_both_sections(capsys):
+    from nfd_taichi.benchmarks import kernels
+
+    result = kernels.run(quick=True)
+    out = capsys.readouterr().out
+    assert "render_pusher fwd+bwd" in out and "distance_field" in out
+    rast, dist = result["rasterizer"], result["distance_field"]
+    assert rast["taichi_s"] > 0 and rast["dense_torch_s"] > 0
+    assert rast["speedup"] == pytest.approx(rast["dense_torch_s"] / rast["taichi_s"])
+    assert rast["max_abs_diff"] < 1e-3  # float32; the f64 agreement is tested above
+    assert dist["max_abs_diff_m"] < 1e-12 and dist["scipy_s"] > 0
