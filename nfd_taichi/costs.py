@@ -4,7 +4,7 @@ Units: ``s`` is the covered fraction of each pixel, so ``Σ s`` is a mass in pix
 distances are in pixels (``distance_field / grid.resolution``). Hence ``α1⟨EDF, s⟩`` is
 "mass × pixels to the goal", and ``α2 = 2`` makes a unit of mass inside the goal worth two
 pixels of distance. Standard deviations of cell masses are population std (divide by the
-number of cells, ``ddof = 0``); their gradient at zero spread is taken as 0.
+number of cells, ``torch.std(..., correction=0)``, whose gradient at zero spread is 0).
 
 Every cost takes ``s [..., H, W]`` and returns ``[...]``. The per-cell mass sums (Voronoi
 cells for ``split_cost``, a coarse grid for ``spread_cost``) are the Taichi kernels of
@@ -90,13 +90,6 @@ def cell_masses(s: torch.Tensor, labels: torch.Tensor, n_cells: int) -> torch.Te
     return out.reshape(*batch, n_cells)
 
 
-def population_std(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """``sqrt(mean((x - mean x)²))`` along ``dim``, with gradient 0 (not NaN) at zero spread."""
-    var = (x - x.mean(dim, keepdim=True)).square().mean(dim)
-    positive = var > 0
-    return torch.where(positive, torch.where(positive, var, 1.0).sqrt(), 0.0)
-
-
 def goal_distance_pixels(goal_mask, grid: Grid, dtype: torch.dtype = torch.float32):
     """``(EDF in pixels, inside mask)`` of one goal ``[H, W]`` or several ``[N, H, W]``.
 
@@ -143,7 +136,9 @@ def split_cost(
         raise ValueError(f"goal_masks must be [N, H, W], got shape {tuple(goals.shape)}")
     labels = voronoi_labels(goals, grid)
     masses = cell_masses(s, labels, goals.shape[0])
-    return gather_cost(s, goals, grid, alpha1, alpha2) + split_weight * population_std(masses)
+    return gather_cost(s, goals, grid, alpha1, alpha2) + split_weight * torch.std(
+        masses, dim=-1, correction=0
+    )
 
 
 def coarse_cell_labels(grid: Grid, cells: tuple[int, int] = (4, 4)) -> torch.Tensor:
@@ -164,7 +159,7 @@ def spread_cost(s: torch.Tensor, grid: Grid, cells: tuple[int, int] = (4, 4)) ->
     """Population std of the mass over a coarse ``cells`` grid (appendix: even spreading)."""
     _check_density(s, grid)
     labels = coarse_cell_labels(grid, cells)
-    return population_std(cell_masses(s, labels, int(labels.max()) + 1))
+    return torch.std(cell_masses(s, labels, int(labels.max()) + 1), dim=-1, correction=0)
 
 
 def obstacle_cost(field: torch.Tensor, obstacle_mask) -> torch.Tensor:

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from scipy.ndimage import distance_transform_edt
 
 from nfd_taichi import Grid, gather_cost, obstacle_cost, split_cost, spread_cost
-from nfd_taichi.costs import cell_masses, coarse_cell_labels, population_std
+from nfd_taichi.costs import cell_masses, coarse_cell_labels
 
 GRID = Grid()
 RES = GRID.resolution
@@ -167,8 +167,6 @@ def test_std_gradient_at_zero_spread_is_finite():
     s = torch.full((64, 64), 0.25, dtype=torch.float64, requires_grad=True)
     spread_cost(s, GRID).backward()
     assert bool(torch.isfinite(s.grad).all()) and float(s.grad.abs().max()) == 0.0
-    x = torch.tensor([1.0, 2.0, 4.0], dtype=torch.float64)
-    assert float(population_std(x)) == pytest.approx(float(x.numpy().std()))
 
 
 def test_bad_inputs_raise():
