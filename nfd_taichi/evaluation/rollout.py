@@ -54,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
     parser.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
     parser.add_argument("--out", default="results/rollout")
+    parser.add_argument(
+        "--sweep-samples",
+        help="e.g. 16,32,64,128,256: instead of episodes, plan and execute one gather push per "
+        "trial at each sample count (refine = samples/8) to show the effect of the budget",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--summarize-only", action="store_true", help="just rebuild the tables")
 
@@ -149,6 +154,77 @@ def write_summary(out: Path, records: list[dict]) -> list[dict]:
     return rows
 
 
+def sweep_table(records: list[dict]) -> str:
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["planner"], r["samples"], r["refine"], r["iters"]), []).append(r)
+    lines = [
+        "| planner | samples | refine | iters | trials | norm. cost after 1 push | "
+        "model-predicted norm. cost | median plan time (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (planner, samples, refine, iters), rs in sorted(groups.items()):
+        lines.append(
+            f"| {planner} | {samples} | {refine} | {iters} | {len(rs)} | "
+            f"{np.mean([r['normalized_cost'] for r in rs]):.4f} | "
+            f"{np.mean([r['predicted_normalized_cost'] for r in rs]):.4f} | "
+            f"{np.median([r['planning_time'] for r in rs]):.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
+    """One planned + executed gather push per trial and sample count (paired: same scene)."""
+    import torch
+
+    from ..planning import PlannerConfig, plan_push
+    from ..tasks import Task, sample_scene
+
+    counts = [int(c) for c in args.sweep_samples.split(",") if c]
+    path = out / "sweep.jsonl"
+    records = read_trials(path)
+    done = {r["key"] for r in records}
+    for trial in range(args.trials):
+        seed = args.seed + trial
+        scene = sample_scene("gather", np.random.default_rng(seed), env.grid)
+        for planner in planners:
+            for n in counts:
+                cfg = PlannerConfig(
+                    planner=planner, samples=n, refine=max(1, n // 8), iters=args.iters, seed=trial
+                )
+                key = f"sweep/{planner}/s{n}r{cfg.refine}i{cfg.iters}/trial{trial}"
+                if key in done:
+                    continue
+                obs, info = env.reset(seed=seed, options=scene)
+                task = Task.from_info("gather", info, env.grid)
+                cost0 = float(task.eval_cost(torch.from_numpy(obs).double()))
+                plan = plan_push(model, obs, task, cfg, seed=seed * 1000)
+                with torch.no_grad():
+                    s0 = torch.from_numpy(obs)[None]
+                    predicted = model.rollout(s0, plan.waypoints[None])[0, -1]
+                obs, _, _, _, info = env.step(plan.waypoints.numpy())
+                rec = {
+                    "key": key,
+                    "trial": trial,
+                    "planner": planner,
+                    "samples": n,
+                    "refine": cfg.refine,
+                    "iters": cfg.iters,
+                    "planning_time": plan.planning_time,
+                    "predicted_normalized_cost": float(task.eval_cost(predicted.double())) / cost0,
+                    "initial_cost": cost0,
+                    "normalized_cost": float(task.eval_cost(torch.from_numpy(obs).double()))
+                    / cost0,
+                    "success": task.success(info["object_poses"][:, :2]),
+                }
+                append_trial(path, rec)
+                records.append(rec)
+                print(f"{key}: normalized cost {rec['normalized_cost']:.4f}", flush=True)
+                write_atomic(out / "sweep.md", sweep_table(records))
+    print(sweep_table(records))
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
     import sys
 
@@ -195,6 +271,10 @@ def main(args: argparse.Namespace) -> int:
             pusher_thickness=model.pusher_thickness,
         )
     )
+    if args.sweep_samples:
+        code = run_sample_sweep(args, model, env, gather_planners, out)
+        env.close()
+        return code
     budget = f"{args.samples}/{args.refine}/{args.iters}"
     for trial in range(args.trials):
         for setting in settings:
