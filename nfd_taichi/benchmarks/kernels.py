@@ -6,7 +6,8 @@
 - exact distance field of M masks: Taichi ``distance_field`` vs
   ``scipy.ndimage.distance_transform_edt`` called on each mask.
 
-Kernels are compiled by a warm-up call first; each figure is the median of several repeats.
+Kernels are compiled by a warm-up call first; each figure is the median of several repeats,
+interleaved with its reference's.
 """
 
 from __future__ import annotations
@@ -25,15 +26,19 @@ from nfd_taichi.rasterize import render_pusher, render_pusher_dense
 from nfd_taichi.ti_runtime import ensure_taichi
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` calls, after one untimed warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def median_seconds(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median wall time of each ``fn()`` over ``repeats`` rounds, after one untimed warm-up
+    call each. Rounds interleave the functions, so a change in the machine's load (it is
+    shared) biases none of them."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) for name, ts in times.items()}
 
 
 def benchmark_poses(n: int, grid: Grid, seed: int = 0) -> torch.Tensor:
@@ -74,12 +79,14 @@ def run(quick: bool = False) -> dict:
     poses = benchmark_poses(n_poses, grid)
     upstream = torch.randn(n_poses, *grid.shape, generator=torch.Generator().manual_seed(1))
     max_diff = float((render_pusher(poses, grid) - render_pusher_dense(poses, grid)).abs().max())
-    t_taichi = median_seconds(
-        lambda: rasterizer_fwd_bwd(render_pusher, poses, grid, upstream), repeats
+    t = median_seconds(
+        {
+            "taichi": lambda: rasterizer_fwd_bwd(render_pusher, poses, grid, upstream),
+            "dense": lambda: rasterizer_fwd_bwd(render_pusher_dense, poses, grid, upstream),
+        },
+        repeats,
     )
-    t_dense = median_seconds(
-        lambda: rasterizer_fwd_bwd(render_pusher_dense, poses, grid, upstream), repeats
-    )
+    t_taichi, t_dense = t["taichi"], t["dense"]
     results["rasterizer"] = {
         "poses": n_poses,
         "taichi_s": t_taichi,
@@ -105,8 +112,10 @@ def run(quick: bool = False) -> dict:
     max_diff = float(
         np.abs(distance_field(masks_t, grid, torch.float64).numpy() - scipy_edt()).max()
     )
-    t_taichi = median_seconds(lambda: distance_field(masks_t, grid), repeats)
-    t_scipy = median_seconds(scipy_edt, repeats)
+    t = median_seconds(
+        {"taichi": lambda: distance_field(masks_t, grid), "scipy": scipy_edt}, 3 * repeats
+    )
+    t_taichi, t_scipy = t["taichi"], t["scipy"]
     results["distance_field"] = {
         "masks": n_masks,
         "taichi_s": t_taichi,
