@@ -5,8 +5,9 @@ The formula (documented in ``nfd_taichi.rasterize``): for a pixel centre ``p`` a
 ``t = (-sin, cos)``; ``r = σ((hl+u)/τ) σ((hl-u)/τ) σ((ht+v)/τ) σ((ht-v)/τ)`` where
 ``|u| ≤ hl + m`` and ``|v| ≤ ht + m``, else exactly 0.
 
-Each pose only visits a ``box × box`` window of pixels centred on it; ``box`` must cover the
-disc of radius ``reach = hypot(hl + m, ht + m)`` (see ``footprint_box``). Arithmetic is in
+Each pose only visits a ``box × box`` window of pixels centred on it (``box`` covers the
+disc of radius ``reach = hypot(hl + m, ht + m)``, see ``footprint_box``), and in each window
+row only the columns of the footprint's scanline (plus a pixel each side). Arithmetic is in
 f64 whatever the storage dtype ``fp`` (ti.f32 or ti.f64, the dtype of the arrays).
 """
 
