@@ -85,7 +85,8 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
 
 
 def episode_frames_rgb(record: dict, grid: Grid, scale: int = 4) -> list[np.ndarray]:
-    """uint8 RGB frames (world x to the right, y up): field in grey, goals green, obstacles red."""
+    """uint8 RGB frames (world x to the right, y up): field in grey, goals green, obstacles
+    red, the pusher (where the frame has one) blue."""
     goal = np.zeros(grid.shape, dtype=bool)
     for g in record["goals"]:
         goal |= grid.box_mask(g["center"], g["half_size"]).numpy()
@@ -93,12 +94,24 @@ def episode_frames_rgb(record: dict, grid: Grid, scale: int = 4) -> list[np.ndar
     for o in record["scene"].get("obstacles", []):
         if o.get("shape") == "cylinder":
             obstacle |= grid.disk_mask(o["center"], o["radius"]).numpy()
+    import torch
+
+    from .rasterize import render_pusher_dense
+
+    poses = record.get("frame_poses") or [None] * len(record["frames"])
+    length = record.get("pusher", {}).get("length", 0.05)
+    thickness = record.get("pusher", {}).get("thickness", 0.01)
     out = []
-    for f in record["frames"]:
+    for f, pose in zip(record["frames"], poses, strict=True):
         v = 1.0 - np.clip(np.asarray(f, dtype=np.float64), 0, 1)  # mass dark on white
         rgb = np.stack([v, v, v], -1)
         rgb[goal] *= np.array([0.75, 1.0, 0.75])
         rgb[obstacle] = np.array([0.9, 0.2, 0.2])
+        if pose is not None:
+            blade = render_pusher_dense(
+                torch.tensor(pose, dtype=torch.float64), grid, length, thickness
+            ).numpy()
+            rgb[blade > 0.5] = np.array([0.2, 0.35, 0.9])
         img = (rgb.transpose(1, 0, 2)[::-1] * 255).astype(np.uint8)  # rows = y, top = y_max
         out.append(np.kron(img, np.ones((scale, scale, 1), dtype=np.uint8)))
     return out

@@ -310,6 +310,10 @@ def run_episode(
         "goals": [
             {"center": list(g["center"]), "half_size": list(g["half_size"])} for g in task.goals
         ],
+        "pusher": {
+            "length": float(env.config.pusher_length),
+            "thickness": float(env.config.pusher_thickness),
+        },
         "initial": {
             "cost": cost0,
             "success": task.success(info["object_poses"][:, :2]),
@@ -318,6 +322,7 @@ def run_episode(
         "pushes": [],
     }
     frames = [obs] if keep_frames else None
+    frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
     for k in range(pushes):
         plan = plan_push(model, obs, task, cfg, seed=seed * 1000 + k)
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
@@ -339,8 +344,11 @@ def run_episode(
         )
         if keep_frames:
             frames.extend(list(info["fields"][1:]))
+            frame_poses.extend(np.asarray(info["reached"])[1:].tolist())
             frames.append(obs)
+            frame_poses.append(None)
     record["final_object_poses"] = info["object_poses"].tolist()
     if keep_frames:
         record["frames"] = frames
+        record["frame_poses"] = frame_poses
     return record
