@@ -209,7 +209,7 @@ def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task):
     lowered in (the first waypoint; training pushes always start on bare table)."""
     fields = model.rollout(s0.expand(poses.shape[0], *s0.shape[-2:]), poses)
     pusher = model.render(poses)
-    cost = task.plan_cost(fields, pusher)
+    cost = task.plan_cost(fields, pusher, s0)
     violation = task.pusher_overlap(pusher) + (pusher[:, 0] * s0).sum((-2, -1))
     return cost, violation
 

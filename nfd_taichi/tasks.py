@@ -38,6 +38,10 @@ class Weights:
     alpha3: float = 1.0
     alpha4: float = 2.0
     spread_cells: tuple[int, int] = (4, 4)
+    # Score s_T rescaled to the start's mass: the learned model's mass drift (an early
+    # checkpoint gained or lost up to 40 % in one push) otherwise outweighs where mass goes,
+    # and pushing mass out of the field would look like progress.
+    conserve_mass: bool = True
 
 
 def _as_mask(mask, grid: Grid, name: str) -> torch.Tensor:
@@ -110,9 +114,21 @@ class Task:
             return costs.split_cost(s, self.goal_masks, self.grid)
         return costs.spread_cost(s, self.grid, w.spread_cells)
 
-    def plan_cost(self, fields: torch.Tensor, pusher_fields: torch.Tensor | None) -> torch.Tensor:
-        """Eq. 2 of predicted fields ``[B, T, H, W]`` and pusher fields ``[B, T+1, H, W]`` → ``[B]``."""
-        cost = self.terminal_cost(fields[:, -1])
+    def plan_cost(
+        self,
+        fields: torch.Tensor,
+        pusher_fields: torch.Tensor | None,
+        s0: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Eq. 2 of predicted fields ``[B, T, H, W]`` and pusher fields ``[B, T+1, H, W]`` → ``[B]``.
+
+        With ``s0`` (the observed start field) and ``weights.conserve_mass``, the task term
+        scores ``s_T · Σs0 / Σs_T``."""
+        s_T = fields[:, -1]
+        if s0 is not None and self.weights.conserve_mass:
+            mass = s_T.sum((-2, -1), keepdim=True).clamp(min=1e-6)
+            s_T = s_T * (s0.sum((-2, -1), keepdim=True).to(s_T.dtype) / mass)
+        cost = self.terminal_cost(s_T)
         if self.obstacle_mask is not None:
             o = self.obstacle_mask.to(fields.dtype)
             cost = cost + self.weights.alpha3 * costs.obstacle_cost(fields, o).sum(1)

@@ -80,7 +80,21 @@ def test_plan_cost_gradcheck_float64(kind):
     g = torch.Generator().manual_seed(1)
     s = torch.rand(1, 2, 64, 64, dtype=torch.float64, generator=g).requires_grad_(True)
     r = torch.rand(1, 3, 64, 64, dtype=torch.float64, generator=g).requires_grad_(True)
+    s0 = torch.rand(64, 64, dtype=torch.float64, generator=g)
     assert torch.autograd.gradcheck(task.plan_cost, (s, r), fast_mode=True)
+    assert torch.autograd.gradcheck(lambda a, b: task.plan_cost(a, b, s0), (s, r), fast_mode=True)
+
+
+def test_conserve_mass_scores_where_mass_goes_not_how_much():
+    task = Task("gather", GRID, [GOAL])
+    s0 = blob()
+    moved = blob((0.52, 0.02))[None, None]
+    with_s0 = task.plan_cost(torch.cat([moved, 1.5 * moved]), None, s0)
+    torch.testing.assert_close(with_s0[0], with_s0[1])
+    rescaled = moved[0, 0] * s0.sum() / moved.sum()
+    torch.testing.assert_close(with_s0[0], task.terminal_cost(rescaled))
+    raw = task.plan_cost(torch.cat([moved, 1.5 * moved]), None)
+    torch.testing.assert_close(raw[1], 1.5 * raw[0])
 
 
 def test_task_validation():
@@ -161,7 +175,9 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     assert all(b <= a for a, b in zip(plan.history, plan.history[1:], strict=False))
     # the returned cost is the model's prediction for the returned waypoints
     with torch.no_grad():
-        again = task.plan_cost(model.rollout(s[None], plan.waypoints[None]), None)
+        again = task.plan_cost(
+            model.rollout(s[None], plan.waypoints[None]), model.render(plan.waypoints[None]), s
+        )
     assert abs(float(again) - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
     w = plan.waypoints
     assert GRID.contains(w[:, :2], margin=model.pusher_length / 2).all()
