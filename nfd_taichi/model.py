@@ -95,6 +95,8 @@ class NFDModel(nn.Module):
         if self.config.head == "gated":
             with torch.no_grad():  # start near the identity: most pixels do not change
                 self.out.bias[0] = -4.0
+        # channels-last convolutions run ~2x faster on CPU at these widths (measured, 1 thread)
+        self.to(memory_format=torch.channels_last)
 
     # -- the network ---------------------------------------------------------------------
     def forward(self, s: torch.Tensor, r_t: torch.Tensor, r_t1: torch.Tensor) -> torch.Tensor:
@@ -105,7 +107,7 @@ class NFDModel(nn.Module):
                 f"{tuple(s.shape)}, {tuple(r_t.shape)}, {tuple(r_t1.shape)}"
             )
         h, w = s.shape[-2:]
-        x = torch.stack([s, r_t, r_t1], dim=1)
+        x = torch.stack([s, r_t, r_t1], dim=1).contiguous(memory_format=torch.channels_last)
         ph, pw = (-h) % 4, (-w) % 4
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph))

@@ -118,7 +118,9 @@ def load_transitions(dataset, indices: np.ndarray) -> Transitions:
 def subset_by_episode(
     dataset, train_idx: np.ndarray, max_transitions: int | None, seed: int
 ) -> np.ndarray:
-    """Whole episodes of ``train_idx`` in a seeded order until ``max_transitions`` are reached.
+    """Episodes of ``train_idx`` in a seeded order until ``max_transitions`` rows are reached.
+
+    All are whole but the last, which contributes its first rows (whole pushes but one).
 
     Nested: the 2k subset is contained in the 6k subset for one seed, so a data-size sweep
     only adds data.
@@ -133,12 +135,12 @@ def subset_by_episode(
     sorted_idx = np.sort(train_idx)
     chosen, total = [], 0
     for ep in order:
-        members = sorted_idx[episodes == ep]
+        members = sorted_idx[episodes == ep][: max_transitions - total]  # last one: a prefix
         chosen.append(members)
         total += len(members)
         if total >= max_transitions:
             break
-    return np.sort(np.concatenate(chosen))[:max_transitions]
+    return np.sort(np.concatenate(chosen))
 
 
 # -- training ------------------------------------------------------------------------------
@@ -242,11 +244,12 @@ def train_model(
         if out is None or not (out / "last.pt").exists():
             raise ValueError(f"--resume: no last.pt in {out}")
         state = read_checkpoint(out / "last.pt")
-        if state.get("config") != _config_record(config):
-            raise ValueError(
-                "--resume: the training config differs from the one in last.pt: "
-                f"{state.get('config')} vs {_config_record(config)}"
-            )
+        free = ("epochs", "extra")  # more epochs is fine; notes (the command line) may differ
+        theirs = {k: v for k, v in state.get("config", {}).items() if k not in free}
+        mine = {k: v for k, v in _config_record(config).items() if k not in free}
+        if theirs != mine:
+            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+            raise ValueError(f"--resume: the training config differs from last.pt in {diff}")
         model.load_state_dict(state["model_state"])
         opt.load_state_dict(state["optimizer"])
         start_epoch, global_step = int(state["epoch"]), int(state["global_step"])
@@ -274,7 +277,7 @@ def train_model(
             loss.backward()
             opt.step()
             global_step += 1
-            value = float(loss)
+            value = loss.item()
             loss_sum += value
             running = value if running is None else 0.95 * running + 0.05 * value
             bar.set_postfix(loss=f"{running:.3e}")

@@ -1,0 +1,137 @@
+"""DVF baselines (Suh & Tedrake 2020, as used in the NFD paper §4 and Table 5).
+
+A latent image-to-image network: a strided conv encoder squeezes the field to a small
+bottleneck, fully connected layers mix it with the action, a transposed-conv decoder draws
+``s_{t+1}``; no skip connections, no translation equivariance.
+
+- ``action="vector"`` (DVF): the action is the straight push vector (start, end) of the step,
+  ``(x_t, y_t, x_{t+1}, y_{t+1})`` normalised to [-1, 1] over the workspace, fed at the
+  bottleneck.
+- ``action="field"`` (DVF-improved): the same network with the rendered pusher fields
+  ``[r(x_t), r(x_{t+1})]`` as two more input channels instead of the vector.
+
+Both share ``step``/``rollout`` with ``NFDModel`` so training and evaluation treat them alike.
+Ours is far smaller than the paper's 6.95e7-parameter DVF (see ``num_parameters``): it has to
+train on two CPU cores.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .grid import Grid
+from .rasterize import default_softness, render_pusher
+
+ACTIONS = ("vector", "field")
+
+
+class DVFModel(nn.Module):
+    """Latent encoder–decoder dynamics; ``grid.n`` must be a multiple of 8."""
+
+    def __init__(
+        self,
+        grid: Grid | None = None,
+        action: str = "vector",
+        width: int = 16,
+        latent: int = 256,
+        pusher_length: float = 0.05,
+        pusher_thickness: float = 0.01,
+        softness: float | None = None,
+    ) -> None:
+        super().__init__()
+        self.grid = Grid() if grid is None else grid
+        if action not in ACTIONS:
+            raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
+        if self.grid.n % 8:
+            raise ValueError(
+                f"DVFModel needs a grid side that is a multiple of 8, got {self.grid.n}"
+            )
+        self.action = action
+        self.pusher_length = float(pusher_length)
+        self.pusher_thickness = float(pusher_thickness)
+        self.softness = default_softness(self.grid) if softness is None else float(softness)
+        w, b = width, self.grid.n // 8
+        self._bottleneck = (4 * w, b, b)
+        c_in = 1 if action == "vector" else 3
+        self.encoder = nn.Sequential(
+            nn.Conv2d(c_in, w, 4, 2, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(w, 2 * w, 4, 2, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(2 * w, 4 * w, 4, 2, 1),
+            nn.ReLU(inplace=True),
+        )
+        flat = 4 * w * b * b
+        self.dynamics = nn.Sequential(
+            nn.Linear(flat + (4 if action == "vector" else 0), latent),
+            nn.ReLU(inplace=True),
+            nn.Linear(latent, flat),
+            nn.ReLU(inplace=True),
+        )
+        self.decoder = nn.Sequential(
+            nn.ConvTranspose2d(4 * w, 2 * w, 4, 2, 1),
+            nn.ReLU(inplace=True),
+            nn.ConvTranspose2d(2 * w, w, 4, 2, 1),
+            nn.ReLU(inplace=True),
+            nn.ConvTranspose2d(w, w, 4, 2, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(w, 1, 3, padding=1),
+        )
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def push_vector(self, poses_t: torch.Tensor, poses_t1: torch.Tensor) -> torch.Tensor:
+        """``[B, 4]``: start and end (x, y) of the step, scaled to [-1, 1] over the grid."""
+        c = poses_t.new_tensor(self.grid.center)
+        half = self.grid.size / 2
+        return torch.cat([(poses_t[:, :2] - c) / half, (poses_t1[:, :2] - c) / half], -1)
+
+    def predict(
+        self, s: torch.Tensor, poses_t: torch.Tensor, poses_t1: torch.Tensor
+    ) -> torch.Tensor:
+        """``s_{t+1}`` ``[B, H, W]`` in [0, 1] (sigmoid output)."""
+        if self.action == "vector":
+            x = s[:, None]
+        else:
+            r = render_pusher(
+                torch.stack([poses_t, poses_t1], 1).to(s.dtype),
+                self.grid,
+                self.pusher_length,
+                self.pusher_thickness,
+                self.softness,
+            )
+            x = torch.cat([s[:, None], r], 1)
+        z = self.encoder(x).flatten(1)
+        if self.action == "vector":
+            z = torch.cat([z, self.push_vector(poses_t, poses_t1).to(z.dtype)], -1)
+        z = self.dynamics(z).view(-1, *self._bottleneck)
+        return torch.sigmoid(self.decoder(z)[:, 0])
+
+    def step(self, s: torch.Tensor, poses_t: torch.Tensor, poses_t1: torch.Tensor) -> torch.Tensor:
+        """One prediction, same contract as ``NFDModel.step``."""
+        if s.dim() != 3:
+            raise ValueError(f"s must be [B, H, W], got shape {tuple(s.shape)}")
+        self.grid.check_field(s, "s")
+        if poses_t.shape != (s.shape[0], 3) or poses_t1.shape != (s.shape[0], 3):
+            raise ValueError(
+                f"poses_t and poses_t1 must be [B, 3] with B = {s.shape[0]}, got "
+                f"{tuple(poses_t.shape)}, {tuple(poses_t1.shape)}"
+            )
+        return self.predict(s, poses_t, poses_t1)
+
+    def rollout(self, s0: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Predictions fed back along ``poses [B, T+1, 3]``: ``[B, T, H, W]``."""
+        if poses.dim() != 3 or poses.shape[0] != s0.shape[0] or poses.shape[1] < 2:
+            raise ValueError(
+                f"poses must be [B, T+1, 3] with B = {s0.shape[0]} and T >= 1, got {tuple(poses.shape)}"
+            )
+        s, out = s0, []
+        for t in range(poses.shape[1] - 1):
+            s = self.step(s, poses[:, t], poses[:, t + 1])
+            out.append(s)
+        return torch.stack(out, 1)
+
+
+__all__ = ["DVFModel"]

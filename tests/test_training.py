@@ -1,0 +1,230 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nfd_taichi import Grid
+from nfd_taichi.model import ModelConfig, NFDModel
+from nfd_taichi.rasterize import render_pusher_dense
+from nfd_taichi.training import (
+    TrainConfig,
+    augment_batch,
+    d4_fields,
+    d4_poses,
+    load_transitions,
+    single_step_mse,
+    subset_by_episode,
+    train_model,
+    train_nfd,
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Two OpenMP threads on a loaded 2-core machine stall each other: use one here."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """A real pybullet dataset on a 32² grid: 8 cubes, short pushes (~85 transitions, ~5 s)."""
+    from nfd_taichi.datagen import PushConfig, generate_dataset
+    from nfd_taichi.sim.env import EnvConfig
+
+    path = str(tmp_path_factory.mktemp("data") / "tiny.h5")
+    generate_dataset(
+        path,
+        transitions=80,
+        seed=3,
+        env_cfg=EnvConfig(grid=Grid(size=0.2, n=32), num_objects=8, settle_time=0.3),
+        push_cfg=PushConfig(
+            pushes_per_episode=3, pile_center_margin=0.06, length_range=(0.04, 0.1)
+        ),
+        progress=False,
+    )
+    return path
+
+
+def _random_poses(n: int, grid: Grid, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    xy = (
+        torch.tensor(grid.center) + (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.3
+    )
+    yaw = (torch.rand(n, 1, generator=g, dtype=torch.float64) - 0.5) * 2 * math.pi
+    return torch.cat([xy, yaw], -1)
+
+
+@pytest.mark.parametrize("k", range(8))
+def test_d4_pose_transform_matches_rerendering(k):
+    grid = Grid()
+    poses = _random_poses(6, grid, k)
+    transformed_image = d4_fields(render_pusher_dense(poses, grid), k)
+    rerendered = render_pusher_dense(d4_poses(poses, k, grid), grid)
+    torch.testing.assert_close(rerendered, transformed_image, atol=1e-9, rtol=0)
+    assert d4_poses(poses, k, grid)[:, 2].abs().max() <= math.pi
+
+
+def test_d4_is_the_group_of_the_square():
+    f = torch.arange(16.0).reshape(4, 4)
+    images = {tuple(d4_fields(f, k).flatten().tolist()) for k in range(8)}
+    assert len(images) == 8  # eight distinct symmetries
+    rot = torch.rot90(f, 1, (-2, -1))
+    assert any(torch.equal(d4_fields(f, k), rot) for k in range(8))
+    with pytest.raises(ValueError, match="0..7"):
+        d4_fields(f, 8)
+    with pytest.raises(ValueError, match="square"):
+        d4_fields(torch.zeros(4, 5), 1)
+
+
+def test_augment_batch_moves_fields_and_poses_together():
+    grid = Grid()
+    poses = _random_poses(16, grid, 0).float()
+    poses1 = poses + torch.tensor([0.01, 0.0, 0.0])
+    s = render_pusher_dense(poses, grid)  # fields that encode their pose: checkable
+    s1 = render_pusher_dense(poses1, grid)
+    a, a1, p, p1 = augment_batch(s, s1, poses, poses1, grid, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(render_pusher_dense(p, grid), a, atol=1e-5, rtol=0)
+    torch.testing.assert_close(render_pusher_dense(p1, grid), a1, atol=1e-5, rtol=0)
+    assert not torch.allclose(a, s)  # something was transformed
+
+
+def test_train_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="lr"):
+        TrainConfig(lr=0)
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="val_fraction"):
+        TrainConfig(val_fraction=1.0)
+
+
+def test_subsets_are_whole_nested_episodes(tiny_data):
+    from nfd_taichi.dataset import TransitionDataset
+
+    ds = TransitionDataset(tiny_data)
+    train_idx, _ = ds.split_by_episode(0.25, 0)
+    small = subset_by_episode(ds, train_idx, 20, seed=0)
+    large = subset_by_episode(ds, train_idx, 45, seed=0)
+    assert len(small) == 20 and len(large) == 45
+    assert set(small) <= set(large)
+    # episodes come whole, except one that contributes a prefix of its rows
+    partial = 0
+    for ep in np.unique(ds.episode[small]):
+        rows = np.intersect1d(np.flatnonzero(ds.episode == ep), train_idx)
+        taken = np.intersect1d(rows, small)
+        assert np.array_equal(taken, rows[: len(taken)])
+        partial += len(taken) < len(rows)
+    assert partial <= 1
+
+
+def test_tiny_training_on_real_data_lowers_the_loss_and_is_deterministic(tiny_data, tmp_path):
+    from nfd_taichi.dataset import TransitionDataset
+
+    cfg = TrainConfig(epochs=8, batch_size=4, lr=3e-3, seed=0, val_fraction=0.25)
+    ds = TransitionDataset(tiny_data)
+    train = load_transitions(ds, ds.split_by_episode(0.25, 0)[0])
+    identity = float(((train.s_t - train.s_t1) ** 2).mean())  # "nothing moves"
+    torch.manual_seed(0)  # the initial weights train_nfd will draw
+    initial = single_step_mse(NFDModel(ds.grid), train)
+    assert initial == pytest.approx(identity, rel=0.05)  # the gated head starts near identity
+    model, result = train_nfd(tiny_data, cfg, out_dir=tmp_path / "a", progress=False)
+    hist = result["history"]
+    assert len(hist) == 8
+    assert hist[-1]["train_loss"] < 0.7 * hist[0]["train_loss"]
+    assert single_step_mse(model, train) < 0.7 * identity  # it learned how the cubes move
+    best = NFDModel.load(tmp_path / "a" / "best.pt")
+    assert best.training_info["val_mse"] == pytest.approx(result["best_val_mse"])
+    assert best.training_info["config"]["lr"] == 3e-3 and best.grid == ds.grid
+    # same seed → the same weights
+    model2, _ = train_nfd(tiny_data, cfg, progress=False)
+    for a, b in zip(model.state_dict().values(), model2.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
+def test_resume_after_interruption_repeats_the_uninterrupted_run(tiny_data, tmp_path):
+    from nfd_taichi.dataset import TransitionDataset
+
+    ds = TransitionDataset(tiny_data)
+    tr, va = ds.split_by_episode(0.25, 0)
+    train, val = load_transitions(ds, tr), load_transitions(ds, va)
+    cfg = TrainConfig(epochs=3, batch_size=16, lr=3e-3, seed=1, augment=True)
+
+    def fresh():
+        torch.manual_seed(1)
+        return NFDModel(ds.grid, ModelConfig(channels=(4, 8, 8)))
+
+    full = fresh()
+    train_model(full, train, val, cfg, tmp_path / "full", progress=False)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_one(record):
+        if record["epoch"] == 1:
+            raise Stop
+
+    part = fresh()
+    with pytest.raises(Stop):
+        train_model(
+            part, train, val, cfg, tmp_path / "part", progress=False, on_epoch=stop_after_one
+        )
+    resumed = fresh()
+    out = train_model(resumed, train, val, cfg, tmp_path / "part", resume=True, progress=False)
+    assert [h["epoch"] for h in out["history"]] == [1, 2, 3]
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    assert single_step_mse(resumed, val) == pytest.approx(single_step_mse(full, val))
+    with pytest.raises(ValueError, match="differs"):
+        train_model(
+            fresh(), train, val, TrainConfig(epochs=3, lr=1e-2), tmp_path / "part", resume=True
+        )
+
+
+def test_dvf_baselines_shapes_and_actions():
+    from nfd_taichi.baselines import DVFModel
+
+    grid = Grid()
+    torch.manual_seed(0)
+    s = (torch.rand(3, 64, 64) < 0.2).float()
+    poses = torch.stack([_random_poses(3, grid, 1), _random_poses(3, grid, 2)], 1).float()
+    for action in ("vector", "field"):
+        m = DVFModel(grid, action).eval()
+        with torch.no_grad():
+            out = m.rollout(s, poses)
+            assert out.shape == (3, 1, 64, 64) and 0 <= out.min() and out.max() <= 1
+            torch.testing.assert_close(out[:, 0], m.step(s, poses[:, 0], poses[:, 1]))
+            # the action reaches the prediction
+            other = m.step(s, poses[:, 0], poses[:, 0] + torch.tensor([0.05, 0.0, 0.0]))
+            assert (other - out[:, 0]).abs().max() > 0
+    vec = DVFModel(grid, "vector").push_vector(poses[:, 0], poses[:, 1])
+    assert vec.shape == (3, 4) and vec.abs().max() <= 1
+    with pytest.raises(ValueError, match="action"):
+        DVFModel(grid, "image")
+    with pytest.raises(ValueError, match="multiple of 8"):
+        DVFModel(Grid(n=36))
+
+
+def test_sequential_mse_matches_a_plain_loop(tiny_data):
+    from nfd_taichi.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import identity_baseline, sequential_mse
+
+    ds = TransitionDataset(tiny_data)
+    _, va = ds.split_by_episode(0.25, 0)
+    torch.manual_seed(0)
+    model = NFDModel(ds.grid, ModelConfig(channels=(4, 8, 8))).eval()
+    got = sequential_mse(model, ds, va, max_batch=2)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for push in ds.pushes(va):
+            s = torch.from_numpy(ds.s_t[push[:1]])
+            for row in push:  # feed each prediction back by hand
+                s = model.step(s, torch.from_numpy(ds.x_t[[row]]), torch.from_numpy(ds.x_t1[[row]]))
+                total += float(((s[0] - torch.from_numpy(ds.s_t1[row])) ** 2).sum())
+                count += s[0].numel()
+    assert got["seq_mse"] == pytest.approx(total / count, rel=1e-5)
+    assert got["pushes"] == len(ds.pushes(va)) and got["fields"] == len(va)
+    ident = identity_baseline(ds, va, load_transitions(ds, va))
+    assert ident["seq_mse"] > 0 and ident["single_mse"] > 0
