@@ -13,8 +13,8 @@ those (all of them when ``refine >= samples``, as in the paper) for ``iters`` Ad
 the objective of ``Task.plan_cost`` through ``model.rollout``. After every step the control
 points are projected back into the workspace (so the curve, inside their convex hull, is
 too) and the push length into ``[min_length, max_length]``. The best sample seen over all
-iterations is returned, preferring pushes whose blade never overlaps an obstacle and is
-lowered in on bare table.
+iterations is returned, preferring pushes whose blade never overlaps an obstacle, is
+lowered in on bare table, and meets mass that is still outside the goals.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ class Plan:
     initial_cost: float  # best predicted cost among the random draws
     history: list[float] = field(default_factory=list)  # best cost after each Adam step
     planning_time: float = 0.0
-    feasible: bool = True
+    feasible: bool = True  # clear of obstacles and mass at the start, and touches mass
 
 
 def training_spacing(model) -> float | None:
@@ -203,28 +203,35 @@ def project(
         return torch.maximum(torch.minimum(ctrl, hi), lo)
 
 
-def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task):
-    """Plan cost ``[B]`` and constraint violation ``[B]`` of poses ``[B, T+1, 3]``: the
-    blade's overlap with obstacles over all waypoints plus its overlap with mass where it is
-    lowered in (the first waypoint; training pushes always start on bare table)."""
+def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task, movable: torch.Tensor):
+    """Plan cost ``[B]`` of poses ``[B, T+1, 3]`` and its selection key ``[B]`` (float64).
+
+    The key puts last the pushes that break a constraint — the blade over an obstacle at any
+    waypoint, or lowered in onto mass (training pushes always start on bare table) — and
+    next to last those whose blade never meets ``movable`` mass (mass still outside the
+    goals): in reality they change nothing, so a lower predicted cost can only be the
+    model's error (an early checkpoint created mass inside the goal under an empty push).
+    """
     fields = model.rollout(s0.expand(poses.shape[0], *s0.shape[-2:]), poses)
     pusher = model.render(poses)
     cost = task.plan_cost(fields, pusher, s0)
     violation = task.pusher_overlap(pusher) + (pusher[:, 0] * s0).sum((-2, -1))
-    return cost, violation
+    contact = (pusher[:, 1:] * movable).sum((-3, -2, -1))
+    key = (
+        cost.detach().double()
+        + 1e12 * (violation.detach() > FEASIBLE_OVERLAP).double()
+        + 1e9 * (contact.detach() < FEASIBLE_OVERLAP).double()
+    )
+    return cost, key
 
 
-def _evaluate_chunked(model, s0, poses, task, chunk):
+def _evaluate_chunked(model, s0, poses, task, movable, chunk):
     with torch.no_grad():
         parts = [
-            _evaluate(model, s0, poses[i : i + chunk], task) for i in range(0, len(poses), chunk)
+            _evaluate(model, s0, poses[i : i + chunk], task, movable)
+            for i in range(0, len(poses), chunk)
         ]
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-
-
-def _rank(cost: torch.Tensor, violation: torch.Tensor) -> torch.Tensor:
-    """Sort key: pushes that keep the constraints first, then by cost."""
-    return cost + torch.where(violation > FEASIBLE_OVERLAP, torch.inf, 0.0).to(cost.dtype)
 
 
 def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
@@ -242,8 +249,8 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     margin = model.pusher_length / 2 + 0.005
     basis = curve_basis(cfg)
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
-    cost, overlap = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, cfg.chunk)
-    key = _rank(cost, overlap)
+    movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
+    cost, key = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, movable, cfg.chunk)
     initial_cost = float(cost[torch.argmin(key)])
     best_key, best_ctrl, best_cost = key.min(), ctrl[torch.argmin(key)], initial_cost
     history = []
@@ -252,8 +259,7 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
         x = ctrl[keep].clone().requires_grad_(True)
         opt = torch.optim.Adam([x], lr=cfg.lr)
         for it in range(cfg.iters + 1):
-            c, ov = _evaluate(model, s0[None], basis.poses(x), task)
-            k = _rank(c.detach(), ov.detach())
+            c, k = _evaluate(model, s0[None], basis.poses(x), task, movable)
             i = torch.argmin(k)
             if k[i] < best_key:
                 best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i].detach())
@@ -274,7 +280,7 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
         initial_cost=initial_cost,
         history=history,
         planning_time=time.perf_counter() - t0,
-        feasible=bool(torch.isfinite(best_key)),
+        feasible=bool(best_key < 1e8),
     )
 
 
