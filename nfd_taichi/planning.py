@@ -6,9 +6,9 @@ Planners (paper §3.4, Tables 2 and 4):
 - ``opt``: Adam on the start/end points of straight pushes (NFD-Opt);
 - ``curve``: Adam on the control points of cubic Bezier pushes (NFD-Curve).
 
-All planners draw ``samples`` random pushes that start behind mass (a density-weighted occupied
-pixel, offset backwards from the direction towards the goal), so that the pusher touches the
-pile and the gradient is rarely zero. ``opt``/``curve`` then refine the ``refine`` best of
+All planners draw ``samples`` random pushes that start behind mass (a pixel drawn where mass
+still has to move, the start backed off from it against the direction towards the goal onto
+bare table), so that the pusher touches the pile and the gradient is rarely zero. ``opt``/``curve`` then refine the ``refine`` best of
 those (all of them when ``refine >= samples``, as in the paper) for ``iters`` Adam steps on
 the objective of ``Task.plan_cost`` through ``model.rollout``. After every step the control
 points are projected back into the workspace (so the curve, inside their convex hull, is
@@ -267,8 +267,9 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
                 history.append(best_cost)
             if it == cfg.iters:  # the last evaluation only scores the final step
                 break
-            opt.zero_grad()
-            c.sum().backward()  # samples are independent: the sum's gradient is per sample
+            # samples are independent, so the sum's gradient is each sample's own; grad() w.r.t.
+            # x only leaves the model's parameters untouched
+            (x.grad,) = torch.autograd.grad(c.sum(), x)
             opt.step()
             with torch.no_grad():
                 x.copy_(project(x, task, cfg, basis, margin))
