@@ -78,6 +78,8 @@ class DVFModel(nn.Module):
             nn.ReLU(inplace=True),
             nn.Conv2d(w, 1, 3, padding=1),
         )
+        with torch.no_grad():  # start from an empty table (σ(-4) ≈ 0.02): most pixels are 0
+            self.decoder[-1].bias.fill_(-4.0)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
