@@ -27,6 +27,7 @@ _LAZY = {
     "PileEnv": "sim.env",
     "EnvConfig": "sim.env",
     "NFDModel": "model",
+    "DVFModel": "baselines",
     "TransitionDataset": "dataset",
     "bezier_basis": "trajectory",
     "bspline_basis": "trajectory",
