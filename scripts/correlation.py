@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = {
         "command": command.strip(),
         "data": os.fspath(data),
-        "checkpoint": checkpoint and os.fspath(checkpoint),
+        "checkpoint": checkpoint and os.path.relpath(checkpoint),
     }
     write_json(out / "correlation.json", curves, fits, extra)
     plot_curves(out / "correlation.png", curves, fits)
