@@ -35,7 +35,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--pushes", type=int, default=10, help="pushes per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--objects", choices=("cubes", "octahedra", "disk"), default="cubes")
-    p.add_argument("--num-objects", type=int, default=50)
+    p.add_argument("--num-objects", type=int, default=None, help="default 50 (1 for disk)")
     p.add_argument("--pusher-length", type=float, default=None, help="metres (default: model's)")
     p.add_argument(
         "--goal",
@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     from nfd_taichi.sim.env import EnvConfig, PileEnv
     from nfd_taichi.tasks import Task, check_goal
 
+    if args.num_objects is None:
+        args.num_objects = 1 if args.objects == "disk" else 50
     for name in ("samples", "refine", "episodes", "pushes", "num_objects", "threads"):
         if getattr(args, name) < 1:
             return fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
