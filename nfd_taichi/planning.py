@@ -37,13 +37,14 @@ FEASIBLE_OVERLAP = 0.5  # pixels of blade over an obstacle (or mass, at the star
 class PlannerConfig:
     """Planner choice and budget. Lengths in metres; ``lr`` is Adam's step in metres.
 
-    The defaults fit a ~10 s budget per push on a 2-core CPU (see the README). ``num_points``
+    The defaults fit a ~10 s budget per push on a 2-core CPU (see the README): rs scores 256
+    draws (forward only); opt/curve score 128 and refine the best 16 for 6 Adam steps. ``num_points``
     waypoints (8 steps) over pushes of 8–12 cm keep the waypoint spacing at 1.0–1.5 cm, inside
     the training pushes' range (resampled every 1.5 cm of arc, with a shorter last step).
     """
 
     planner: str = "opt"
-    samples: int = 128
+    samples: int | None = None  # None: 256 for rs (forward only, as the paper), 128 otherwise
     refine: int = 16
     iters: int = 6
     lr: float = 0.01
@@ -57,6 +58,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ValueError(f"unknown planner {self.planner!r}: expected one of {PLANNERS}")
+        if self.samples is None:
+            object.__setattr__(self, "samples", 256 if self.planner == "rs" else 128)
         for name in ("samples", "refine", "num_points", "degree", "chunk"):
             v = getattr(self, name)
             if int(v) != v or v < 1:

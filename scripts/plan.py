@@ -28,7 +28,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--task", choices=TASKS, default="gather")
     p.add_argument("--obstacles", action="store_true", help="a cylinder between pile and goal")
     p.add_argument("--planner", choices=PLANNERS, default="opt")
-    p.add_argument("--samples", type=int, default=d.samples, help="random pushes drawn")
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="random pushes drawn (default 256 for rs, 128 for opt/curve)",
+    )
     p.add_argument("--refine", type=int, default=d.refine, help="best draws refined by Adam")
     p.add_argument("--iters", type=int, default=d.iters, help="Adam steps (opt, curve)")
     p.add_argument("--episodes", type=int, default=1)
@@ -75,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.num_objects is None:
         args.num_objects = 1 if args.objects == "disk" else 50
+    if args.samples is None:
+        args.samples = PlannerConfig(planner=args.planner).samples
     for name in ("samples", "refine", "episodes", "pushes", "num_objects", "threads"):
         if getattr(args, name) < 1:
             return fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")

@@ -211,6 +211,13 @@ def test_rs_prefers_pushes_clear_of_obstacle(model):
     assert float(overlap) <= FEASIBLE_OVERLAP
 
 
+def test_planner_config_defaults_fit_the_budget_and_spacing():
+    assert PlannerConfig(planner="rs").samples == 256
+    assert PlannerConfig(planner="curve").samples == 128
+    lo, hi = PlannerConfig().spacing_range
+    assert 0.01 - 1e-9 <= lo and hi <= 0.015 + 1e-9  # inside the training pushes' spacing
+
+
 def test_planner_config_rejects_bad_values():
     with pytest.raises(ValueError, match="unknown planner"):
         PlannerConfig(planner="cem")

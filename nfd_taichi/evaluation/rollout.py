@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--settings", default=",".join(SETTINGS), help=f"subset of {list(SETTINGS)}"
     )
-    parser.add_argument("--samples", type=int, default=d.samples)
+    parser.add_argument("--samples", type=int, default=None, help="default: 256 rs, 128 else")
     parser.add_argument("--refine", type=int, default=d.refine)
     parser.add_argument("--iters", type=int, default=d.iters)
     parser.add_argument("--num-objects", type=int, default=50)
@@ -275,20 +275,24 @@ def main(args: argparse.Namespace) -> int:
         code = run_sample_sweep(args, model, env, gather_planners, out)
         env.close()
         return code
-    budget = f"{args.samples}/{args.refine}/{args.iters}"
     for trial in range(args.trials):
         for setting in settings:
             kind, obstacle = SETTINGS[setting]
             for planner in gather_planners if kind == "gather" else other_planners:
-                key = run_key(setting, planner, args.samples, args.refine, args.iters, trial)
-                if key in done:
-                    continue
                 cfg = PlannerConfig(
                     planner=planner,
                     samples=args.samples,
                     refine=args.refine,
                     iters=args.iters,
                     seed=trial,
+                )
+                key = run_key(setting, planner, cfg.samples, cfg.refine, cfg.iters, trial)
+                if key in done:
+                    continue
+                budget = (
+                    f"{cfg.samples} fwd only"
+                    if planner == "rs"
+                    else f"{cfg.samples}/{cfg.refine}/{cfg.iters}"
                 )
                 rec = run_episode(env, model, kind, cfg, args.seed + trial, args.pushes, obstacle)
                 rec.update(
