@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .tasks import Task
-from .trajectory import CurveBasis, bezier_basis, path_length
+from .trajectory import DEFAULT_SPACING, CurveBasis, bezier_basis, path_length
 
 PLANNERS = ("rs", "opt", "curve")
 FEASIBLE_OVERLAP = 0.5  # pixels of blade over an obstacle (or mass, at the start) still "clear"
@@ -39,8 +39,9 @@ class PlannerConfig:
 
     The defaults fit a ~10 s budget per push on a 2-core CPU (see the README): rs scores 256
     draws (forward only); opt/curve score 128 and refine the best 16 for 6 Adam steps. ``num_points``
-    waypoints (8 steps) over pushes of 8–12 cm keep the waypoint spacing at 1.0–1.5 cm, inside
-    the training pushes' range (resampled every 1.5 cm of arc, with a shorter last step).
+    waypoints (12 steps) over pushes of 9–18 cm keep the waypoint spacing at 0.75–1.5 cm, inside
+    the training pushes' range (6–20 cm long, resampled every 1.5 cm of arc, with a shorter
+    last step).
     """
 
     planner: str = "opt"
@@ -48,9 +49,9 @@ class PlannerConfig:
     refine: int = 16
     iters: int = 6
     lr: float = 0.01
-    num_points: int = 9
-    min_length: float = 0.08
-    max_length: float = 0.12
+    num_points: int = 13
+    min_length: float = 0.09
+    max_length: float = 0.18
     degree: int = 3
     chunk: int = 64
     seed: int = 0
@@ -111,11 +112,13 @@ def training_spacing(model) -> float | None:
     return find(getattr(model, "training_info", {}))
 
 
-def config_for_spacing(spacing: float, **kwargs) -> PlannerConfig:
-    """A config whose straight pushes have waypoint spacing in ``[2/3, 1] × spacing``."""
-    steps = PlannerConfig().num_points - 1
+def config_for_model(model, **kwargs) -> PlannerConfig:
+    """A config whose pushes keep the waypoint spacing in ``[1/2, 1] ×`` the training spacing
+    (read from ``model.training_info`` if recorded, else ``DEFAULT_SPACING`` = 1.5 cm)."""
+    spacing = training_spacing(model) or DEFAULT_SPACING
+    steps = int(kwargs.get("num_points", PlannerConfig.num_points)) - 1
     return PlannerConfig(
-        **{"min_length": steps * spacing * 2 / 3, "max_length": steps * spacing, **kwargs}
+        **{"min_length": steps * spacing / 2, "max_length": steps * spacing, **kwargs}
     )
 
 

@@ -18,7 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from nfd_taichi.planning import PLANNERS, PlannerConfig, run_episode
+from nfd_taichi.planning import PLANNERS, PlannerConfig, config_for_model, run_episode
 from nfd_taichi.tasks import GOAL_HALF_SIZE, TASKS
 
 
@@ -89,14 +89,15 @@ def main(argv: list[str] | None = None) -> int:
         return fail(f"--iters must be non-negative, got {args.iters}")
     torch.set_num_threads(args.threads)
     try:
-        cfg = PlannerConfig(
+        model = NFDModel.load(args.checkpoint) if args.checkpoint else NFDModel.pretrained()
+        cfg = config_for_model(
+            model,
             planner=args.planner,
             samples=args.samples,
             refine=args.refine,
             iters=args.iters,
             seed=args.seed,
         )
-        model = NFDModel.load(args.checkpoint) if args.checkpoint else NFDModel.pretrained()
         for p in model.parameters():
             p.requires_grad_(False)
         if args.pusher_length is not None:

@@ -77,7 +77,7 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         ):
             assert key in p
         w = np.array(p["waypoints"])
-        assert w.shape == (9, 3) and np.isfinite(w).all()
+        assert w.shape == (13, 3) and np.isfinite(w).all()
         assert p["planning_time"] > 0
     (goal,) = ep["goals"]
     assert len(goal["center"]) == 2 and goal["half_size"] == [0.06, 0.06]

@@ -8,6 +8,7 @@ from nfd_taichi.model import DEFAULT_CHECKPOINT, NFDModel
 from nfd_taichi.planning import (
     FEASIBLE_OVERLAP,
     PlannerConfig,
+    config_for_model,
     curve_basis,
     initial_controls,
     plan_push,
@@ -186,7 +187,7 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     normal = torch.stack([w[:-1, 2].cos(), w[:-1, 2].sin()], -1)
     if planner == "opt":  # straight: the blade normal is the motion direction
         assert torch.allclose(
-            torch.nn.functional.cosine_similarity(step, normal), torch.ones(8), atol=1e-4
+            torch.nn.functional.cosine_similarity(step, normal), torch.ones(12), atol=1e-4
         )
 
 
@@ -215,7 +216,12 @@ def test_planner_config_defaults_fit_the_budget_and_spacing():
     assert PlannerConfig(planner="rs").samples == 256
     assert PlannerConfig(planner="curve").samples == 128
     lo, hi = PlannerConfig().spacing_range
-    assert 0.01 - 1e-9 <= lo and hi <= 0.015 + 1e-9  # inside the training pushes' spacing
+    assert 0.0075 - 1e-9 <= lo and hi <= 0.015 + 1e-9  # inside the training pushes' spacing
+    m = NFDModel()
+    assert config_for_model(m).max_length == pytest.approx(12 * 0.015)  # nothing recorded
+    m.training_info = {"dataset": {"push": {"waypoint_spacing": 0.01}}}
+    cfg = config_for_model(m, planner="curve")
+    assert cfg.spacing_range == pytest.approx((0.005, 0.01)) and cfg.planner == "curve"
 
 
 def test_planner_config_rejects_bad_values():

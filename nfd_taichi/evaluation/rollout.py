@@ -177,7 +177,7 @@ def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
     """One planned + executed gather push per trial and sample count (paired: same scene)."""
     import torch
 
-    from ..planning import PlannerConfig, plan_push
+    from ..planning import config_for_model, plan_push
     from ..tasks import Task, sample_scene
 
     counts = [int(c) for c in args.sweep_samples.split(",") if c]
@@ -189,8 +189,13 @@ def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
         scene = sample_scene("gather", np.random.default_rng(seed), env.grid)
         for planner in planners:
             for n in counts:
-                cfg = PlannerConfig(
-                    planner=planner, samples=n, refine=max(1, n // 8), iters=args.iters, seed=trial
+                cfg = config_for_model(
+                    model,
+                    planner=planner,
+                    samples=n,
+                    refine=max(1, n // 8),
+                    iters=args.iters,
+                    seed=trial,
                 )
                 key = f"sweep/{planner}/s{n}r{cfg.refine}i{cfg.iters}/trial{trial}"
                 if key in done:
@@ -236,7 +241,7 @@ def main(args: argparse.Namespace) -> int:
     if bad:
         print(f"--settings: unknown {bad}; choose from {list(SETTINGS)}", file=sys.stderr)
         return 2
-    from ..planning import PLANNERS, PlannerConfig, run_episode
+    from ..planning import PLANNERS, config_for_model, run_episode
 
     gather_planners = [p for p in args.planners.split(",") if p]
     other_planners = [p for p in args.other_planners.split(",") if p]
@@ -281,7 +286,8 @@ def main(args: argparse.Namespace) -> int:
         for setting in settings:
             kind, obstacle = SETTINGS[setting]
             for planner in gather_planners if kind == "gather" else other_planners:
-                cfg = PlannerConfig(
+                cfg = config_for_model(
+                    model,
                     planner=planner,
                     samples=args.samples,
                     refine=args.refine,
