@@ -252,7 +252,7 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     g = torch.Generator().manual_seed(
         int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
     )
-    margin = model.pusher_length / 2 + 0.005
+    margin = model.pusher_length / 2  # as the training pushes (datagen keeps centres this far in)
     basis = curve_basis(cfg)
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
