@@ -10,6 +10,7 @@ and <out>/correlation.json (binned values and fits). Logic: ``nfd_taichi.correla
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import sys
 from pathlib import Path
@@ -77,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": command.strip(),
         "data": os.fspath(data),
         "checkpoint": checkpoint and os.path.relpath(checkpoint),
+        "checkpoint_sha256": checkpoint
+        and hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
     }
     write_json(out / "correlation.json", curves, fits, extra)
     plot_curves(out / "correlation.png", curves, fits)
