@@ -296,11 +296,9 @@ def train_model(
             best_val = record["val_mse"]
         if out is not None:
             if improved and hasattr(model, "save"):
-                model.training_info = {
-                    "config": _config_record(config),
-                    "epoch": epoch + 1,
-                    "val_mse": best_val,
-                }
+                model.training_info.update(
+                    config=_config_record(config), epoch=epoch + 1, val_mse=best_val
+                )
                 model.save(out / "best.pt")
             save_atomic(
                 {
@@ -352,6 +350,13 @@ def train_nfd(
     )
     train = load_transitions(ds, train_idx)
     val = load_transitions(ds, val_idx)
+    # which episodes it saw, so an evaluation on a grown dataset can hold out all the others
+    model.training_info = {
+        "dataset": str(data_path),
+        "dataset_rows": len(ds),
+        "data_pusher": dict(pusher),  # incl. waypoint_spacing, which the planner reads
+        "train_episodes": [int(e) for e in np.unique(train.episode)],
+    }
     if progress:
         print(
             f"train: {len(train)} transitions, val: {len(val)} (episodes "

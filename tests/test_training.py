@@ -138,6 +138,11 @@ def test_tiny_training_on_real_data_lowers_the_loss_and_is_deterministic(tiny_da
     best = NFDModel.load(tmp_path / "a" / "best.pt")
     assert best.training_info["val_mse"] == pytest.approx(result["best_val_mse"])
     assert best.training_info["config"]["lr"] == 3e-3 and best.grid == ds.grid
+    assert set(best.training_info["train_episodes"]) == set(np.unique(train.episode).tolist())
+    assert (
+        best.training_info["data_pusher"]["waypoint_spacing"]
+        == ds.meta["pusher"]["waypoint_spacing"]
+    )
     # same seed → the same weights
     model2, _ = train_nfd(tiny_data, cfg, progress=False)
     for a, b in zip(model.state_dict().values(), model2.state_dict().values(), strict=True):

@@ -162,6 +162,15 @@ def main(args: argparse.Namespace) -> int:
     )
     if args.checkpoint:
         model = NFDModel.load(args.checkpoint, grid=ds.grid)
+        seen = model.training_info.get("train_episodes")
+        if seen is not None:  # hold out every episode the model never trained on
+            val_idx = np.flatnonzero(~np.isin(ds.episode, np.asarray(seen)))
+            val = load_transitions(ds, val_idx)
+            print(
+                f"held out: the {len(val_idx)} transitions of {len(np.unique(val.episode))} "
+                "episodes the checkpoint did not train on",
+                flush=True,
+            )
         res = evaluate_model(model, ds, val_idx, val)
         res["identity"] = identity_baseline(ds, val_idx, val)
         print(json.dumps(res, indent=1))
