@@ -26,10 +26,8 @@ distance bins: ``value[k] = Σ_{δ in bin k} sum[δ] / Σ_{δ in bin k} count[δ
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .atomic_io import atomic_write, atomic_write_json
 from .grid import Grid
 
 # Upper bound of the displacement-map chunks the Taichi kernel writes in parallel; the result
@@ -531,17 +530,6 @@ def fit_correlation_length(distance: np.ndarray, value: np.ndarray) -> ExpFit:
 # --------------------------------------------------------------------------------------------
 # outputs
 # --------------------------------------------------------------------------------------------
-def _atomic_write(path: Path, write: Callable[[str], None], suffix: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def write_json(
@@ -553,11 +541,7 @@ def write_json(
         "curves": [{**c.to_dict(), "fit": f.to_dict()} for c, f in zip(curves, fits, strict=True)],
     }
 
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as fh:
-            json.dump(doc, fh, indent=1)
-
-    _atomic_write(Path(path), write, ".json")
+    atomic_write_json(path, doc)
 
 
 _STYLE = {"dataset": "k", "FCN (untrained)": "tab:red", "MLP (untrained)": "tab:blue"}
@@ -591,7 +575,7 @@ def plot_curves(path: str | Path, curves: list[CorrelationCurve], fits: list[Exp
     top.set_xlabel("d / workspace side")
     ax.legend(fontsize=7, frameon=False, loc="center right")
     fig.tight_layout()
-    _atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png"), ".png")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"), ".png")
     plt.close(fig)
 
 

@@ -7,25 +7,11 @@ write atomically (temp file in the target folder, then ``os.replace``).
 from __future__ import annotations
 
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
+from .atomic_io import atomic_write
 from .grid import Grid
-
-
-def _atomic_target(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> None:
@@ -80,7 +66,7 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
             f"{last['normalized_cost']:.3f}, success {last['success']:.2f}"
         )
     fig.tight_layout()
-    _atomic_target(Path(path), lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"), ".png")
     plt.close(fig)
 
 
@@ -124,6 +110,6 @@ def save_episode_gif(record: dict, grid: Grid, path: str | os.PathLike, fps: flo
     if not record.get("frames"):
         raise ValueError("the episode record has no frames (run it with keep_frames=True)")
     frames = episode_frames_rgb(record, grid)
-    _atomic_target(
-        Path(path), lambda tmp: imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps)
+    atomic_write(
+        path, lambda tmp: imageio.mimsave(tmp, frames, format="GIF", duration=1.0 / fps), ".gif"
     )

@@ -12,12 +12,10 @@ Bad input → a message on stderr and exit status 2, with nothing written.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
+from nfd_taichi.atomic_io import atomic_write_json
 from nfd_taichi.planning import PLANNERS, PlannerConfig, config_for_model, run_episode
 from nfd_taichi.tasks import GOAL_HALF_SIZE, TASKS
 
@@ -164,13 +162,8 @@ def main(argv: list[str] | None = None) -> int:
             "mean_final_success": float(np.mean([r["pushes"][-1]["success"] for r in episodes])),
             "episodes": episodes,
         }
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(summary, f, indent=1)
-        os.replace(tmp, path)
-        print(f"wrote {path}")
+        atomic_write_json(args.json, summary)
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -18,12 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from ..atomic_io import atomic_write_json
 
 MODELS = ("nfd", "dvf", "dvf_improved")
 LABELS = {"nfd": "NFD (ours)", "dvf": "DVF", "dvf_improved": "DVF-improved"}
@@ -105,14 +106,6 @@ def identity_baseline(dataset, val_rows: np.ndarray, val) -> dict[str, float]:
     return {"single_mse": single, "seq_mse": total / count}
 
 
-def _write_json_atomic(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
-
-
 def format_table(results: dict, sizes: list[int], models: list[str]) -> str:
     """Markdown table: one row per model, single/sequential MSE per training-set size."""
     head = "| model | " + " | ".join(f"single @{s} | seq @{s}" for s in sizes) + " |"
@@ -175,7 +168,7 @@ def main(args: argparse.Namespace) -> int:
         res["identity"] = identity_baseline(ds, val_idx, val)
         print(json.dumps(res, indent=1))
         if args.out:
-            _write_json_atomic(res, Path(args.out))
+            atomic_write_json(args.out, res)
         return 0
     settings = {
         "data": os.path.abspath(args.data),
@@ -223,7 +216,7 @@ def main(args: argparse.Namespace) -> int:
             results[key] = res
             print(key, json.dumps(res), flush=True)
             if out is not None:
-                _write_json_atomic({"settings": settings, "results": results}, out)
+                atomic_write_json(out, {"settings": settings, "results": results})
     print(format_table(results, args.sizes, args.models))
     return 0
 

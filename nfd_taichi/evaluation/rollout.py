@@ -16,10 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ..atomic_io import atomic_write_text
 
 # (task, obstacle) settings; split/spread use the planners given by --other-planners
 SETTINGS = {
@@ -93,13 +94,6 @@ def append_trial(path: Path, record: dict) -> None:
         os.fsync(f.fileno())
 
 
-def write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def summarize(records: list[dict]) -> list[dict]:
     """One row per (setting, planner, budget): means over trials of the last push's metrics."""
     groups: dict[tuple, list[dict]] = {}
@@ -149,8 +143,8 @@ def markdown_table(rows: list[dict]) -> str:
 
 def write_summary(out: Path, records: list[dict]) -> list[dict]:
     rows = summarize(records)
-    write_atomic(out / "summary.json", json.dumps(rows, indent=1))
-    write_atomic(out / "table.md", markdown_table(rows))
+    atomic_write_text(out / "summary.json", json.dumps(rows, indent=1))
+    atomic_write_text(out / "table.md", markdown_table(rows))
     return rows
 
 
@@ -227,7 +221,7 @@ def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
                 append_trial(path, rec)
                 records.append(rec)
                 print(f"{key}: normalized cost {rec['normalized_cost']:.4f}", flush=True)
-                write_atomic(out / "sweep.md", sweep_table(records))
+                atomic_write_text(out / "sweep.md", sweep_table(records))
     print(sweep_table(records))
     return 0
 
