@@ -13,3 +13,15 @@ def taichi_runtime():
 
     ensure_taichi()
     yield
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    """One intra-op thread: on a shared 2-core machine two threads stall each other (measured
+    4x slower for the U-Net's forward+backward)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -20,15 +20,6 @@ GRID = Grid()
 GOAL = {"center": (0.58, 0.08), "half_size": (0.06, 0.06)}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """One intra-op thread: on a shared 2-core machine 2 threads spin against each other."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def model():
     """The shipped checkpoint; before it exists, a seeded randomly initialised NFDModel."""

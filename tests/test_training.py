@@ -20,15 +20,6 @@ from nfd_taichi.training import (
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Two OpenMP threads on a loaded 2-core machine stall each other: use one here."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """A real pybullet dataset on a 32² grid: 8 cubes, short pushes (~85 transitions, ~5 s)."""
