@@ -122,6 +122,21 @@ def config_for_model(model, **kwargs) -> PlannerConfig:
     )
 
 
+def env_for_model(model, **config):
+    """A ``PileEnv`` on the model's grid with the pusher the model renders (so plans execute
+    with the blade they were planned for); ``config`` sets the other ``EnvConfig`` fields."""
+    from .sim.env import EnvConfig, PileEnv  # local: planning itself never needs pybullet
+
+    return PileEnv(
+        EnvConfig(
+            grid=model.grid,
+            pusher_length=model.pusher_length,
+            pusher_thickness=model.pusher_thickness,
+            **config,
+        )
+    )
+
+
 def curve_basis(cfg: PlannerConfig) -> CurveBasis:
     degree = 1 if cfg.planner in ("rs", "opt") else cfg.degree
     return bezier_basis(degree, cfg.num_points)

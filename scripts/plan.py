@@ -16,7 +16,13 @@ import sys
 from pathlib import Path
 
 from nfd_taichi.atomic_io import atomic_write_json
-from nfd_taichi.planning import PLANNERS, PlannerConfig, config_for_model, run_episode
+from nfd_taichi.planning import (
+    PLANNERS,
+    PlannerConfig,
+    config_for_model,
+    env_for_model,
+    run_episode,
+)
 from nfd_taichi.tasks import GOAL_HALF_SIZE, TASKS
 
 
@@ -73,7 +79,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from nfd_taichi.episode_media import save_episode_figure, save_episode_gif
     from nfd_taichi.model import NFDModel
-    from nfd_taichi.sim.env import EnvConfig, PileEnv
     from nfd_taichi.tasks import Task, check_goal
 
     if args.num_objects is None:
@@ -109,15 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                 check_goal({"center": tuple(c), "half_size": (h, h)}, model.grid) for c in args.goal
             ]
             Task(args.task, model.grid, goals)  # right number of zones for the task
-        env = PileEnv(
-            EnvConfig(
-                grid=model.grid,
-                objects=args.objects,
-                num_objects=args.num_objects,
-                pusher_length=model.pusher_length,
-                pusher_thickness=model.pusher_thickness,
-            )
-        )
+        env = env_for_model(model, objects=args.objects, num_objects=args.num_objects)
     except ValueError as e:
         return fail(str(e))
 

@@ -235,7 +235,7 @@ def main(args: argparse.Namespace) -> int:
     if bad:
         print(f"--settings: unknown {bad}; choose from {list(SETTINGS)}", file=sys.stderr)
         return 2
-    from ..planning import PLANNERS, config_for_model, run_episode
+    from ..planning import PLANNERS, config_for_model, env_for_model, run_episode
 
     gather_planners = [p for p in args.planners.split(",") if p]
     other_planners = [p for p in args.other_planners.split(",") if p]
@@ -252,7 +252,6 @@ def main(args: argparse.Namespace) -> int:
     import torch
 
     from ..model import NFDModel
-    from ..sim.env import EnvConfig, PileEnv
 
     torch.set_num_threads(max(1, args.threads))
 
@@ -264,14 +263,7 @@ def main(args: argparse.Namespace) -> int:
     for p in model.parameters():
         p.requires_grad_(False)
     done = {r["key"] for r in records}
-    env = PileEnv(
-        EnvConfig(
-            grid=model.grid,
-            num_objects=args.num_objects,
-            pusher_length=model.pusher_length,
-            pusher_thickness=model.pusher_thickness,
-        )
-    )
+    env = env_for_model(model, num_objects=args.num_objects)
     if args.sweep_samples:
         code = run_sample_sweep(args, model, env, gather_planners, out)
         env.close()
