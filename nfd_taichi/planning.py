@@ -143,20 +143,25 @@ def curve_basis(cfg: PlannerConfig) -> CurveBasis:
 
 
 def _push_directions(task: Task, mass_xy: torch.Tensor, centroid: torch.Tensor, g: torch.Generator):
-    """Unit directions ``[N, 2]``: towards a goal (gather/split) or away from the pile's centre
-    (spread), with angular noise; a fifth of them uniform."""
+    """Unit directions ``[N, 2]`` and reach ``[N]`` (m, NaN where there is no aim): towards a
+    goal centre (gather/split) or away from the pile's centre (spread), with angular noise; a
+    fifth of them uniform."""
     n = mass_xy.shape[0]
     if task.goals:
         centers = torch.tensor([goal["center"] for goal in task.goals], dtype=mass_xy.dtype)
         pick = torch.randint(len(task.goals), (n,), generator=g)
         aim = centers[pick] - mass_xy
+        reach = aim.norm(dim=-1)
     else:
         aim = mass_xy - centroid
+        reach = torch.full((n,), math.nan, dtype=mass_xy.dtype)
     base = torch.atan2(aim[:, 1], aim[:, 0])
     noise = 0.5 * torch.randn(n, generator=g, dtype=mass_xy.dtype)
     uniform = torch.rand(n, generator=g, dtype=mass_xy.dtype) * 2 * math.pi
-    angle = torch.where(torch.rand(n, generator=g) < 0.2, uniform, base + noise)
-    return torch.stack([angle.cos(), angle.sin()], -1)
+    random_dir = torch.rand(n, generator=g) < 0.2
+    angle = torch.where(random_dir, uniform, base + noise)
+    reach = torch.where(random_dir, torch.full_like(reach, math.nan), reach)
+    return torch.stack([angle.cos(), angle.sin()], -1), reach
 
 
 def initial_controls(
@@ -183,11 +188,19 @@ def initial_controls(
     if w.sum() <= 1e-6:  # nothing left to move: push anywhere
         idx = torch.randint(len(w), (n,), generator=g)
     else:
-        idx = torch.multinomial(w, n, replacement=True, generator=g)
+        # half the draws ∝ mass × (1 + EDF) (far mass first), half ∝ the movable mass itself,
+        # so mass just outside a goal is drawn too while far stragglers dominate the weights
+        near = (w > 0).double() * s2.double().flatten()
+        idx = torch.cat(
+            [
+                torch.multinomial(w, n - n // 2, replacement=True, generator=g),
+                torch.multinomial(near, n // 2, replacement=True, generator=g),
+            ]
+        )
     sd = s2.double().flatten()
     centroid = (xy * sd[:, None]).sum(0) / sd.sum() if sd.sum() > 1e-6 else xy.mean(0)
     mass = xy[idx] + (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * grid.resolution
-    d = _push_directions(task, mass, centroid, g)
+    d, reach = _push_directions(task, mass, centroid, g)
     backs = 0.01 * torch.arange(1, 9, dtype=torch.float64)
     starts = mass[:, None] - backs[None, :, None] * d[:, None]  # [N, 8, 2]
     yaw = torch.atan2(d[:, 1], d[:, 0])[:, None, None].expand(n, len(backs), 1)
@@ -195,9 +208,17 @@ def initial_controls(
         on_mass = (model.render(torch.cat([starts, yaw], -1).float()) * s2).sum((-2, -1))
     first_clear = torch.argmax((on_mass <= FEASIBLE_OVERLAP).int(), dim=1)
     start = starts[torch.arange(n), first_clear]
-    length = cfg.min_length + (cfg.max_length - cfg.min_length) * torch.rand(
-        n, 1, generator=g, dtype=torch.float64
+    # aimed draws end the blade near the goal centre (0.7–1.1 × the way there); the others
+    # take a uniform length in range
+    uniform = cfg.min_length + (cfg.max_length - cfg.min_length) * torch.rand(
+        n, generator=g, dtype=torch.float64
     )
+    aimed = backs[first_clear] + reach * (
+        0.7 + 0.4 * torch.rand(n, generator=g, dtype=torch.float64)
+    )
+    length = torch.where(reach.isnan(), uniform, aimed).clamp(cfg.min_length, cfg.max_length)[
+        :, None
+    ]
     end = start + length * d
     m = 2 if cfg.planner in ("rs", "opt") else cfg.degree + 1
     u = torch.linspace(0, 1, m, dtype=torch.float64)[None, :, None]

@@ -38,6 +38,10 @@ class Weights:
     alpha3: float = 1.0
     alpha4: float = 2.0
     spread_cells: tuple[int, int] = (4, 4)
+    # Plan against goal zones shrunk by this much (m) on every side: success counts object
+    # centres, and mass in the zone's outer band may belong to an object whose centre is
+    # outside, so the planner aims mass at least one object size (1 cm cubes) inside.
+    goal_inset: float = 0.01
     # Score s_T rescaled to the start's mass: the learned model's mass drift (an early
     # checkpoint gained or lost up to 40 % in one push) otherwise outweighs where mass goes,
     # and pushing mass out of the field would look like progress.
@@ -80,8 +84,19 @@ class Task:
             self.goal_masks = torch.stack(
                 [self.grid.box_mask(g["center"], g["half_size"]) for g in self.goals]
             )
+            inset = self.weights.goal_inset
+            self.plan_goal_masks = torch.stack(
+                [
+                    self.grid.box_mask(g["center"], [max(h - inset, 0.0) for h in g["half_size"]])
+                    for g in self.goals
+                ]
+            )
+            # a zone too small to shrink keeps its own mask
+            small = ~self.plan_goal_masks.flatten(1).any(1)
+            self.plan_goal_masks[small] = self.goal_masks[small]
         else:
             self.goal_masks = torch.zeros((0, *self.grid.shape), dtype=torch.bool)
+            self.plan_goal_masks = self.goal_masks
         if self.obstacle_mask is not None:
             self.obstacle_mask = _as_mask(self.obstacle_mask, self.grid, "obstacle_mask")
             if not self.obstacle_mask.any():
@@ -106,12 +121,12 @@ class Task:
     # ---- objective -----------------------------------------------------------------------
 
     def terminal_cost(self, s: torch.Tensor) -> torch.Tensor:
-        """ℓ_task of fields ``[..., H, W]`` → ``[...]``."""
+        """ℓ_task of fields ``[..., H, W]`` → ``[...]``, against the inset planning goals."""
         w = self.weights
         if self.kind == "gather":
-            return costs.gather_cost(s, self.goal_masks[0], self.grid, w.alpha1, w.alpha2)
+            return costs.gather_cost(s, self.plan_goal_masks[0], self.grid, w.alpha1, w.alpha2)
         if self.kind == "split":
-            return costs.split_cost(s, self.goal_masks, self.grid)
+            return costs.split_cost(s, self.plan_goal_masks, self.grid)
         return costs.spread_cost(s, self.grid, w.spread_cells)
 
     def plan_cost(
@@ -144,12 +159,12 @@ class Task:
         return costs.obstacle_cost(pusher_fields, o).sum(1)
 
     def seed_weights(self, s: torch.Tensor) -> torch.Tensor:
-        """Where mass still has to move, ``[H, W]``: mass × (1 + EDF) outside the goals (none
-        inside them) for gather/split, the mass itself for spread. Planners draw pushes here."""
+        """Where mass still has to move, ``[H, W]``: mass × (1 + EDF) outside the inset goals
+        (none inside them) for gather/split, the mass itself for spread. Planners draw pushes here."""
         s = s.detach().clamp(min=0)
         if self.kind == "spread":
             return s
-        edf, inside = costs.goal_distance_pixels(self.goal_masks, self.grid, s.dtype)
+        edf, inside = costs.goal_distance_pixels(self.plan_goal_masks, self.grid, s.dtype)
         w = s * (1.0 + edf) * (1.0 - inside)
         return w if float(w.sum()) > 1e-6 else s
 

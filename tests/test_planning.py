@@ -48,10 +48,15 @@ def test_gather_plan_cost_matches_scipy_reference():
     task = Task("gather", GRID, [GOAL], obstacle)
     goal = GRID.box_mask(GOAL["center"], GOAL["half_size"]).numpy()
     edf = distance_transform_edt(~goal)
+    # the planner scores s_T against the goal shrunk by weights.goal_inset on every side
+    inset = [h - task.weights.goal_inset for h in GOAL["half_size"]]
+    plan_goal = GRID.box_mask(GOAL["center"], inset).numpy()
+    assert 0 < plan_goal.sum() < goal.sum() and not (plan_goal & ~goal).any()
+    plan_edf = distance_transform_edt(~plan_goal)
     o = obstacle.numpy()
     sn, rn = s.numpy(), r.numpy()
     ref = (
-        (sn[:, -1] * (edf - 2.0 * goal)).sum((-2, -1))
+        (sn[:, -1] * (plan_edf - 2.0 * plan_goal)).sum((-2, -1))
         + 1.0 * (sn * o).sum((-3, -2, -1))
         + 2.0 * (rn * o).sum((-3, -2, -1))
     )
@@ -153,6 +158,12 @@ def test_seed_weights_skip_mass_already_in_goal():
     s = blob() + GRID.box_mask(GOAL["center"], (0.02, 0.02)).float()
     w = task.seed_weights(s)
     assert float(w[GRID.box_mask(GOAL["center"], GOAL["half_size"])].sum()) == 0
+    # mass in the zone's outer band (centres of objects there may lie outside) is still drawn
+    band = GRID.box_mask(GOAL["center"], GOAL["half_size"]) & ~GRID.box_mask(
+        GOAL["center"], [h - task.weights.goal_inset for h in GOAL["half_size"]]
+    )
+    w_band = task.seed_weights(s + band.float())
+    assert float(w_band[band].min()) > 0
     assert float(w[blob() > 0].min()) > 0
     assert torch.equal(Task("spread", GRID, []).seed_weights(s), s)
 
