@@ -164,6 +164,23 @@ class NFDModel(nn.Module):
             out.append(s)
         return torch.stack(out, 1)
 
+    def drift(self, s0: torch.Tensor, steps: int) -> torch.Tensor:
+        """The change ``[B, steps, H, W]`` the model predicts with no pusher in the field:
+        ``ŝ_t − s0`` rolled out from ``s0 [B, H, W]`` with empty pusher fields.
+
+        In reality nothing moves without contact, so this is the model's own drift (blurring
+        and mass creep that accumulate over a rollout); planners subtract it from rollouts.
+        """
+        self._check_state(s0, "s0")
+        if int(steps) != steps or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps}")
+        empty = torch.zeros_like(s0)
+        s, out = s0, []
+        for _ in range(int(steps)):
+            s = self(s, empty, empty)
+            out.append(s - s0)
+        return torch.stack(out, 1)
+
     # -- cost accounting -----------------------------------------------------------------
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -8,13 +8,16 @@ Planners (paper §3.4, Tables 2 and 4):
 
 All planners draw ``samples`` random pushes that start behind mass (a pixel drawn where mass
 still has to move, the start backed off from it against the direction towards the goal onto
-bare table), so that the pusher touches the pile and the gradient is rarely zero. ``opt``/``curve`` then refine the ``refine`` best of
-those (all of them when ``refine >= samples``, as in the paper) for ``iters`` Adam steps on
-the objective of ``Task.plan_cost`` through ``model.rollout``. After every step the control
-points are projected back into the workspace (so the curve, inside their convex hull, is
-too) and the push length into ``[min_length, max_length]``. The best sample seen over all
-iterations is returned, preferring pushes whose blade never overlaps an obstacle, is
-lowered in on bare table, and meets mass that is still outside the goals.
+bare table), so that the pusher touches the pile and the gradient is rarely zero.
+``opt``/``curve`` then refine the ``refine`` best of those (all of them when
+``refine >= samples``, as in the paper) for ``iters`` Adam steps on the objective of
+``Task.plan_cost`` through ``model.rollout``, less the model's drift (its rollout with no
+pusher, ``NFDModel.drift``: nothing moves without contact, so that change is model error, and
+late in an episode it outweighs the effect of pushing a few stragglers). After every step the
+control points are projected back into the workspace (so the curve, inside their convex hull,
+is too) and the push length into ``[min_length, max_length]``. The best sample seen over all
+iterations is returned, preferring pushes whose blade never overlaps an obstacle, is lowered
+in on bare table, and meets mass that is still outside the goals.
 """
 
 from __future__ import annotations
@@ -55,6 +58,10 @@ class PlannerConfig:
     degree: int = 3
     chunk: int = 64
     seed: int = 0
+    # subtract the model's no-pusher drift (``NFDModel.drift``) from every rollout: over a
+    # 12-step push it changes the field by ~10 pixels of mass even where nothing is touched,
+    # which otherwise outweighs the effect of pushing a few stragglers
+    drift_correction: bool = True
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -245,8 +252,18 @@ def project(
         return torch.maximum(torch.minimum(ctrl, hi), lo)
 
 
-def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task, movable: torch.Tensor):
+def _evaluate(
+    model,
+    s0: torch.Tensor,
+    poses: torch.Tensor,
+    task: Task,
+    movable: torch.Tensor,
+    drift: torch.Tensor | None = None,
+):
     """Plan cost ``[B]`` of poses ``[B, T+1, 3]`` and its selection key ``[B]`` (float64).
+
+    ``drift [1, T, H, W]`` (the model's change without a pusher) is subtracted from the
+    predicted fields before scoring.
 
     The key puts last the pushes that break a constraint — the blade over an obstacle at any
     waypoint, or lowered in onto mass (training pushes always start on bare table) — and
@@ -255,6 +272,8 @@ def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task, movable:
     model's error (an early checkpoint created mass inside the goal under an empty push).
     """
     fields = model.rollout(s0.expand(poses.shape[0], *s0.shape[-2:]), poses)
+    if drift is not None:
+        fields = fields - drift
     pusher = model.render(poses)
     cost = task.plan_cost(fields, pusher, s0)
     violation = task.pusher_overlap(pusher) + (pusher[:, 0] * s0).sum((-2, -1))
@@ -267,10 +286,10 @@ def _evaluate(model, s0: torch.Tensor, poses: torch.Tensor, task: Task, movable:
     return cost, key
 
 
-def _evaluate_chunked(model, s0, poses, task, movable, chunk):
+def _evaluate_chunked(model, s0, poses, task, movable, drift, chunk):
     with torch.no_grad():
         parts = [
-            _evaluate(model, s0, poses[i : i + chunk], task, movable)
+            _evaluate(model, s0, poses[i : i + chunk], task, movable, drift)
             for i in range(0, len(poses), chunk)
         ]
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
@@ -292,7 +311,13 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     basis = curve_basis(cfg)
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
-    cost, key = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, movable, cfg.chunk)
+    drift = None
+    if cfg.drift_correction:
+        with torch.no_grad():
+            drift = model.drift(s0[None], cfg.num_points - 1)
+    cost, key = _evaluate_chunked(
+        model, s0[None], basis.poses(ctrl), task, movable, drift, cfg.chunk
+    )
     initial_cost = float(cost[torch.argmin(key)])
     best_key, best_ctrl, best_cost = key.min(), ctrl[torch.argmin(key)], initial_cost
     history = []
@@ -301,7 +326,7 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
         x = ctrl[keep].clone().requires_grad_(True)
         opt = torch.optim.Adam([x], lr=cfg.lr)
         for it in range(cfg.iters + 1):
-            c, k = _evaluate(model, s0[None], basis.poses(x), task, movable)
+            c, k = _evaluate(model, s0[None], basis.poses(x), task, movable, drift)
             i = torch.argmin(k)
             if k[i] < best_key:
                 best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i].detach())

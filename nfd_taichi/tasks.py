@@ -42,9 +42,10 @@ class Weights:
     # centres, and mass in the zone's outer band may belong to an object whose centre is
     # outside, so the planner aims mass at least one object size (1 cm cubes) inside.
     goal_inset: float = 0.01
-    # Score s_T rescaled to the start's mass: the learned model's mass drift (an early
-    # checkpoint gained or lost up to 40 % in one push) otherwise outweighs where mass goes,
-    # and pushing mass out of the field would look like progress.
+    # Score s_T against the start's mass: mass the model creates is scaled away, and mass it
+    # loses is charged at ``lost_mass_price`` — otherwise the learned model's mass errors
+    # outweigh where mass goes, and mass that vanishes at the workspace edge (the model never
+    # saw objects leave) would look like progress.
     conserve_mass: bool = True
 
 
@@ -138,18 +139,37 @@ class Task:
         """Eq. 2 of predicted fields ``[B, T, H, W]`` and pusher fields ``[B, T+1, H, W]`` → ``[B]``.
 
         With ``s0`` (the observed start field) and ``weights.conserve_mass``, the task term
-        scores ``s_T · Σs0 / Σs_T``."""
+        scores ``s_T`` scaled down to ``Σs0`` where the model created mass, and adds
+        ``lost_mass_price(s0) · (Σs0 − Σs_T)`` where it lost mass."""
         s_T = fields[:, -1]
+        lost_cost = 0.0
         if s0 is not None and self.weights.conserve_mass:
-            mass = s_T.sum((-2, -1), keepdim=True).clamp(min=1e-6)
-            s_T = s_T * (s0.sum((-2, -1), keepdim=True).to(s_T.dtype) / mass)
-        cost = self.terminal_cost(s_T)
+            m0 = s0.sum().to(s_T.dtype)
+            mass = s_T.sum((-2, -1))
+            s_T = s_T * (m0 / torch.maximum(mass, m0))[:, None, None]
+            lost_cost = self.lost_mass_price(s0) * (m0 - mass).clamp(min=0)
+        cost = self.terminal_cost(s_T) + lost_cost
         if self.obstacle_mask is not None:
             o = self.obstacle_mask.to(fields.dtype)
             cost = cost + self.weights.alpha3 * costs.obstacle_cost(fields, o).sum(1)
             if pusher_fields is not None:
                 cost = cost + self.weights.alpha4 * costs.obstacle_cost(pusher_fields, o).sum(1)
         return cost
+
+    def lost_mass_price(self, s0: torch.Tensor) -> float:
+        """The largest marginal task cost ∂ℓ_task/∂s over the pixels holding mass in ``s0``
+        (≥ 0): charged per unit of mass a prediction loses, so that no loss of mass can look
+        like progress (for gather, α1 × the EDF of the farthest mass)."""
+        cached = getattr(self, "_price_of", None)
+        if cached is not None and cached[0] is s0 and cached[1] == s0._version:
+            return cached[2]  # planners score many batches against one observed field
+        with torch.enable_grad():
+            s = s0.detach().to(torch.float64).clamp(min=0).requires_grad_(True)
+            (grad,) = torch.autograd.grad(self.terminal_cost(s[None]).sum(), s)
+        held = s0.detach() > 1e-3
+        price = max(float(grad[held].max()), 0.0) if bool(held.any()) else 0.0
+        self._price_of = (s0, s0._version, price)
+        return price
 
     def pusher_overlap(self, pusher_fields: torch.Tensor) -> torch.Tensor:
         """⟨O, r(x_i)⟩ summed over waypoints ``[B, T+1, H, W]`` → ``[B]`` (0 without obstacles)."""

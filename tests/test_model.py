@@ -66,6 +66,22 @@ def test_step_and_rollout_match_forward_on_the_reference_rendering():
         torch.testing.assert_close(model.rollout(s, poses), torch.stack([s1, s2], 1))
 
 
+def test_drift_is_the_rollout_with_empty_pusher_fields():
+    torch.manual_seed(2)
+    model = NFDModel().eval()
+    s = _fields(2, model.grid)
+    zero = torch.zeros_like(s)
+    with torch.no_grad():
+        d = model.drift(s, 3)
+        s1 = model(s, zero, zero)
+        s3 = model(model(s1, zero, zero), zero, zero)
+    assert d.shape == (2, 3, *model.grid.shape)
+    torch.testing.assert_close(d[:, 0], s1 - s)
+    torch.testing.assert_close(d[:, 2], s3 - s)
+    with pytest.raises(ValueError, match="steps"):
+        model.drift(s, 0)
+
+
 @pytest.mark.parametrize("shift", [(4, 0), (0, 8), (-4, 4)])
 def test_translation_equivariance(shift):
     """Shift field and poses by whole pixels (multiples of the net's total stride 4)."""

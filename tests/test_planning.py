@@ -1,8 +1,11 @@
+import math
+
 import numpy as np
 import pytest
 import torch
 from scipy.ndimage import distance_transform_edt
 
+from nfd_taichi.costs import goal_distance_pixels
 from nfd_taichi.grid import Grid
 from nfd_taichi.model import DEFAULT_CHECKPOINT, NFDModel
 from nfd_taichi.planning import (
@@ -82,16 +85,37 @@ def test_plan_cost_gradcheck_float64(kind):
     assert torch.autograd.gradcheck(lambda a, b: task.plan_cost(a, b, s0), (s, r), fast_mode=True)
 
 
-def test_conserve_mass_scores_where_mass_goes_not_how_much():
+def test_conserve_mass_scales_created_mass_away_and_charges_lost_mass():
     task = Task("gather", GRID, [GOAL])
     s0 = blob()
     moved = blob((0.52, 0.02))[None, None]
     with_s0 = task.plan_cost(torch.cat([moved, 1.5 * moved]), None, s0)
-    torch.testing.assert_close(with_s0[0], with_s0[1])
-    rescaled = moved[0, 0] * s0.sum() / moved.sum()
-    torch.testing.assert_close(with_s0[0], task.terminal_cost(rescaled))
+    torch.testing.assert_close(with_s0[0], with_s0[1])  # created mass is scaled away
     raw = task.plan_cost(torch.cat([moved, 1.5 * moved]), None)
     torch.testing.assert_close(raw[1], 1.5 * raw[0])
+    # lost mass is charged at the EDF of the farthest mass: losing the far blob is no gain
+    far, near = blob((0.36, -0.15), 0.02), blob((0.52, 0.02), 0.02)
+    start = far + near
+    price = task.lost_mass_price(start)
+    edf, _ = goal_distance_pixels(task.plan_goal_masks, GRID, torch.float64)
+    assert price == pytest.approx(float(edf[far > 0].max()))
+    kept = task.plan_cost(start[None, None], None, start)
+    lost = task.plan_cost(near[None, None], None, start)
+    assert float(lost) >= float(kept)
+    missing = float(start.sum() - near.sum())
+    torch.testing.assert_close(lost, task.terminal_cost(near[None]) + price * missing)
+
+
+@pytest.mark.parametrize("kind", ["split", "spread"])
+def test_lost_mass_never_looks_like_progress(kind):
+    goals = {"split": [GOAL, {"center": (0.42, -0.12), "half_size": (0.05, 0.05)}], "spread": []}
+    task = Task(kind, GRID, goals[kind])
+    start = blob((0.36, 0.1), 0.02) + blob((0.52, 0.02), 0.03)
+    for keep in (blob((0.52, 0.02), 0.03), blob((0.36, 0.1), 0.02), 0.5 * start):
+        assert (
+            float(task.plan_cost(keep[None, None], None, start))
+            >= float(task.plan_cost(start[None, None], None, start)) - 1e-6
+        )
 
 
 def test_task_validation():
@@ -176,11 +200,10 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     plan = plan_push(model, s, task, cfg)
     assert plan.predicted_cost < plan.initial_cost
     assert all(b <= a for a, b in zip(plan.history, plan.history[1:], strict=False))
-    # the returned cost is the model's prediction for the returned waypoints
+    # the returned cost is the model's prediction for the returned waypoints, less its drift
     with torch.no_grad():
-        again = task.plan_cost(
-            model.rollout(s[None], plan.waypoints[None]), model.render(plan.waypoints[None]), s
-        )
+        fields = model.rollout(s[None], plan.waypoints[None]) - model.drift(s[None], 12)
+        again = task.plan_cost(fields, model.render(plan.waypoints[None]), s)
     assert abs(float(again) - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
     w = plan.waypoints
     assert GRID.contains(w[:, :2], margin=model.pusher_length / 2).all()
@@ -191,6 +214,19 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
         assert torch.allclose(
             torch.nn.functional.cosine_similarity(step, normal), torch.ones(12), atol=1e-4
         )
+
+
+def test_drift_correction_scores_a_push_that_touches_nothing_as_no_change(model):
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    far = torch.tensor([[[0.33, 0.17 - 0.01 * i, -math.pi / 2] for i in range(13)]])
+    with torch.no_grad():
+        raw = model.rollout(s[None], far)
+        corrected = raw - model.drift(s[None], 12)
+        still = task.plan_cost(s[None, None], None, s)
+        err_raw = abs(float(task.plan_cost(raw, None, s) - still))
+        err_corrected = abs(float(task.plan_cost(corrected, None, s) - still))
+    assert err_corrected <= 0.5 * err_raw  # removes at least half of the spurious change
 
 
 def test_same_seed_same_plan(model):

@@ -201,7 +201,9 @@ def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
                 with torch.no_grad():
                     s0 = torch.from_numpy(obs)[None]
                     predicted = model.rollout(s0, plan.waypoints[None])[0, -1]
-                    if task.weights.conserve_mass:  # scored as the planner scores it
+                    if cfg.drift_correction:  # scored as the planner scores it
+                        predicted = predicted - model.drift(s0, cfg.num_points - 1)[0, -1]
+                    if task.weights.conserve_mass:
                         predicted = predicted * s0.sum() / predicted.sum().clamp(min=1e-6)
                 obs, _, _, _, info = env.step(plan.waypoints.numpy())
                 rec = {
