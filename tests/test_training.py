@@ -212,15 +212,23 @@ def test_sequential_mse_matches_a_plain_loop(tiny_data):
     torch.manual_seed(0)
     model = NFDModel(ds.grid, ModelConfig(channels=(4, 8, 8))).eval()
     got = sequential_mse(model, ds, va, max_batch=2)
-    total, count = 0.0, 0
+    total, corrected, drift_l1, count = 0.0, 0.0, 0.0, 0
+    empty = torch.zeros(1, *ds.grid.shape)
     with torch.no_grad():
         for push in ds.pushes(va):
-            s = torch.from_numpy(ds.s_t[push[:1]])
+            s0 = torch.from_numpy(ds.s_t[push[:1]])
+            s, null = s0, s0
             for row in push:  # feed each prediction back by hand
                 s = model.step(s, torch.from_numpy(ds.x_t[[row]]), torch.from_numpy(ds.x_t1[[row]]))
-                total += float(((s[0] - torch.from_numpy(ds.s_t1[row])) ** 2).sum())
+                null = model(null, empty, empty)  # the same rollout with no pusher
+                target = torch.from_numpy(ds.s_t1[row])
+                total += float(((s[0] - target) ** 2).sum())
+                corrected += float(((s[0] - (null[0] - s0[0]) - target) ** 2).sum())
                 count += s[0].numel()
+            drift_l1 += float((null - s0).abs().sum())
     assert got["seq_mse"] == pytest.approx(total / count, rel=1e-5)
+    assert got["seq_mse_drift_corrected"] == pytest.approx(corrected / count, rel=1e-5)
+    assert got["drift_l1"] == pytest.approx(drift_l1 / got["pushes"], rel=1e-5)
     assert got["pushes"] == len(ds.pushes(va)) and got["fields"] == len(va)
     ident = identity_baseline(ds, va, load_transitions(ds, va))
     assert ident["seq_mse"] > 0 and ident["single_mse"] > 0

@@ -35,7 +35,9 @@ def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> di
     """Roll out every push among ``rows`` from its first field; MSE over all predicted fields.
 
     Returns ``{"seq_mse", "final_mse", "pushes", "fields"}`` (``final_mse``: last field of
-    each push only).
+    each push only). For models with ``drift`` (NFD) also: ``seq_mse_drift_corrected`` (the
+    no-pusher rollout subtracted, as the planner does), ``drift_l1`` (mean Σ|drift| at the
+    last step) and ``change_l1`` (mean Σ|s_T − s_0| of the simulated pushes), in pixels of mass.
     """
     model.eval()
     pushes = dataset.pushes(rows)
@@ -46,6 +48,8 @@ def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> di
         by_len.setdefault(len(p), []).append(p)
     s_t, s_t1, x_t, x_t1 = dataset.s_t, dataset.s_t1, dataset.x_t, dataset.x_t1
     total, count, final, n_push = 0.0, 0, 0.0, 0
+    has_drift = hasattr(model, "drift")
+    corrected, drift_l1, change_l1 = 0.0, 0.0, 0.0
     for _, group in sorted(by_len.items()):
         for a in range(0, len(group), max_batch):
             idx = np.stack(group[a : a + max_batch])  # [B, T] rows in step order
@@ -58,12 +62,24 @@ def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> di
             count += err.numel()
             final += float(err[:, -1].mean((-1, -2)).sum())
             n_push += len(idx)
-    return {
+            if has_drift:
+                drift = model.drift(s0, idx.shape[1])
+                corrected += float(((pred - drift - target) ** 2).sum())
+                drift_l1 += float(drift[:, -1].abs().sum())
+                change_l1 += float((target[:, -1] - s0).abs().sum())
+    out = {
         "seq_mse": total / count,
         "final_mse": final / n_push,
         "pushes": n_push,
         "fields": count // (s0.shape[-1] * s0.shape[-2]),
     }
+    if has_drift:
+        out.update(
+            seq_mse_drift_corrected=corrected / count,
+            drift_l1=drift_l1 / n_push,
+            change_l1=change_l1 / n_push,
+        )
+    return out
 
 
 def build_model(name: str, dataset, channels=(6, 12, 24), head: str = "gated"):
