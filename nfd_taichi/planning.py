@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -62,6 +62,10 @@ class PlannerConfig:
     # 12-step push it changes the field by ~10 pixels of mass even where nothing is touched,
     # which otherwise outweighs the effect of pushing a few stragglers
     drift_correction: bool = True
+    # a second group of short pushes with this many waypoints at the same spacing (0: off),
+    # scoring samples // 2 draws and refining refine // 2 of them: nudges for objects just
+    # outside a goal, in the training pushes' range (6-20 cm) unlike shorter waypoint spacing
+    short_points: int = 0
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -78,11 +82,33 @@ class PlannerConfig:
             )
         if self.num_points < 2:
             raise ValueError(f"a push needs at least 2 waypoints, got num_points={self.num_points}")
+        if int(self.short_points) != self.short_points or not (
+            self.short_points == 0 or 2 <= self.short_points < self.num_points
+        ):
+            raise ValueError(
+                f"PlannerConfig.short_points must be 0 or in [2, num_points), got "
+                f"{self.short_points}"
+            )
         if not (0 < self.min_length <= self.max_length) or not (self.lr > 0):
             raise ValueError(
                 "need 0 < min_length <= max_length and lr > 0, got "
                 f"{self.min_length}, {self.max_length}, {self.lr}"
             )
+
+    def short_group(self) -> PlannerConfig | None:
+        """The config of the short-push group (same spacing range, half the budget)."""
+        if not self.short_points:
+            return None
+        f = (self.short_points - 1) / (self.num_points - 1)
+        return replace(
+            self,
+            num_points=self.short_points,
+            short_points=0,
+            samples=max(1, self.samples // 2),
+            refine=max(1, self.refine // 2),
+            min_length=self.min_length * f,
+            max_length=self.max_length * f,
+        )
 
     @property
     def spacing_range(self) -> tuple[float, float]:
@@ -295,26 +321,16 @@ def _evaluate_chunked(model, s0, poses, task, movable, drift, chunk):
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
-def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
-    """Plan one push for the observed field ``[H, W]``; deterministic for ``(cfg.seed, seed)``."""
-    t0 = time.perf_counter()
-    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
-    task.grid.check_field(s0, "field")
-    if s0.dim() != 2:
-        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
-    if model.grid != task.grid:
-        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
-    g = torch.Generator().manual_seed(
-        int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
-    )
+def _search(model, s0: torch.Tensor, task: Task, cfg: PlannerConfig, drift, g: torch.Generator):
+    """Draw, score and refine one group of pushes with ``cfg.num_points`` waypoints.
+
+    Returns ``(key, control points, cost, best cost among the draws, history)``."""
     margin = model.pusher_length / 2  # as the training pushes (datagen keeps centres this far in)
     basis = curve_basis(cfg)
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
-    drift = None
-    if cfg.drift_correction:
-        with torch.no_grad():
-            drift = model.drift(s0[None], cfg.num_points - 1)
+    if drift is not None:
+        drift = drift[:, : cfg.num_points - 1]
     cost, key = _evaluate_chunked(
         model, s0[None], basis.poses(ctrl), task, movable, drift, cfg.chunk
     )
@@ -340,15 +356,40 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
             opt.step()
             with torch.no_grad():
                 x.copy_(project(x, task, cfg, basis, margin))
-    waypoints = basis.poses(best_ctrl[None])[0].detach()
+    return float(best_key), best_ctrl.detach(), best_cost, initial_cost, history
+
+
+def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
+    """Plan one push for the observed field ``[H, W]``; deterministic for ``(cfg.seed, seed)``.
+
+    With ``cfg.short_points`` a group of short pushes is searched too and the better push of
+    the two groups (by the same selection key) is returned."""
+    t0 = time.perf_counter()
+    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
+    task.grid.check_field(s0, "field")
+    if s0.dim() != 2:
+        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
+    if model.grid != task.grid:
+        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
+    g = torch.Generator().manual_seed(
+        int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
+    )
+    drift = None
+    if cfg.drift_correction:
+        with torch.no_grad():
+            drift = model.drift(s0[None], cfg.num_points - 1)
+    groups = [cfg] + ([cfg.short_group()] if cfg.short_points else [])
+    results = [(_search(model, s0, task, c, drift, g), c) for c in groups]
+    (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
+    waypoints = curve_basis(won).poses(ctrl[None])[0].detach()
     return Plan(
         waypoints=waypoints,
-        control_points=best_ctrl.detach(),
-        predicted_cost=best_cost,
+        control_points=ctrl,
+        predicted_cost=cost,
         initial_cost=initial_cost,
         history=history,
         planning_time=time.perf_counter() - t0,
-        feasible=bool(best_key < 1e8),
+        feasible=bool(key < 1e8),
     )
 
 

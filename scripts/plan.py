@@ -40,6 +40,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--refine", type=int, default=d.refine, help="best draws refined by Adam")
     p.add_argument("--iters", type=int, default=d.iters, help="Adam steps (opt, curve)")
+    p.add_argument(
+        "--short-points", type=int, default=d.short_points, help="add a short-push group (0: off)"
+    )
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--pushes", type=int, default=10, help="pushes per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -99,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             samples=args.samples,
             refine=args.refine,
             iters=args.iters,
+            short_points=args.short_points,
             seed=args.seed,
         )
         for p in model.parameters():

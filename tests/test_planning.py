@@ -229,6 +229,21 @@ def test_drift_correction_scores_a_push_that_touches_nothing_as_no_change(model)
     assert err_corrected <= 0.5 * err_raw  # removes at least half of the spurious change
 
 
+def test_short_push_group_keeps_the_spacing_and_competes_by_the_same_key(model):
+    cfg = PlannerConfig(planner="opt", samples=8, refine=4, iters=2, short_points=6, seed=1)
+    short = cfg.short_group()
+    assert (short.num_points, short.samples, short.refine, short.short_points) == (6, 4, 2, 0)
+    assert short.spacing_range == pytest.approx(cfg.spacing_range)
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    plan = plan_push(model, s, task, cfg)
+    assert len(plan.waypoints) in (6, 13)
+    long_only = plan_push(model, s, task, PlannerConfig(**{**cfg.__dict__, "short_points": 0}))
+    assert plan.predicted_cost <= long_only.predicted_cost + 1e-4  # the long group is searched too
+    with pytest.raises(ValueError, match="short_points"):
+        PlannerConfig(short_points=13)
+
+
 def test_same_seed_same_plan(model):
     s = blob()
     task = Task("gather", GRID, [GOAL])

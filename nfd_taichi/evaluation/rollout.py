@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=None, help="default: 256 rs, 128 else")
     parser.add_argument("--refine", type=int, default=d.refine)
     parser.add_argument("--iters", type=int, default=d.iters)
+    parser.add_argument(
+        "--short-points", type=int, default=d.short_points, help="short-push group (0: off)"
+    )
     parser.add_argument("--num-objects", type=int, default=50)
     parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
     parser.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
@@ -64,8 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summarize-only", action="store_true", help="just rebuild the tables")
 
 
-def run_key(setting: str, planner: str, samples: int, refine: int, iters: int, trial: int) -> str:
-    return f"{setting}/{planner}/s{samples}r{refine}i{iters}/trial{trial}"
+def run_key(setting: str, planner: str, cfg, trial: int) -> str:
+    short = f"+short{cfg.short_points}" if cfg.short_points else ""
+    return f"{setting}/{planner}/s{cfg.samples}r{cfg.refine}i{cfg.iters}{short}/trial{trial}"
 
 
 def read_trials(path: Path) -> list[dict]:
@@ -280,9 +284,10 @@ def main(args: argparse.Namespace) -> int:
                     samples=args.samples,
                     refine=args.refine,
                     iters=args.iters,
+                    short_points=args.short_points,
                     seed=trial,
                 )
-                key = run_key(setting, planner, cfg.samples, cfg.refine, cfg.iters, trial)
+                key = run_key(setting, planner, cfg, trial)
                 if key in done:
                     continue
                 budget = (
@@ -290,6 +295,8 @@ def main(args: argparse.Namespace) -> int:
                     if planner == "rs"
                     else f"{cfg.samples}/{cfg.refine}/{cfg.iters}"
                 )
+                if cfg.short_points:
+                    budget += f" + short {cfg.samples // 2}/{cfg.refine // 2}/{cfg.iters}"
                 rec = run_episode(env, model, kind, cfg, args.seed + trial, args.pushes, obstacle)
                 rec.update(
                     key=key, setting=setting, planner_name=planner, budget=budget, trial=trial
