@@ -321,14 +321,21 @@ def _evaluate_chunked(model, s0, poses, task, movable, drift, chunk):
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
-def _search(model, s0: torch.Tensor, task: Task, cfg: PlannerConfig, drift, g: torch.Generator):
+def _search(
+    model,
+    s0: torch.Tensor,
+    task: Task,
+    cfg: PlannerConfig,
+    movable: torch.Tensor,
+    drift: torch.Tensor | None,
+    g: torch.Generator,
+):
     """Draw, score and refine one group of pushes with ``cfg.num_points`` waypoints.
 
     Returns ``(key, control points, cost, best cost among the draws, history)``."""
     margin = model.pusher_length / 2  # as the training pushes (datagen keeps centres this far in)
     basis = curve_basis(cfg)
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
-    movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
     if drift is not None:
         drift = drift[:, : cfg.num_points - 1]
     cost, key = _evaluate_chunked(
@@ -378,8 +385,9 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     if cfg.drift_correction:
         with torch.no_grad():
             drift = model.drift(s0[None], cfg.num_points - 1)
+    movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)  # mass still outside the goals
     groups = [cfg] + ([cfg.short_group()] if cfg.short_points else [])
-    results = [(_search(model, s0, task, c, drift, g), c) for c in groups]
+    results = [(_search(model, s0, task, c, movable, drift, g), c) for c in groups]
     (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
     waypoints = curve_basis(won).poses(ctrl[None])[0].detach()
     return Plan(

@@ -144,10 +144,8 @@ class Task:
         s_T = fields[:, -1]
         lost_cost = 0.0
         if s0 is not None and self.weights.conserve_mass:
-            m0 = s0.sum().to(s_T.dtype)
-            mass = s_T.sum((-2, -1))
-            s_T = s_T * (m0 / torch.maximum(mass, m0))[:, None, None]
-            lost_cost = self.lost_mass_price(s0) * (m0 - mass).clamp(min=0)
+            s_T, lost = self.mass_balanced(s_T, s0)
+            lost_cost = self.lost_mass_price(s0) * lost
         cost = self.terminal_cost(s_T) + lost_cost
         if self.obstacle_mask is not None:
             o = self.obstacle_mask.to(fields.dtype)
@@ -156,20 +154,23 @@ class Task:
                 cost = cost + self.weights.alpha4 * costs.obstacle_cost(pusher_fields, o).sum(1)
         return cost
 
+    @staticmethod
+    def mass_balanced(s_T: torch.Tensor, s0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predicted fields ``[B, H, W]`` scaled down to the mass of ``s0`` where the model
+        created mass, and the mass ``[B]`` it lost (0 where it created mass)."""
+        m0 = s0.sum().to(s_T.dtype)
+        mass = s_T.sum((-2, -1))
+        return s_T * (m0 / torch.maximum(mass, m0))[:, None, None], (m0 - mass).clamp(min=0)
+
     def lost_mass_price(self, s0: torch.Tensor) -> float:
         """The largest marginal task cost ∂ℓ_task/∂s over the pixels holding mass in ``s0``
         (≥ 0): charged per unit of mass a prediction loses, so that no loss of mass can look
-        like progress (for gather, α1 × the EDF of the farthest mass)."""
-        cached = getattr(self, "_price_of", None)
-        if cached is not None and cached[0] is s0 and cached[1] == s0._version:
-            return cached[2]  # planners score many batches against one observed field
+        like progress (for gather, α1 × the EDF of the farthest mass). About 1 ms at 64²."""
         with torch.enable_grad():
             s = s0.detach().to(torch.float64).clamp(min=0).requires_grad_(True)
             (grad,) = torch.autograd.grad(self.terminal_cost(s[None]).sum(), s)
         held = s0.detach() > 1e-3
-        price = max(float(grad[held].max()), 0.0) if bool(held.any()) else 0.0
-        self._price_of = (s0, s0._version, price)
-        return price
+        return max(float(grad[held].max()), 0.0) if bool(held.any()) else 0.0
 
     def pusher_overlap(self, pusher_fields: torch.Tensor) -> torch.Tensor:
         """⟨O, r(x_i)⟩ summed over waypoints ``[B, T+1, H, W]`` → ``[B]`` (0 without obstacles)."""

@@ -208,7 +208,7 @@ def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
                     if cfg.drift_correction:  # scored as the planner scores it
                         predicted = predicted - model.drift(s0, cfg.num_points - 1)[0, -1]
                     if task.weights.conserve_mass:
-                        predicted = predicted * s0.sum() / predicted.sum().clamp(min=1e-6)
+                        predicted = task.mass_balanced(predicted[None], s0)[0][0]
                 obs, _, _, _, info = env.step(plan.waypoints.numpy())
                 rec = {
                     "key": key,
@@ -295,8 +295,8 @@ def main(args: argparse.Namespace) -> int:
                     if planner == "rs"
                     else f"{cfg.samples}/{cfg.refine}/{cfg.iters}"
                 )
-                if cfg.short_points:
-                    budget += f" + short {cfg.samples // 2}/{cfg.refine // 2}/{cfg.iters}"
+                if (short := cfg.short_group()) is not None:
+                    budget += f" + short {short.samples}/{short.refine}/{short.iters}"
                 rec = run_episode(env, model, kind, cfg, args.seed + trial, args.pushes, obstacle)
                 rec.update(
                     key=key, setting=setting, planner_name=planner, budget=budget, trial=trial
