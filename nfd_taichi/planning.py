@@ -66,6 +66,10 @@ class PlannerConfig:
     # scoring samples // 2 draws and refining refine // 2 of them: nudges for objects just
     # outside a goal, in the training pushes' range (6-20 cm) unlike shorter waypoint spacing
     short_points: int = 0
+    # how far (m) waypoints stay inside the workspace sides; None: half the blade length, as
+    # in the training pushes. Smaller lets a blade held parallel to a side get behind objects
+    # lying next to it (the env only needs the blade centre inside the workspace)
+    edge_margin: float | None = None
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -88,6 +92,10 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.short_points must be 0 or in [2, num_points), got "
                 f"{self.short_points}"
+            )
+        if self.edge_margin is not None and not (0 <= self.edge_margin < 0.5):
+            raise ValueError(
+                f"PlannerConfig.edge_margin must be None or in [0, 0.5) m, got {self.edge_margin}"
             )
         if not (0 < self.min_length <= self.max_length) or not (self.lr > 0):
             raise ValueError(
@@ -168,6 +176,12 @@ def env_for_model(model, **config):
             **config,
         )
     )
+
+
+def planning_margin(model, cfg: PlannerConfig) -> float:
+    """How far (m) planned waypoints stay inside the workspace sides: ``cfg.edge_margin``, or
+    half the blade length (datagen keeps the training pushes' centres this far in)."""
+    return model.pusher_length / 2 if cfg.edge_margin is None else float(cfg.edge_margin)
 
 
 def curve_basis(cfg: PlannerConfig) -> CurveBasis:
@@ -333,7 +347,7 @@ def _search(
     """Draw, score and refine one group of pushes with ``cfg.num_points`` waypoints.
 
     Returns ``(key, control points, cost, best cost among the draws, history)``."""
-    margin = model.pusher_length / 2  # as the training pushes (datagen keeps centres this far in)
+    margin = planning_margin(model, cfg)
     basis = curve_basis(cfg)
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
     if drift is not None:
@@ -430,6 +444,7 @@ def run_episode(
         "task": kind,
         "planner": asdict(cfg),
         "scene": scene,
+        "grid": env.grid.to_dict(),
         "goals": [
             {"center": list(g["center"]), "half_size": list(g["half_size"])} for g in task.goals
         ],

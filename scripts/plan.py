@@ -43,6 +43,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--short-points", type=int, default=d.short_points, help="add a short-push group (0: off)"
     )
+    p.add_argument(
+        "--edge-margin",
+        type=float,
+        default=d.edge_margin,
+        help="waypoint clearance from the workspace sides, m (default: half the blade)",
+    )
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--pushes", type=int, default=10, help="pushes per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -103,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             refine=args.refine,
             iters=args.iters,
             short_points=args.short_points,
+            edge_margin=args.edge_margin,
             seed=args.seed,
         )
         for p in model.parameters():

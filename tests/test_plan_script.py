@@ -169,3 +169,20 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}
     assert "| gather | rs |" in (out / "table.md").read_text()
     assert evaluate.main([*argv[:-2], "--out", str(out), "--settings", "nope"]) == 2
+
+
+def test_leftover_counts_classify_objects_outside_the_goal():
+    from nfd_taichi.evaluation.rollout import leftover_counts
+
+    record = {
+        "grid": {"size": 0.4, "n": 64, "center": [0.5, 0.0]},
+        "goals": [{"center": [0.5, 0.0], "half_size": [0.06, 0.06]}],
+        "final_object_poses": [
+            [0.50, 0.00, 0.0],  # inside
+            [0.555, 0.055, 0.0],  # by the corner: inside
+            [0.57, 0.00, 0.0],  # 1 cm outside: near the goal
+            [0.50, 0.19, 0.0],  # far from the goal, 1 cm from the side y = 0.2
+            [0.40, -0.10, 0.0],  # 4 cm outside, 10 cm from any side
+        ],
+    }
+    assert leftover_counts(record) == {"outside": 3, "near_goal": 1, "near_side": 1}

@@ -244,6 +244,26 @@ def test_short_push_group_keeps_the_spacing_and_competes_by_the_same_key(model):
         PlannerConfig(short_points=13)
 
 
+def test_edge_margin_lets_the_blade_get_behind_mass_beside_a_side(model):
+    side = GRID.y_min
+    s = blob((0.5, side + 0.02), 0.012)  # objects 0.8-3.2 cm from the side y = y_min
+    task = Task("gather", GRID, [{"center": (0.5, 0.08), "half_size": (0.06, 0.06)}])
+    starts = {}
+    for margin in (None, 0.008):
+        cfg = PlannerConfig(
+            planner="opt", samples=32, refine=4, iters=2, seed=0, edge_margin=margin
+        )
+        plan = plan_push(model, s, task, cfg)
+        keep = model.pusher_length / 2 if margin is None else margin
+        assert GRID.contains(plan.waypoints[:, :2], margin=keep - 1e-6).all()
+        starts[margin] = float(plan.waypoints[0, 1]) - side
+    # half a blade (2.5 cm) in, the blade cannot be lowered behind the mass; 8 mm in, it can
+    assert starts[None] >= model.pusher_length / 2 - 1e-6
+    assert starts[0.008] < 0.012
+    with pytest.raises(ValueError, match="edge_margin"):
+        PlannerConfig(edge_margin=-0.01)
+
+
 def test_same_seed_same_plan(model):
     s = blob()
     task = Task("gather", GRID, [GOAL])

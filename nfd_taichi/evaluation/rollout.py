@@ -54,6 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--short-points", type=int, default=d.short_points, help="short-push group (0: off)"
     )
+    parser.add_argument(
+        "--edge-margin",
+        type=float,
+        default=d.edge_margin,
+        help="waypoint clearance from the workspace sides, m (default: half the blade)",
+    )
     parser.add_argument("--num-objects", type=int, default=50)
     parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
     parser.add_argument("--checkpoint", help="model checkpoint (default: the shipped one)")
@@ -69,7 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_key(setting: str, planner: str, cfg, trial: int) -> str:
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
-    return f"{setting}/{planner}/s{cfg.samples}r{cfg.refine}i{cfg.iters}{short}/trial{trial}"
+    edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
+    budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}"
+    return f"{setting}/{planner}/{budget}{short}{edge}/trial{trial}"
 
 
 def read_trials(path: Path) -> list[dict]:
@@ -98,6 +106,33 @@ def append_trial(path: Path, record: dict) -> None:
         os.fsync(f.fileno())
 
 
+NEAR_GOAL = 0.02  # m: a leftover object this close to a goal zone is a near miss
+NEAR_SIDE = 0.035  # m: ... this close to a workspace side is hard to get behind
+
+
+def leftover_counts(record: dict) -> dict[str, int]:
+    """Objects left outside every goal zone at the end of a gather/split trial, and how many
+    of them lie within ``NEAR_GOAL`` of a zone (Chebyshev distance from the centre) or within
+    ``NEAR_SIDE`` of a workspace side (the grid recorded with the trial, else the default)."""
+    from ..grid import Grid
+
+    xy = np.asarray(record["final_object_poses"], dtype=np.float64)[:, :2]
+    grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
+    gap = np.full(len(xy), np.inf)
+    for goal in record["goals"]:
+        excess = np.abs(xy - np.asarray(goal["center"])) - np.asarray(goal["half_size"])
+        gap = np.minimum(gap, np.maximum(excess, 0.0).max(1))
+    side = np.minimum.reduce(
+        [xy[:, 0] - grid.x_min, grid.x_max - xy[:, 0], xy[:, 1] - grid.y_min, grid.y_max - xy[:, 1]]
+    )
+    out = gap > 0
+    return {
+        "outside": int(out.sum()),
+        "near_goal": int((out & (gap < NEAR_GOAL)).sum()),
+        "near_side": int((out & (side < NEAR_SIDE)).sum()),
+    }
+
+
 def summarize(records: list[dict]) -> list[dict]:
     """One row per (setting, planner, budget): means over trials of the last push's metrics."""
     groups: dict[tuple, list[dict]] = {}
@@ -108,6 +143,7 @@ def summarize(records: list[dict]) -> list[dict]:
         last = [r["pushes"][-1] for r in rs]
         times = [p["planning_time"] for r in rs for p in r["pushes"]]
         paper = PAPER.get((setting, planner))
+        left = [leftover_counts(r) for r in rs if r["goals"]]
         rows.append(
             {
                 "setting": setting,
@@ -118,6 +154,7 @@ def summarize(records: list[dict]) -> list[dict]:
                 "mean_success": float(np.mean([p["success"] for p in last])),
                 "median_planning_time": float(np.median(times)),
                 "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
+                "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
                 "paper_cost": paper[0] if paper else None,
                 "paper_success": paper[1] if paper else None,
             }
@@ -128,7 +165,8 @@ def summarize(records: list[dict]) -> list[dict]:
 def markdown_table(rows: list[dict]) -> str:
     head = (
         "| setting | planner | samples/refine/iters | trials | norm. cost | success | "
-        "median plan time (s) | paper cost / success |\n|---|---|---|---|---|---|---|---|\n"
+        "median plan time (s) | objects left outside (≤2 cm of goal, ≤3.5 cm of side) | "
+        "paper cost / success |\n|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for r in rows:
@@ -137,10 +175,12 @@ def markdown_table(rows: list[dict]) -> str:
             if r["paper_cost"] is not None
             else "–"
         )
+        left = r.get("leftover_objects")
+        left = f"{left['outside']} ({left['near_goal']}, {left['near_side']})" if left else "–"
         lines.append(
             f"| {r['setting']} | {r['planner']} | {r['budget']} | {r['trials']} | "
             f"{r['mean_normalized_cost']:.4f} | {r['mean_success']:.3f} | "
-            f"{r['median_planning_time']:.2f} | {paper} |"
+            f"{r['median_planning_time']:.2f} | {left} | {paper} |"
         )
     return head + "\n".join(lines) + "\n"
 
@@ -285,6 +325,7 @@ def main(args: argparse.Namespace) -> int:
                     refine=args.refine,
                     iters=args.iters,
                     short_points=args.short_points,
+                    edge_margin=args.edge_margin,
                     seed=trial,
                 )
                 key = run_key(setting, planner, cfg, trial)
@@ -297,6 +338,8 @@ def main(args: argparse.Namespace) -> int:
                 )
                 if (short := cfg.short_group()) is not None:
                     budget += f" + short {short.samples}/{short.refine}/{short.iters}"
+                if cfg.edge_margin is not None:
+                    budget += f", edge {cfg.edge_margin:g} m"
                 rec = run_episode(env, model, kind, cfg, args.seed + trial, args.pushes, obstacle)
                 rec.update(
                     key=key, setting=setting, planner_name=planner, budget=budget, trial=trial
