@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from .tasks import Task
+from .tasks import Task, Weights
 from .trajectory import DEFAULT_SPACING, CurveBasis, bezier_basis, path_length
 
 PLANNERS = ("rs", "opt", "curve")
@@ -425,24 +425,26 @@ def run_episode(
     obstacle: bool = False,
     keep_frames: bool = False,
     goals: list[dict] | None = None,
+    weights: Weights | None = None,
 ) -> dict:
     """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute).
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
     executed and reached waypoints, the metrics after the push, and the final object poses.
     ``keep_frames`` adds ``"frames"`` (numpy fields seen during the pushes) for animations;
-    ``goals`` replaces the random goal zones.
+    ``goals`` replaces the random goal zones; ``weights`` the planning cost's weights.
     """
     from .tasks import sample_scene
 
     scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, goals)
     obs, info = env.reset(seed=seed, options=scene)
-    task = Task.from_info(kind, info, env.grid)
+    task = Task.from_info(kind, info, env.grid, weights)
     cost0 = float(task.eval_cost(torch.from_numpy(obs).double()))
     record = {
         "seed": int(seed),
         "task": kind,
         "planner": asdict(cfg),
+        "weights": asdict(task.weights),
         "scene": scene,
         "grid": env.grid.to_dict(),
         "goals": [

@@ -44,6 +44,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--short-points", type=int, default=d.short_points, help="add a short-push group (0: off)"
     )
     p.add_argument(
+        "--num-points", type=int, default=d.num_points, help="waypoints a push (13: 12 steps)"
+    )
+    p.add_argument(
         "--edge-margin",
         type=float,
         default=d.edge_margin,
@@ -110,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             iters=args.iters,
             short_points=args.short_points,
             edge_margin=args.edge_margin,
+            num_points=args.num_points,
             seed=args.seed,
         )
         for p in model.parameters():

@@ -39,6 +39,7 @@ PAPER = {  # Table 2 (w/o obstacle) and Table 4 (w/ obstacle): (cost, success)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..planning import PlannerConfig
+    from ..tasks import Weights
 
     d = PlannerConfig()
     parser.add_argument("--trials", type=int, default=20)
@@ -55,10 +56,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--short-points", type=int, default=d.short_points, help="short-push group (0: off)"
     )
     parser.add_argument(
+        "--num-points",
+        type=int,
+        default=d.num_points,
+        help="waypoints a push (the length range scales with it, at the training spacing)",
+    )
+    parser.add_argument(
         "--edge-margin",
         type=float,
         default=d.edge_margin,
         help="waypoint clearance from the workspace sides, m (default: half the blade)",
+    )
+    parser.add_argument(
+        "--alpha2",
+        type=float,
+        default=Weights.alpha2,
+        help="planning cost: weight of the mass inside a goal (paper: 2)",
     )
     parser.add_argument("--num-objects", type=int, default=50)
     parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
@@ -73,11 +86,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summarize-only", action="store_true", help="just rebuild the tables")
 
 
-def run_key(setting: str, planner: str, cfg, trial: int) -> str:
+def run_key(setting: str, planner: str, cfg, trial: int, weights=None) -> str:
+    from ..planning import PlannerConfig
+    from ..tasks import Weights
+
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
-    budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}"
-    return f"{setting}/{planner}/{budget}{short}{edge}/trial{trial}"
+    points = f"p{cfg.num_points}" if cfg.num_points != PlannerConfig.num_points else ""
+    budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}{points}"
+    a2 = weights.alpha2 if weights is not None else Weights.alpha2
+    bonus = f"+a2_{a2:g}" if a2 != Weights.alpha2 else ""
+    return f"{setting}/{planner}/{budget}{short}{edge}{bonus}/trial{trial}"
 
 
 def read_trials(path: Path) -> list[dict]:
@@ -281,7 +300,8 @@ def main(args: argparse.Namespace) -> int:
     if bad:
         print(f"--settings: unknown {bad}; choose from {list(SETTINGS)}", file=sys.stderr)
         return 2
-    from ..planning import PLANNERS, config_for_model, env_for_model, run_episode
+    from ..planning import PLANNERS, PlannerConfig, config_for_model, env_for_model, run_episode
+    from ..tasks import Weights
 
     gather_planners = [p for p in args.planners.split(",") if p]
     other_planners = [p for p in args.other_planners.split(",") if p]
@@ -309,6 +329,7 @@ def main(args: argparse.Namespace) -> int:
     for p in model.parameters():
         p.requires_grad_(False)
     done = {r["key"] for r in records}
+    weights = Weights(alpha2=args.alpha2)
     env = env_for_model(model, num_objects=args.num_objects)
     if args.sweep_samples:
         code = run_sample_sweep(args, model, env, gather_planners, out)
@@ -326,9 +347,10 @@ def main(args: argparse.Namespace) -> int:
                     iters=args.iters,
                     short_points=args.short_points,
                     edge_margin=args.edge_margin,
+                    num_points=args.num_points,
                     seed=trial,
                 )
-                key = run_key(setting, planner, cfg, trial)
+                key = run_key(setting, planner, cfg, trial, weights)
                 if key in done:
                     continue
                 budget = (
@@ -338,9 +360,15 @@ def main(args: argparse.Namespace) -> int:
                 )
                 if (short := cfg.short_group()) is not None:
                     budget += f" + short {short.samples}/{short.refine}/{short.iters}"
+                if cfg.num_points != PlannerConfig.num_points:
+                    budget += f", {cfg.num_points - 1} steps"
                 if cfg.edge_margin is not None:
                     budget += f", edge {cfg.edge_margin:g} m"
-                rec = run_episode(env, model, kind, cfg, args.seed + trial, args.pushes, obstacle)
+                if weights.alpha2 != Weights.alpha2:
+                    budget += f", α2 {weights.alpha2:g}"
+                rec = run_episode(
+                    env, model, kind, cfg, args.seed + trial, args.pushes, obstacle, weights=weights
+                )
                 rec.update(
                     key=key, setting=setting, planner_name=planner, budget=budget, trial=trial
                 )
