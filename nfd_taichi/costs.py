@@ -18,7 +18,7 @@ import math
 import torch
 from torch.autograd.function import once_differentiable
 
-from .distance import as_region_masks, distance_field, voronoi_labels
+from .distance import as_region_masks, distance_field, geodesic_distance_field, voronoi_labels
 from .grid import Grid
 from .rasterize import taichi_float
 from .ti_runtime import ensure_taichi
@@ -105,17 +105,33 @@ def goal_distance_pixels(goal_mask, grid: Grid, dtype: torch.dtype = torch.float
     return edf.to(dtype), goals.any(0).to(dtype)
 
 
+def goal_geodesic_pixels(goal_mask, blocked, grid: Grid) -> torch.Tensor:
+    """Distance in pixels ``[H, W]`` (float64) to the nearest of one ``[H, W]`` or several
+    ``[N, H, W]`` goals along paths around the ``blocked`` pixels (``geodesic_distance_field``)."""
+    goals = as_region_masks(goal_mask, grid, "goal_mask")
+    goals = goals[None] if goals.dim() == 2 else goals
+    fields = [geodesic_distance_field(g, blocked, grid) for g in goals]
+    return torch.stack(fields).amin(0) / grid.resolution
+
+
 def gather_cost(
     s: torch.Tensor,
     goal_mask,
     grid: Grid,
     alpha1: float = 1.0,
     alpha2: float = 2.0,
+    distance: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``α1⟨EDF(G), s⟩ − α2⟨inside(G), s⟩`` per field, ``[...]`` (paper eq. 3, pixel units)."""
+    """``α1⟨EDF(G), s⟩ − α2⟨inside(G), s⟩`` per field, ``[...]`` (paper eq. 3, pixel units).
+
+    ``distance [H, W]`` (pixels) replaces the EDF, e.g. the geodesic distance around
+    obstacles of ``goal_geodesic_pixels``."""
     _check_density(s, grid)
     alpha1, alpha2 = _check_weight("alpha1", alpha1), _check_weight("alpha2", alpha2)
     edf, inside = goal_distance_pixels(goal_mask, grid, s.dtype)
+    if distance is not None:
+        grid.check_field(distance, "distance")
+        edf = distance.to(s.dtype)
     return ((alpha1 * edf - alpha2 * inside) * s).sum((-2, -1))
 
 
@@ -126,9 +142,11 @@ def split_cost(
     alpha1: float = 1.0,
     alpha2: float = 2.0,
     split_weight: float = 1.0,
+    distance: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Gather cost to the ``N`` goals plus ``split_weight`` × the population std of the mass in
-    each goal's Voronoi cell (appendix: an even split across goals). ``goal_masks [N, H, W]``."""
+    each goal's Voronoi cell (appendix: an even split across goals). ``goal_masks [N, H, W]``;
+    ``distance`` as for ``gather_cost``."""
     _check_density(s, grid)
     split_weight = _check_weight("split_weight", split_weight)
     goals = as_region_masks(goal_masks, grid, "goal_masks")
@@ -136,7 +154,7 @@ def split_cost(
         raise ValueError(f"goal_masks must be [N, H, W], got shape {tuple(goals.shape)}")
     labels = voronoi_labels(goals, grid)
     masses = cell_masses(s, labels, goals.shape[0])
-    return gather_cost(s, goals, grid, alpha1, alpha2) + split_weight * torch.std(
+    return gather_cost(s, goals, grid, alpha1, alpha2, distance) + split_weight * torch.std(
         masses, dim=-1, correction=0
     )
 

@@ -8,6 +8,8 @@ centre of the region (0 inside it), exact (Felzenszwalb–Huttenlocher, a Taichi
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -96,3 +98,35 @@ def voronoi_labels(masks, grid: Grid) -> torch.Tensor:
     labels = torch.empty(grid.shape, dtype=torch.int64)
     voronoi.nearest_label(d2, labels)
     return labels.to(masks.device)
+
+
+def geodesic_distance_field(mask, blocked, grid: Grid) -> torch.Tensor:
+    """Distance in metres ``[H, W]`` (float64) from each pixel to the region ``mask`` along
+    paths that avoid the ``blocked`` pixels (obstacles), on the 16-neighbourhood chamfer metric
+    of ``nfd_taichi.kernels.geodesic`` (within ~2 % of the Euclidean distance in open space).
+
+    Blocked pixels, and free ones no path reaches, get the largest distance reached (mass
+    there is as far from the goal as any). ``mask``/``blocked`` bool ``[H, W]``; a region
+    pixel that is also blocked stays a region pixel. An empty region raises ``ValueError``.
+    """
+    region = as_region_masks(mask, grid, "mask").cpu()
+    wall = as_region_masks(blocked, grid, "blocked").cpu()
+    if region.dim() != 2 or wall.dim() != 2:
+        raise ValueError("geodesic_distance_field takes one [H, W] region and one [H, W] mask")
+    if not bool(region.any()):
+        raise ValueError("mask is empty (no pixel set): a distance field needs a region")
+    ensure_taichi()
+    from nfd_taichi.kernels import geodesic
+
+    free = (~wall | region).to(torch.uint8).contiguous()
+    a = torch.where(region, 0.0, math.inf).to(torch.float64).contiguous()
+    b = a.clone()
+    changed = torch.zeros(1, dtype=torch.int32)
+    for _ in range(a.numel()):  # a shortest path visits each pixel at most once
+        geodesic.relax(a, b, free, changed)
+        a, b = b, a
+        if int(changed[0]) == 0:
+            break
+    reached = torch.isfinite(a) & free.bool()
+    a[~reached] = float(a[reached].max())
+    return a * grid.resolution

@@ -189,16 +189,44 @@ def curve_basis(cfg: PlannerConfig) -> CurveBasis:
     return bezier_basis(degree, cfg.num_points)
 
 
+def _downhill(task: Task, xy: torch.Tensor) -> torch.Tensor:
+    """Unit direction ``[N, 2]`` of steepest descent of the task's planning distance at the
+    pixels holding ``xy [N, 2]``: towards the free 16-neighbour with the largest drop per
+    metre (the first step of the shortest path round obstacles); zero where nothing drops
+    (inside the goals)."""
+    from nfd_taichi.kernels.geodesic import STEPS
+
+    grid = task.grid
+    d = task.plan_distance.to(xy.dtype)
+    if task.obstacle_mask is not None:
+        d = d.masked_fill(task.obstacle_mask, math.inf)
+    ij = grid.world_to_pixel(xy).floor().long().clamp(0, grid.n - 1)
+    i, j = ij[:, 0], ij[:, 1]
+    steps = torch.tensor(STEPS, dtype=torch.long)  # [16, 2]
+    ni, nj = i[:, None] + steps[:, 0], j[:, None] + steps[:, 1]
+    inside = (ni >= 0) & (ni < grid.n) & (nj >= 0) & (nj < grid.n)
+    dn = d[ni.clamp(0, grid.n - 1), nj.clamp(0, grid.n - 1)].masked_fill(~inside, math.inf)
+    length = steps.to(xy.dtype).norm(dim=-1)
+    drop = (d[i, j][:, None] - dn) / length  # [N, 16]
+    best = drop.argmax(-1)
+    unit = steps.to(xy.dtype)[best] / length[best][:, None]
+    return torch.where(drop.gather(1, best[:, None]) > 0, unit, torch.zeros_like(unit))
+
+
 def _push_directions(task: Task, mass_xy: torch.Tensor, centroid: torch.Tensor, g: torch.Generator):
     """Unit directions ``[N, 2]`` and reach ``[N]`` (m, NaN where there is no aim): towards a
-    goal centre (gather/split) or away from the pile's centre (spread), with angular noise; a
-    fifth of them uniform."""
+    goal centre (gather/split; with a geodesic planning distance, down its slope, so round
+    obstacles) or away from the pile's centre (spread), with angular noise; a fifth of them
+    uniform."""
     n = mass_xy.shape[0]
     if task.goals:
         centers = torch.tensor([goal["center"] for goal in task.goals], dtype=mass_xy.dtype)
         pick = torch.randint(len(task.goals), (n,), generator=g)
         aim = centers[pick] - mass_xy
         reach = aim.norm(dim=-1)
+        if task.plan_distance is not None:
+            downhill = _downhill(task, mass_xy)
+            aim = torch.where(downhill.norm(dim=-1, keepdim=True) > 0, downhill, aim)
     else:
         aim = mass_xy - centroid
         reach = torch.full((n,), math.nan, dtype=mass_xy.dtype)

@@ -47,6 +47,10 @@ class Weights:
     # outweigh where mass goes, and mass that vanishes at the workspace edge (the model never
     # saw objects leave) would look like progress.
     conserve_mass: bool = True
+    # With obstacles, measure the planning distance to the goal around them (geodesic) rather
+    # than straight through: mass held behind an obstacle then costs what it takes to get it
+    # round, so pushes that free it pay off. Evaluation keeps the paper's Euclidean EDF.
+    geodesic: bool = True
 
 
 def _as_mask(mask, grid: Grid, name: str) -> torch.Tensor:
@@ -102,6 +106,12 @@ class Task:
             self.obstacle_mask = _as_mask(self.obstacle_mask, self.grid, "obstacle_mask")
             if not self.obstacle_mask.any():
                 self.obstacle_mask = None
+        # the planning distance field (pixels), None: the Euclidean EDF of the inset goals
+        self.plan_distance = None
+        if self.goals and self.obstacle_mask is not None and self.weights.geodesic:
+            self.plan_distance = costs.goal_geodesic_pixels(
+                self.plan_goal_masks, self.obstacle_mask, self.grid
+            )
 
     @classmethod
     def from_info(cls, kind: str, info: dict, grid: Grid, weights: Weights | None = None) -> Task:
@@ -125,9 +135,13 @@ class Task:
         """ℓ_task of fields ``[..., H, W]`` → ``[...]``, against the inset planning goals."""
         w = self.weights
         if self.kind == "gather":
-            return costs.gather_cost(s, self.plan_goal_masks[0], self.grid, w.alpha1, w.alpha2)
+            return costs.gather_cost(
+                s, self.plan_goal_masks[0], self.grid, w.alpha1, w.alpha2, self.plan_distance
+            )
         if self.kind == "split":
-            return costs.split_cost(s, self.plan_goal_masks, self.grid)
+            return costs.split_cost(
+                s, self.plan_goal_masks, self.grid, w.alpha1, w.alpha2, distance=self.plan_distance
+            )
         return costs.spread_cost(s, self.grid, w.spread_cells)
 
     def plan_cost(
@@ -186,6 +200,8 @@ class Task:
         if self.kind == "spread":
             return s
         edf, inside = costs.goal_distance_pixels(self.plan_goal_masks, self.grid, s.dtype)
+        if self.plan_distance is not None:
+            edf = self.plan_distance.to(s.dtype)
         w = s * (1.0 + edf) * (1.0 - inside)
         return w if float(w.sum()) > 1e-6 else s
 

@@ -16,7 +16,7 @@ from nfd_taichi.planning import (
     initial_controls,
     plan_push,
 )
-from nfd_taichi.tasks import Task, check_goal, sample_scene
+from nfd_taichi.tasks import Task, Weights, check_goal, sample_scene
 from nfd_taichi.trajectory import path_length
 
 GRID = Grid()
@@ -48,7 +48,8 @@ def test_gather_plan_cost_matches_scipy_reference():
     s = torch.from_numpy(rng.uniform(0, 1, size=(3, 4, 64, 64)))
     r = torch.from_numpy(rng.uniform(0, 1, size=(3, 5, 64, 64)))
     obstacle = GRID.disk_mask((0.5, 0.0), 0.03)
-    task = Task("gather", GRID, [GOAL], obstacle)
+    # the paper's straight-line EDF (the geodesic one is checked against Dijkstra elsewhere)
+    task = Task("gather", GRID, [GOAL], obstacle, Weights(geodesic=False))
     goal = GRID.box_mask(GOAL["center"], GOAL["half_size"]).numpy()
     edf = distance_transform_edt(~goal)
     # the planner scores s_T against the goal shrunk by weights.goal_inset on every side
@@ -116,6 +117,26 @@ def test_lost_mass_never_looks_like_progress(kind):
             float(task.plan_cost(keep[None, None], None, start))
             >= float(task.plan_cost(start[None, None], None, start)) - 1e-6
         )
+
+
+def test_obstacle_tasks_plan_against_the_distance_round_the_obstacle():
+    from nfd_taichi.planning import _downhill
+
+    goal = {"center": (0.5, -0.1), "half_size": (0.04, 0.04)}
+    wall = GRID.box_mask((0.5, 0.0), (0.06, 0.01))
+    task = Task("gather", GRID, [goal], wall)
+    plain = Task("gather", GRID, [goal])
+    assert (
+        plain.plan_distance is None
+        and Task("gather", GRID, [goal], wall, Weights(geodesic=False)).plan_distance is None
+    )
+    behind = GRID.disk_mask((0.5, 0.06), 0.01).float()
+    # mass behind the wall costs more than its straight-line distance, by the detour
+    assert float(task.terminal_cost(behind[None])) > 1.2 * float(plain.terminal_cost(behind[None]))
+    assert float(task.seed_weights(behind).sum()) > float(plain.seed_weights(behind).sum())
+    # and pushes drawn there head round the end of the wall, not into it
+    d = _downhill(task, torch.tensor([[0.5, 0.06], [0.5, -0.1]], dtype=torch.float64))
+    assert abs(float(d[0, 0])) > 0.4 and float(d[1].abs().sum()) == 0.0
 
 
 def test_task_validation():
