@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic_io import atomic_write_text
+from ..tasks import Weights
 
 # (task, obstacle) settings; split/spread use the planners given by --other-planners
 SETTINGS = {
@@ -39,7 +40,6 @@ PAPER = {  # Table 2 (w/o obstacle) and Table 4 (w/ obstacle): (cost, success)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..planning import PlannerConfig
-    from ..tasks import Weights
 
     d = PlannerConfig()
     parser.add_argument("--trials", type=int, default=20)
@@ -68,10 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="waypoint clearance from the workspace sides, m (default: half the blade)",
     )
     parser.add_argument(
-        "--alpha2",
-        type=float,
-        default=Weights.alpha2,
-        help="planning cost: weight of the mass inside a goal (paper: 2)",
+        "--weight",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help=f"override a planning cost weight (repeatable), e.g. alpha3=5 or geodesic=0; "
+        f"defaults {Weights()}",
     )
     parser.add_argument("--num-objects", type=int, default=50)
     parser.add_argument("--seed", type=int, default=1000, help="trial k uses seed + k")
@@ -88,15 +90,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_key(setting: str, planner: str, cfg, trial: int, weights=None) -> str:
     from ..planning import PlannerConfig
-    from ..tasks import Weights
 
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
     points = f"p{cfg.num_points}" if cfg.num_points != PlannerConfig.num_points else ""
     budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}{points}"
-    a2 = weights.alpha2 if weights is not None else Weights.alpha2
-    bonus = f"+a2_{a2:g}" if a2 != Weights.alpha2 else ""
-    return f"{setting}/{planner}/{budget}{short}{edge}{bonus}/trial{trial}"
+    changed = weight_changes(weights or Weights())
+    tag = "".join(f"+{k}={v}" for k, v in changed.items())
+    return f"{setting}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
+
+
+def parse_weights(items: list[str]) -> Weights:
+    """``Weights`` with ``NAME=VALUE`` overrides of its number and on/off fields."""
+    from dataclasses import fields, replace
+
+    kinds = {f.name: f.type for f in fields(Weights)}
+    out = Weights()
+    for item in items:
+        name, sep, value = item.partition("=")
+        kind = kinds.get(name.strip())
+        if not sep or kind not in ("float", "bool"):
+            choices = sorted(k for k, t in kinds.items() if t in ("float", "bool"))
+            raise ValueError(f"--weight {item!r}: expected NAME=VALUE with NAME in {choices}")
+        try:
+            v = float(value) if kind == "float" else bool(int(value))
+        except ValueError as e:
+            raise ValueError(f"--weight {item!r}: {value!r} is not a {kind}") from e
+        out = replace(out, **{name.strip(): v})
+    return out
+
+
+def weight_changes(weights: Weights) -> dict[str, object]:
+    """The fields of ``weights`` that differ from the defaults, formatted for labels."""
+    from dataclasses import asdict
+
+    base = asdict(Weights())
+    return {
+        k: (f"{v:g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
+        for k, v in asdict(weights).items()
+        if v != base[k]
+    }
 
 
 def read_trials(path: Path) -> list[dict]:
@@ -301,7 +334,6 @@ def main(args: argparse.Namespace) -> int:
         print(f"--settings: unknown {bad}; choose from {list(SETTINGS)}", file=sys.stderr)
         return 2
     from ..planning import PLANNERS, PlannerConfig, config_for_model, env_for_model, run_episode
-    from ..tasks import Weights
 
     gather_planners = [p for p in args.planners.split(",") if p]
     other_planners = [p for p in args.other_planners.split(",") if p]
@@ -329,7 +361,11 @@ def main(args: argparse.Namespace) -> int:
     for p in model.parameters():
         p.requires_grad_(False)
     done = {r["key"] for r in records}
-    weights = Weights(alpha2=args.alpha2)
+    try:
+        weights = parse_weights(args.weight)
+    except ValueError as e:
+        print(f"evaluate.py --rollout: {e}", file=sys.stderr)
+        return 2
     env = env_for_model(model, num_objects=args.num_objects)
     if args.sweep_samples:
         code = run_sample_sweep(args, model, env, gather_planners, out)
@@ -364,8 +400,8 @@ def main(args: argparse.Namespace) -> int:
                     budget += f", {cfg.num_points - 1} steps"
                 if cfg.edge_margin is not None:
                     budget += f", edge {cfg.edge_margin:g} m"
-                if weights.alpha2 != Weights.alpha2:
-                    budget += f", α2 {weights.alpha2:g}"
+                for k, v in weight_changes(weights).items():
+                    budget += f", {k} {v}"
                 rec = run_episode(
                     env, model, kind, cfg, args.seed + trial, args.pushes, obstacle, weights=weights
                 )
