@@ -66,10 +66,11 @@ class PlannerConfig:
     # scoring samples // 2 draws and refining refine // 2 of them: nudges for objects just
     # outside a goal, in the training pushes' range (6-20 cm) unlike shorter waypoint spacing
     short_points: int = 0
-    # how far (m) waypoints stay inside the workspace sides; None: half the blade length, as
-    # in the training pushes. Smaller lets a blade held parallel to a side get behind objects
-    # lying next to it (the env only needs the blade centre inside the workspace)
-    edge_margin: float | None = None
+    # how far (m) waypoints stay inside the workspace sides (None: half the blade length, as
+    # the training pushes' centres). 8 mm lets a blade held parallel to a side (1 cm thick)
+    # get behind objects lying against it; the env only needs the blade centre inside, and
+    # half a blade kept a quarter of the leftover objects out of reach (see the README)
+    edge_margin: float | None = 0.008
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:

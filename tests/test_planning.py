@@ -227,7 +227,7 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
         again = task.plan_cost(fields, model.render(plan.waypoints[None]), s)
     assert abs(float(again) - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
     w = plan.waypoints
-    assert GRID.contains(w[:, :2], margin=model.pusher_length / 2).all()
+    assert GRID.contains(w[:, :2], margin=cfg.edge_margin - 1e-6).all()
     assert cfg.min_length - 1e-4 <= float(path_length(w[:, :2])) <= cfg.max_length + 1e-4
     step = w[1:, :2] - w[:-1, :2]
     normal = torch.stack([w[:-1, 2].cos(), w[:-1, 2].sin()], -1)
