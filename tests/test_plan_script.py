@@ -163,7 +163,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert evaluate.main(argv) == 0
     records = rollout.read_trials(out / "trials.jsonl")
     assert sorted(r["key"] for r in records) == sorted(
-        f"{s}/rs/s4r1i0/trial{t}" for s in ("gather", "spread") for t in (0, 1)
+        f"{s}/rs/s4r1i0+edge0.008/trial{t}" for s in ("gather", "spread") for t in (0, 1)
     )
     rows = json.loads((out / "summary.json").read_text())
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}
