@@ -1,10 +1,9 @@
 """Geodesic (obstacle-avoiding) chamfer distance to a region on a pixel grid.
 
 Shortest paths through free pixels on the 16-neighbourhood (steps (1,0), (1,1), (1,2) and
-their symmetries, lengths 1, √2, √5), which stays within ~2 % of the Euclidean distance in
+their symmetries, lengths 1, √2, √5), which stays within 3 % of the Euclidean distance in
 open space. A step may not cut past a blocked pixel: the pixels it passes between must be
-free too. Relaxation is Jacobi (read ``src``, write ``dst``), so the result does not depend
-on thread order; the caller sweeps until nothing changes.
+free too.
 """
 
 import taichi as ti
@@ -27,30 +26,42 @@ def _free(free: ti.template(), i: ti.i32, j: ti.i32) -> ti.i32:
 
 @ti.kernel
 def relax(
-    src: ti.types.ndarray(ndim=2),
-    dst: ti.types.ndarray(ndim=2),
-    free: ti.types.ndarray(ndim=2),
-    changed: ti.types.ndarray(ndim=1),
-):
-    """One sweep: ``dst[p] = min(src[p], min_n src[n] + |p − n|)`` over free neighbours ``n``
-    of free pixels ``p`` (blocked pixels keep ``src``). ``changed[0]`` counts the pixels
-    that got shorter. ``src``/``dst`` f64 ``[H, W]``, ``free`` u8 ``[H, W]``."""
-    changed[0] = 0
-    for i, j in ti.ndrange(src.shape[0], src.shape[1]):
-        best = src[i, j]
-        if free[i, j] != 0:
-            for di, dj in ti.static(STEPS):
-                ok = _free(free, i + di, j + dj)
-                # the pixels a step passes between must be free too: both axis neighbours
-                # of a diagonal step, the two pixels beside the long leg of a knight's step
-                if ti.static(abs(di) == 1 and abs(dj) == 1):
-                    ok = ok * _free(free, i + di, j) * _free(free, i, j + dj)
-                if ti.static(abs(di) == 1 and abs(dj) == 2):
-                    ok = ok * _free(free, i, j + dj // 2) * _free(free, i + di, j + dj // 2)
-                if ti.static(abs(di) == 2 and abs(dj) == 1):
-                    ok = ok * _free(free, i + di // 2, j) * _free(free, i + di // 2, j + dj)
-                if ok != 0:
-                    best = ti.min(best, src[i + di, j + dj] + ti.static((di * di + dj * dj) ** 0.5))
-        dst[i, j] = best
-        if best < src[i, j]:
-            ti.atomic_add(changed[0], 1)
+    dist: ti.types.ndarray(ndim=2), free: ti.types.ndarray(ndim=2), max_sweeps: ti.i32
+) -> ti.i32:
+    """Relax ``dist`` in place to the shortest-path distance: each free pixel takes
+    ``min(dist, dist[n] + |step|)`` over its free 16-neighbours ``n``, in alternating forward
+    and backward raster sweeps until a sweep changes nothing (or ``max_sweeps``); returns the
+    sweeps run. ``dist`` f64 ``[H, W]`` (0 on the region, inf elsewhere), ``free`` u8.
+
+    Serial (Gauss–Seidel) on purpose: a raster sweep carries a distance across the whole grid
+    in one pass, so a few sweeps converge where parallel Jacobi sweeps need one per pixel of
+    path, and a fixed visiting order keeps the result bit-identical from run to run."""
+    H, W = dist.shape[0], dist.shape[1]
+    sweeps = 0
+    changed = 1
+    while changed != 0 and sweeps < max_sweeps:  # inside a while, loops run serially
+        changed = 0
+        for k in range(H * W):
+            p = k if sweeps % 2 == 0 else H * W - 1 - k
+            i, j = p // W, p % W
+            if free[i, j] != 0:
+                best = dist[i, j]
+                for di, dj in ti.static(STEPS):
+                    ok = _free(free, i + di, j + dj)
+                    # the pixels a step passes between must be free too: both axis neighbours
+                    # of a diagonal step, the two pixels beside the long leg of a knight's step
+                    if ti.static(abs(di) == 1 and abs(dj) == 1):
+                        ok = ok * _free(free, i + di, j) * _free(free, i, j + dj)
+                    if ti.static(abs(di) == 1 and abs(dj) == 2):
+                        ok = ok * _free(free, i, j + dj // 2) * _free(free, i + di, j + dj // 2)
+                    if ti.static(abs(di) == 2 and abs(dj) == 1):
+                        ok = ok * _free(free, i + di // 2, j) * _free(free, i + di // 2, j + dj)
+                    if ok != 0:
+                        best = ti.min(
+                            best, dist[i + di, j + dj] + ti.static((di * di + dj * dj) ** 0.5)
+                        )
+                if best < dist[i, j]:
+                    dist[i, j] = best
+                    changed = 1
+        sweeps += 1
+    return sweeps

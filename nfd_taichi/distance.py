@@ -103,7 +103,7 @@ def voronoi_labels(masks, grid: Grid) -> torch.Tensor:
 def geodesic_distance_field(mask, blocked, grid: Grid) -> torch.Tensor:
     """Distance in metres ``[H, W]`` (float64) from each pixel to the region ``mask`` along
     paths that avoid the ``blocked`` pixels (obstacles), on the 16-neighbourhood chamfer metric
-    of ``nfd_taichi.kernels.geodesic`` (within ~2 % of the Euclidean distance in open space).
+    of ``nfd_taichi.kernels.geodesic`` (within 3 % of the Euclidean distance in open space).
 
     Blocked pixels, and free ones no path reaches, get the largest distance reached (mass
     there is as far from the goal as any). ``mask``/``blocked`` bool ``[H, W]``; a region
@@ -120,13 +120,49 @@ def geodesic_distance_field(mask, blocked, grid: Grid) -> torch.Tensor:
 
     free = (~wall | region).to(torch.uint8).contiguous()
     a = torch.where(region, 0.0, math.inf).to(torch.float64).contiguous()
-    b = a.clone()
-    changed = torch.zeros(1, dtype=torch.int32)
-    for _ in range(a.numel()):  # a shortest path visits each pixel at most once
-        geodesic.relax(a, b, free, changed)
-        a, b = b, a
-        if int(changed[0]) == 0:
-            break
+    sweeps = geodesic.relax(a, free, a.numel())  # a shortest path visits each pixel once
+    if sweeps >= a.numel():  # pragma: no cover - cannot happen: every sweep fixes a pixel
+        raise RuntimeError("geodesic relaxation did not converge")
     reached = torch.isfinite(a) & free.bool()
     a[~reached] = float(a[reached].max())
     return a * grid.resolution
+
+
+def geodesic_distance_dijkstra(region: np.ndarray, blocked: np.ndarray) -> np.ndarray:
+    """Reference for ``geodesic_distance_field``: ``geodesic_graph`` solved by
+    ``scipy.sparse.csgraph.dijkstra``; in pixels, ``inf`` where no path reaches."""
+    from scipy.sparse.csgraph import dijkstra
+
+    graph = geodesic_graph(region, blocked)
+    return dijkstra(graph, indices=np.flatnonzero(region), min_only=True).reshape(region.shape)
+
+
+def geodesic_graph(region: np.ndarray, blocked: np.ndarray):
+    """The 16-neighbour chamfer graph of ``nfd_taichi.kernels.geodesic`` as a scipy CSR
+    matrix (edge weights in pixels, no step cutting past a blocked pixel), pixels flattened
+    row-major. Bool ``[H, W]`` arrays; built in Python, so slow — a test/benchmark reference."""
+    from scipy.sparse import coo_matrix
+
+    from nfd_taichi.kernels.geodesic import STEPS
+
+    h, w = region.shape
+    free = ~blocked | region
+
+    def ok(i: int, j: int) -> bool:
+        return 0 <= i < h and 0 <= j < w and bool(free[i, j])
+
+    rows, cols, vals = [], [], []
+    for i, j in zip(*np.nonzero(free), strict=True):
+        for di, dj in STEPS:
+            passes = [(i + di, j + dj)]
+            if abs(di) == 1 and abs(dj) == 1:
+                passes += [(i + di, j), (i, j + dj)]
+            elif abs(di) == 1 and abs(dj) == 2:
+                passes += [(i, j + dj // 2), (i + di, j + dj // 2)]
+            elif abs(di) == 2 and abs(dj) == 1:
+                passes += [(i + di // 2, j), (i + di // 2, j + dj)]
+            if all(ok(a, b) for a, b in passes):
+                rows.append((i + di) * w + j + dj)  # distances flow out of the region
+                cols.append(i * w + j)
+                vals.append(float(np.hypot(di, dj)))
+    return coo_matrix((vals, (rows, cols)), shape=(h * w, h * w)).tocsr()

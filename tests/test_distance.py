@@ -114,60 +114,16 @@ def test_bad_masks_raise():
 # ---- geodesic distance around obstacles ---------------------------------------------------
 
 
-def dijkstra_reference(region: np.ndarray, blocked: np.ndarray) -> np.ndarray:
-    """The same 16-neighbour chamfer graph (no cutting past blocked pixels) solved by scipy's
-    Dijkstra; in pixels, inf where no path reaches."""
-    from nfd_taichi.kernels.geodesic import STEPS
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-
-    h, w = region.shape
-    free = ~blocked | region
-
-    def ok(i, j):
-        return 0 <= i < h and 0 <= j < w and free[i, j]
-
-    rows, cols, vals = [], [], []
-    for i in range(h):
-        for j in range(w):
-            if not free[i, j]:
-                continue
-            for di, dj in STEPS:
-                if not ok(i + di, j + dj):
-                    continue
-                if abs(di) == 1 and abs(dj) == 1 and not (ok(i + di, j) and ok(i, j + dj)):
-                    continue
-                if (
-                    abs(di) == 1
-                    and abs(dj) == 2
-                    and not (ok(i, j + dj // 2) and ok(i + di, j + dj // 2))
-                ):
-                    continue
-                if (
-                    abs(di) == 2
-                    and abs(dj) == 1
-                    and not (ok(i + di // 2, j) and ok(i + di // 2, j + dj))
-                ):
-                    continue
-                # edge from the neighbour to this pixel (distances flow out of the region)
-                rows.append((i + di) * w + j + dj)
-                cols.append(i * w + j)
-                vals.append(float(np.hypot(di, dj)))
-    graph = coo_matrix((vals, (rows, cols)), shape=(h * w, h * w)).tocsr()
-    d = dijkstra(graph, indices=np.flatnonzero(region), min_only=True)
-    return d.reshape(h, w)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_geodesic_distance_matches_dijkstra_on_the_same_graph(seed):
-    from nfd_taichi.distance import geodesic_distance_field
+    from nfd_taichi.distance import geodesic_distance_dijkstra, geodesic_distance_field
 
     grid = Grid(size=0.2, n=24)
     rng = np.random.default_rng(seed)
     region = np.zeros(grid.shape, bool)
     region[rng.integers(24), rng.integers(24)] = True
     blocked = (rng.random(grid.shape) < 0.25) & ~region
-    ref = dijkstra_reference(region, blocked)
+    ref = geodesic_distance_dijkstra(region, blocked)
     got = geodesic_distance_field(torch.from_numpy(region), torch.from_numpy(blocked), grid)
     got = got.numpy() / grid.resolution
     reached = np.isfinite(ref)

@@ -4,7 +4,9 @@
   ``render_pusher`` vs the dense torch ``render_pusher_dense`` (upstream gradient fixed, so
   only the rasterizer is timed);
 - exact distance field of M masks: Taichi ``distance_field`` vs
-  ``scipy.ndimage.distance_transform_edt`` called on each mask.
+  ``scipy.ndimage.distance_transform_edt`` called on each mask;
+- geodesic distance round an obstacle: Taichi ``geodesic_distance_field`` vs scipy's
+  Dijkstra on the same prebuilt graph (``geodesic_distance_dijkstra`` less its graph build).
 
 Kernels are compiled by a warm-up call first; each figure is the median of several repeats,
 interleaved with its reference's.
@@ -20,7 +22,12 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from nfd_taichi.distance import distance_field
+from nfd_taichi.distance import (
+    distance_field,
+    geodesic_distance_dijkstra,
+    geodesic_distance_field,
+    geodesic_graph,
+)
 from nfd_taichi.grid import Grid
 from nfd_taichi.rasterize import render_pusher, render_pusher_dense
 from nfd_taichi.ti_runtime import ensure_taichi
@@ -129,4 +136,42 @@ def run(quick: bool = False) -> dict:
         f"(max |diff| {max_diff:.1e} m)",
         flush=True,
     )
+
+    results["geodesic"] = geodesic_benchmark(grid, repeats)
     return results
+
+
+def geodesic_benchmark(grid: Grid, repeats: int) -> dict:
+    """One planning distance round an obstacle (a 12 cm goal, a 2 cm cylinder between it and
+    the far corner): Taichi relaxation sweeps vs scipy Dijkstra on the same graph, built once
+    outside the timing."""
+    from scipy.sparse.csgraph import dijkstra
+
+    goal = grid.box_mask((grid.center[0] + 0.08, grid.center[1] - 0.08), (0.06, 0.06))
+    obstacle = grid.disk_mask((grid.center[0], grid.center[1]), 0.02)
+    region, blocked = goal.numpy(), obstacle.numpy()
+    graph = geodesic_graph(region, blocked)
+    sources = np.flatnonzero(region)
+    ref = geodesic_distance_dijkstra(region, blocked)
+    got = geodesic_distance_field(goal, obstacle, grid).numpy() / grid.resolution
+    reached = np.isfinite(ref)
+    max_diff = float(np.abs(got[reached] - ref[reached]).max())
+    t = median_seconds(
+        {
+            "taichi": lambda: geodesic_distance_field(goal, obstacle, grid),
+            "scipy": lambda: dijkstra(graph, indices=sources, min_only=True),
+        },
+        3 * repeats,
+    )
+    print(
+        f"geodesic_distance_field at {grid.n}x{grid.n}: taichi {t['taichi'] * 1e3:.1f} ms, "
+        f"scipy dijkstra (graph prebuilt) {t['scipy'] * 1e3:.1f} ms, ratio "
+        f"{t['scipy'] / t['taichi']:.2f}x (max |diff| {max_diff:.1e} px)",
+        flush=True,
+    )
+    return {
+        "taichi_s": t["taichi"],
+        "scipy_dijkstra_s": t["scipy"],
+        "speedup": t["scipy"] / t["taichi"],
+        "max_abs_diff_px": max_diff,
+    }
