@@ -126,6 +126,43 @@ class PlannerConfig:
         return self.min_length / steps, self.max_length / steps
 
 
+PLANNER_OPTIONS = ("samples", "refine", "iters", "short_points", "num_points", "edge_margin")
+
+
+def add_planner_arguments(parser) -> None:
+    """The ``PlannerConfig`` options (budget, push shape) shared by the scripts' parsers;
+    ``planner_options(args)`` gives them back as keyword arguments."""
+    d = PlannerConfig()
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="random pushes drawn (default 256 for rs, 128 for opt/curve)",
+    )
+    parser.add_argument("--refine", type=int, default=d.refine, help="best draws refined by Adam")
+    parser.add_argument("--iters", type=int, default=d.iters, help="Adam steps (opt, curve)")
+    parser.add_argument(
+        "--short-points", type=int, default=d.short_points, help="add a short-push group (0: off)"
+    )
+    parser.add_argument(
+        "--num-points",
+        type=int,
+        default=d.num_points,
+        help="waypoints a push (13: 12 steps; the length range scales with it)",
+    )
+    parser.add_argument(
+        "--edge-margin",
+        type=float,
+        default=d.edge_margin,
+        help=f"waypoint clearance from the workspace sides, m (default {d.edge_margin})",
+    )
+
+
+def planner_options(args) -> dict:
+    """The ``add_planner_arguments`` options of parsed ``args`` as ``PlannerConfig`` fields."""
+    return {name: getattr(args, name) for name in PLANNER_OPTIONS}
+
+
 @dataclass
 class Plan:
     """The chosen push and how the search went (costs are the model's predictions)."""

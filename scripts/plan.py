@@ -19,8 +19,10 @@ from nfd_taichi.atomic_io import atomic_write_json
 from nfd_taichi.planning import (
     PLANNERS,
     PlannerConfig,
+    add_planner_arguments,
     config_for_model,
     env_for_model,
+    planner_options,
     run_episode,
 )
 from nfd_taichi.tasks import GOAL_HALF_SIZE, TASKS
@@ -28,30 +30,10 @@ from nfd_taichi.tasks import GOAL_HALF_SIZE, TASKS
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    d = PlannerConfig()
     p.add_argument("--task", choices=TASKS, default="gather")
     p.add_argument("--obstacles", action="store_true", help="a cylinder between pile and goal")
     p.add_argument("--planner", choices=PLANNERS, default="opt")
-    p.add_argument(
-        "--samples",
-        type=int,
-        default=None,
-        help="random pushes drawn (default 256 for rs, 128 for opt/curve)",
-    )
-    p.add_argument("--refine", type=int, default=d.refine, help="best draws refined by Adam")
-    p.add_argument("--iters", type=int, default=d.iters, help="Adam steps (opt, curve)")
-    p.add_argument(
-        "--short-points", type=int, default=d.short_points, help="add a short-push group (0: off)"
-    )
-    p.add_argument(
-        "--num-points", type=int, default=d.num_points, help="waypoints a push (13: 12 steps)"
-    )
-    p.add_argument(
-        "--edge-margin",
-        type=float,
-        default=d.edge_margin,
-        help="waypoint clearance from the workspace sides, m (default: half the blade)",
-    )
+    add_planner_arguments(p)
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--pushes", type=int, default=10, help="pushes per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -108,12 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_for_model(
             model,
             planner=args.planner,
-            samples=args.samples,
-            refine=args.refine,
-            iters=args.iters,
-            short_points=args.short_points,
-            edge_margin=args.edge_margin,
-            num_points=args.num_points,
+            **planner_options(args),
             seed=args.seed,
         )
         for p in model.parameters():

@@ -39,9 +39,8 @@ PAPER = {  # Table 2 (w/o obstacle) and Table 4 (w/ obstacle): (cost, success)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..planning import PlannerConfig
+    from ..planning import add_planner_arguments
 
-    d = PlannerConfig()
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--pushes", type=int, default=10)
     parser.add_argument("--planners", default="rs,opt,curve", help="for gather (± obstacle)")
@@ -49,24 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--settings", default=",".join(SETTINGS), help=f"subset of {list(SETTINGS)}"
     )
-    parser.add_argument("--samples", type=int, default=None, help="default: 256 rs, 128 else")
-    parser.add_argument("--refine", type=int, default=d.refine)
-    parser.add_argument("--iters", type=int, default=d.iters)
-    parser.add_argument(
-        "--short-points", type=int, default=d.short_points, help="short-push group (0: off)"
-    )
-    parser.add_argument(
-        "--num-points",
-        type=int,
-        default=d.num_points,
-        help="waypoints a push (the length range scales with it, at the training spacing)",
-    )
-    parser.add_argument(
-        "--edge-margin",
-        type=float,
-        default=d.edge_margin,
-        help="waypoint clearance from the workspace sides, m (default: half the blade)",
-    )
+    add_planner_arguments(parser)
     parser.add_argument(
         "--weight",
         action="append",
@@ -333,7 +315,14 @@ def main(args: argparse.Namespace) -> int:
     if bad:
         print(f"--settings: unknown {bad}; choose from {list(SETTINGS)}", file=sys.stderr)
         return 2
-    from ..planning import PLANNERS, PlannerConfig, config_for_model, env_for_model, run_episode
+    from ..planning import (
+        PLANNERS,
+        PlannerConfig,
+        config_for_model,
+        env_for_model,
+        planner_options,
+        run_episode,
+    )
 
     gather_planners = [p for p in args.planners.split(",") if p]
     other_planners = [p for p in args.other_planners.split(",") if p]
@@ -378,12 +367,7 @@ def main(args: argparse.Namespace) -> int:
                 cfg = config_for_model(
                     model,
                     planner=planner,
-                    samples=args.samples,
-                    refine=args.refine,
-                    iters=args.iters,
-                    short_points=args.short_points,
-                    edge_margin=args.edge_margin,
-                    num_points=args.num_points,
+                    **planner_options(args),
                     seed=trial,
                 )
                 key = run_key(setting, planner, cfg, trial, weights)
