@@ -186,3 +186,30 @@ def test_leftover_counts_classify_objects_outside_the_goal():
         ],
     }
     assert leftover_counts(record) == {"outside": 3, "near_goal": 1, "near_side": 1}
+
+
+def test_paired_comparison_matches_trials_by_setting_planner_and_number():
+    from nfd_taichi.evaluation.rollout import paired_comparison
+
+    goal = [{"center": [0.5, 0.0], "half_size": [0.06, 0.06]}]
+    inside, outside = [0.5, 0.0, 0.0], [0.3, 0.0, 0.0]
+
+    def rec(trial, success, budget, planner="opt", poses=(inside,)):
+        return {
+            "setting": "gather",
+            "planner_name": planner,
+            "budget": budget,
+            "trial": trial,
+            "goals": goal,
+            "final_object_poses": list(poses),
+            "pushes": [{"success": success}],
+        }
+
+    base = [rec(0, 0.5, "old", poses=(outside,)), rec(1, 0.75, "old"), rec(0, 0.1, "old", "rs")]
+    new = [rec(0, 1.0, "new"), rec(1, 0.75, "new"), rec(2, 0.9, "new")]  # trial 2: no base
+    (row,) = paired_comparison(new, base)
+    assert (row["planner"], row["budget"], row["trials"]) == ("opt", "new", 2)
+    assert row["success_before"] == 0.625 and row["success_after"] == 0.875
+    # differences 0.5 and 0.0: sample std 0.3536, over sqrt(2) trials
+    assert row["difference"] == 0.25 and row["standard_error"] == pytest.approx(0.25)
+    assert (row["left_outside_before"], row["left_outside_after"]) == (1, 0)

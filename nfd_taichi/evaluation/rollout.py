@@ -68,6 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--summarize-only", action="store_true", help="just rebuild the tables")
+    parser.add_argument(
+        "--paired",
+        metavar="BASE_DIR",
+        help="with --summarize-only: compare success with BASE_DIR's trials of the same "
+        "setting, planner and trial number (same scenes and planner seeds)",
+    )
 
 
 def run_key(setting: str, planner: str, cfg, trial: int, weights=None) -> str:
@@ -194,6 +200,64 @@ def summarize(records: list[dict]) -> list[dict]:
             }
         )
     return rows
+
+
+def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
+    """Per (setting, planner, budget) of ``records``: final success against ``base``'s trial of
+    the same setting, planner and trial number (any budget), over the trials both have —
+    the mean of each, the mean difference and its standard error, and the objects left
+    outside the goals in each."""
+    by_trial = {(r["setting"], r["planner_name"], r["trial"]): r for r in base}
+    groups: dict[tuple, list[tuple[dict, dict]]] = {}
+    for r in records:
+        b = by_trial.get((r["setting"], r["planner_name"], r["trial"]))
+        if b is not None:
+            groups.setdefault((r["setting"], r["planner_name"], r["budget"]), []).append((r, b))
+    rows = []
+    for (setting, planner, budget), pairs in sorted(groups.items()):
+        after = np.array([r["pushes"][-1]["success"] for r, _ in pairs])
+        before = np.array([b["pushes"][-1]["success"] for _, b in pairs])
+        diff = after - before
+        se = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+        left = [
+            sum(leftover_counts(x)["outside"] for x in side) if side[0]["goals"] else None
+            for side in ([b for _, b in pairs], [r for r, _ in pairs])
+        ]
+        rows.append(
+            {
+                "setting": setting,
+                "planner": planner,
+                "budget": budget,
+                "trials": len(pairs),
+                "success_before": float(before.mean()),
+                "success_after": float(after.mean()),
+                "difference": float(diff.mean()),
+                "standard_error": se,
+                "left_outside_before": left[0],
+                "left_outside_after": left[1],
+            }
+        )
+    return rows
+
+
+def paired_table(rows: list[dict]) -> str:
+    lines = [
+        "| setting | planner | samples/refine/iters | trials | success before → after | "
+        "paired difference ± s.e. | objects left outside before → after |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        left = (
+            f"{r['left_outside_before']} → {r['left_outside_after']}"
+            if r["left_outside_before"] is not None
+            else "–"
+        )
+        lines.append(
+            f"| {r['setting']} | {r['planner']} | {r['budget']} | {r['trials']} | "
+            f"{r['success_before']:.3f} → {r['success_after']:.3f} | "
+            f"{r['difference']:+.3f} ± {r['standard_error']:.3f} | {left} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def markdown_table(rows: list[dict]) -> str:
@@ -335,6 +399,12 @@ def main(args: argparse.Namespace) -> int:
     records = read_trials(jsonl)
     if args.summarize_only:
         print(markdown_table(write_summary(out, records)))
+        if args.paired:
+            base = read_trials(Path(args.paired) / "trials.jsonl")
+            if not base:
+                print(f"--paired: no trials in {args.paired}", file=sys.stderr)
+                return 2
+            print(paired_table(paired_comparison(records, base)))
         return 0
     import torch
 
