@@ -170,7 +170,7 @@ def test_bad_pusher_shape_raises(kw):
         render_pusher(torch.zeros(3, dtype=torch.float64), GRID, **kw)
 
 
-def test_kernels_benchmark_quick_run_reports_both_sections(capsys):
+def test_kernels_benchmark_quick_run_reports_every_section(capsys):
     from nfd_taichi.benchmarks import kernels
 
     result = kernels.run(quick=True)
@@ -181,3 +181,6 @@ def test_kernels_benchmark_quick_run_reports_both_sections(capsys):
     assert rast["speedup"] == pytest.approx(rast["dense_torch_s"] / rast["taichi_s"])
     assert rast["max_abs_diff"] < 1e-3  # float32; the f64 agreement is tested above
     assert dist["max_abs_diff_m"] < 1e-12 and dist["scipy_s"] > 0
+    geo = result["geodesic"]
+    assert "geodesic_distance_field" in out and geo["max_abs_diff_px"] < 1e-9
+    assert geo["speedup"] == pytest.approx(geo["scipy_dijkstra_s"] / geo["taichi_s"])
