@@ -167,6 +167,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     )
     rows = json.loads((out / "summary.json").read_text())
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}
+    assert all(len(r["mean_success_by_push"]) == 1 for r in rows)  # one push a trial
     assert "| gather | rs |" in (out / "table.md").read_text()
     assert evaluate.main([*argv[:-2], "--out", str(out), "--settings", "nope"]) == 2
 

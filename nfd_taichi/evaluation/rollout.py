@@ -192,6 +192,14 @@ def summarize(records: list[dict]) -> list[dict]:
                 "trials": len(rs),
                 "mean_normalized_cost": float(np.mean([p["normalized_cost"] for p in last])),
                 "mean_success": float(np.mean([p["success"] for p in last])),
+                # after each push (trials of unequal length are cut to the shortest)
+                "mean_success_by_push": np.mean(
+                    [
+                        [p["success"] for p in r["pushes"]][: min(len(r["pushes"]) for r in rs)]
+                        for r in rs
+                    ],
+                    axis=0,
+                ).tolist(),
                 "median_planning_time": float(np.median(times)),
                 "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
                 "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
