@@ -170,6 +170,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert all(len(r["mean_success_by_push"]) == 1 for r in rows)  # one push a trial
     assert "| gather | rs |" in (out / "table.md").read_text()
     assert evaluate.main([*argv[:-2], "--out", str(out), "--settings", "nope"]) == 2
+    assert evaluate.main([*argv, "--first-trial", "2"]) == 2  # trials 2..1: none
 
 
 def test_leftover_counts_classify_objects_outside_the_goal():

@@ -42,6 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..planning import add_planner_arguments
 
     parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument(
+        "--first-trial",
+        type=int,
+        default=0,
+        help="run trials first..trials-1 (split one evaluation over processes, then concatenate "
+        "their trials.jsonl)",
+    )
     parser.add_argument("--pushes", type=int, default=10)
     parser.add_argument("--planners", default="rs,opt,curve", help="for gather (± obstacle)")
     parser.add_argument("--other-planners", default="curve", help="for split and spread")
@@ -399,8 +406,12 @@ def main(args: argparse.Namespace) -> int:
     gather_planners = [p for p in args.planners.split(",") if p]
     other_planners = [p for p in args.other_planners.split(",") if p]
     bad = [p for p in gather_planners + other_planners if p not in PLANNERS]
-    if bad or args.trials < 1 or args.pushes < 1:
-        print(f"bad planners {bad} or non-positive --trials/--pushes", file=sys.stderr)
+    if bad or args.trials < 1 or args.pushes < 1 or not 0 <= args.first_trial < args.trials:
+        print(
+            f"bad planners {bad}, non-positive --trials/--pushes or --first-trial outside "
+            "[0, --trials)",
+            file=sys.stderr,
+        )
         return 2
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "trials.jsonl"
@@ -438,7 +449,7 @@ def main(args: argparse.Namespace) -> int:
         code = run_sample_sweep(args, model, env, gather_planners, out)
         env.close()
         return code
-    for trial in range(args.trials):
+    for trial in range(args.first_trial, args.trials):
         for setting in settings:
             kind, obstacle = SETTINGS[setting]
             for planner in gather_planners if kind == "gather" else other_planners:
