@@ -18,6 +18,7 @@ _LAZY = {
     "render_pusher": "rasterize",
     "render_pusher_dense": "rasterize",
     "distance_field": "distance",
+    "geodesic_distance_field": "distance",
     "voronoi_labels": "distance",
     "gather_cost": "costs",
     "split_cost": "costs",
