@@ -90,17 +90,23 @@ def cell_masses(s: torch.Tensor, labels: torch.Tensor, n_cells: int) -> torch.Te
     return out.reshape(*batch, n_cells)
 
 
-def goal_distance_pixels(goal_mask, grid: Grid, dtype: torch.dtype = torch.float32):
+def goal_distance_pixels(
+    goal_mask, grid: Grid, dtype: torch.dtype = torch.float32, distance: torch.Tensor | None = None
+):
     """``(EDF in pixels, inside mask)`` of one goal ``[H, W]`` or several ``[N, H, W]``.
 
     The EDF of several goals is the minimum of their EDFs; inside is their union. An empty
-    goal raises ``ValueError``.
+    goal raises ``ValueError``. A given ``distance [H, W]`` (pixels) is returned in place of
+    the EDF, which is then not computed.
     """
     goals = as_region_masks(goal_mask, grid, "goal_mask")
     if goals.dim() not in (2, 3) or (goals.dim() == 3 and goals.shape[0] < 1):
         raise ValueError(f"goal_mask must be [H, W] or [N, H, W], got shape {tuple(goals.shape)}")
     if goals.dim() == 2:
         goals = goals[None]
+    if distance is not None:  # a precomputed distance (pixels), e.g. the geodesic one
+        grid.check_field(distance, "distance")
+        return distance.to(dtype), goals.any(0).to(dtype)
     edf = distance_field(goals, grid, torch.float64).amin(0) / grid.resolution
     return edf.to(dtype), goals.any(0).to(dtype)
 
@@ -128,10 +134,7 @@ def gather_cost(
     obstacles of ``goal_geodesic_pixels``."""
     _check_density(s, grid)
     alpha1, alpha2 = _check_weight("alpha1", alpha1), _check_weight("alpha2", alpha2)
-    edf, inside = goal_distance_pixels(goal_mask, grid, s.dtype)
-    if distance is not None:
-        grid.check_field(distance, "distance")
-        edf = distance.to(s.dtype)
+    edf, inside = goal_distance_pixels(goal_mask, grid, s.dtype, distance)
     return ((alpha1 * edf - alpha2 * inside) * s).sum((-2, -1))
 
 

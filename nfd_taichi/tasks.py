@@ -199,9 +199,9 @@ class Task:
         s = s.detach().clamp(min=0)
         if self.kind == "spread":
             return s
-        edf, inside = costs.goal_distance_pixels(self.plan_goal_masks, self.grid, s.dtype)
-        if self.plan_distance is not None:
-            edf = self.plan_distance.to(s.dtype)
+        edf, inside = costs.goal_distance_pixels(
+            self.plan_goal_masks, self.grid, s.dtype, self.plan_distance
+        )
         w = s * (1.0 + edf) * (1.0 - inside)
         return w if float(w.sum()) > 1e-6 else s
 
