@@ -42,9 +42,11 @@ class PlannerConfig:
 
     The defaults fit a ~10 s budget per push on a 2-core CPU (see the README): rs scores 256
     draws (forward only); opt/curve score 128 and refine the best 16 for 6 Adam steps. ``num_points``
-    waypoints (12 steps) over pushes of 9–18 cm keep the waypoint spacing at 0.75–1.5 cm, inside
-    the training pushes' range (6–20 cm long, resampled every 1.5 cm of arc, with a shorter
-    last step).
+    waypoints (16 steps) over pushes of 12-24 cm keep the waypoint spacing at 0.75-1.5 cm, inside
+    the training pushes' range (6-20 cm long, resampled every 1.5 cm of arc, with a shorter
+    last step); the model rolls out step by step, so a push longer than any training push
+    is still a chain of steps it was trained on. A second group of 5-step pushes
+    (``short_points``) nudges in objects left just outside a goal.
     """
 
     planner: str = "opt"
@@ -52,9 +54,9 @@ class PlannerConfig:
     refine: int = 16
     iters: int = 6
     lr: float = 0.01
-    num_points: int = 13
-    min_length: float = 0.09
-    max_length: float = 0.18
+    num_points: int = 17
+    min_length: float = 0.12
+    max_length: float = 0.24
     degree: int = 3
     chunk: int = 64
     seed: int = 0
@@ -64,8 +66,9 @@ class PlannerConfig:
     drift_correction: bool = True
     # a second group of short pushes with this many waypoints at the same spacing (0: off),
     # scoring samples // 2 draws and refining refine // 2 of them: nudges for objects just
-    # outside a goal, in the training pushes' range (6-20 cm) unlike shorter waypoint spacing
-    short_points: int = 0
+    # outside a goal, at the training pushes' spacing (unlike shorter spacing); the long
+    # pushes finish the bulk sooner and leave pushes for these (see the README)
+    short_points: int = 6
     # how far (m) waypoints stay inside the workspace sides (None: half the blade length, as
     # the training pushes' centres). 8 mm lets a blade held parallel to a side (1 cm thick)
     # get behind objects lying against it; the env only needs the blade centre inside, and
@@ -91,8 +94,8 @@ class PlannerConfig:
             self.short_points == 0 or 2 <= self.short_points < self.num_points
         ):
             raise ValueError(
-                f"PlannerConfig.short_points must be 0 or in [2, num_points), got "
-                f"{self.short_points}"
+                f"PlannerConfig.short_points must be 0 (off) or in [2, num_points), got "
+                f"{self.short_points} with num_points={self.num_points}"
             )
         if self.edge_margin is not None and not (0 <= self.edge_margin < 0.5):
             raise ValueError(
@@ -142,13 +145,17 @@ def add_planner_arguments(parser) -> None:
     parser.add_argument("--refine", type=int, default=d.refine, help="best draws refined by Adam")
     parser.add_argument("--iters", type=int, default=d.iters, help="Adam steps (opt, curve)")
     parser.add_argument(
-        "--short-points", type=int, default=d.short_points, help="add a short-push group (0: off)"
+        "--short-points",
+        type=int,
+        default=d.short_points,
+        help=f"waypoints of the short-push group (default {d.short_points}; 0: off)",
     )
     parser.add_argument(
         "--num-points",
         type=int,
         default=d.num_points,
-        help="waypoints a push (13: 12 steps; the length range scales with it)",
+        help=f"waypoints a push ({d.num_points}: {d.num_points - 1} steps; the length range "
+        "scales with it)",
     )
     parser.add_argument(
         "--edge-margin",

@@ -77,7 +77,7 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         ):
             assert key in p
         w = np.array(p["waypoints"])
-        assert w.shape == (13, 3) and np.isfinite(w).all()
+        assert w.shape in ((17, 3), (6, 3)) and np.isfinite(w).all()  # long or short push
         assert p["planning_time"] > 0
     (goal,) = ep["goals"]
     assert len(goal["center"]) == 2 and goal["half_size"] == [0.06, 0.06]
@@ -163,7 +163,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert evaluate.main(argv) == 0
     records = rollout.read_trials(out / "trials.jsonl")
     assert sorted(r["key"] for r in records) == sorted(
-        f"{s}/rs/s4r1i0+edge0.008/trial{t}" for s in ("gather", "spread") for t in (0, 1)
+        f"{s}/rs/s4r1i0p17+short6+edge0.008/trial{t}" for s in ("gather", "spread") for t in (0, 1)
     )
     rows = json.loads((out / "summary.json").read_text())
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}

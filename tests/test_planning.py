@@ -221,19 +221,23 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     plan = plan_push(model, s, task, cfg)
     assert plan.predicted_cost < plan.initial_cost
     assert all(b <= a for a, b in zip(plan.history, plan.history[1:], strict=False))
+    # the returned push comes from the long or the short group, with that group's shape
+    steps = plan.waypoints.shape[0] - 1
+    group = cfg if steps == cfg.num_points - 1 else cfg.short_group()
+    assert steps == group.num_points - 1
     # the returned cost is the model's prediction for the returned waypoints, less its drift
     with torch.no_grad():
-        fields = model.rollout(s[None], plan.waypoints[None]) - model.drift(s[None], 12)
+        fields = model.rollout(s[None], plan.waypoints[None]) - model.drift(s[None], steps)
         again = task.plan_cost(fields, model.render(plan.waypoints[None]), s)
     assert abs(float(again) - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
     w = plan.waypoints
     assert GRID.contains(w[:, :2], margin=cfg.edge_margin - 1e-6).all()
-    assert cfg.min_length - 1e-4 <= float(path_length(w[:, :2])) <= cfg.max_length + 1e-4
+    assert group.min_length - 1e-4 <= float(path_length(w[:, :2])) <= group.max_length + 1e-4
     step = w[1:, :2] - w[:-1, :2]
     normal = torch.stack([w[:-1, 2].cos(), w[:-1, 2].sin()], -1)
     if planner == "opt":  # straight: the blade normal is the motion direction
         assert torch.allclose(
-            torch.nn.functional.cosine_similarity(step, normal), torch.ones(12), atol=1e-4
+            torch.nn.functional.cosine_similarity(step, normal), torch.ones(steps), atol=1e-4
         )
 
 
@@ -251,18 +255,21 @@ def test_drift_correction_scores_a_push_that_touches_nothing_as_no_change(model)
 
 
 def test_short_push_group_keeps_the_spacing_and_competes_by_the_same_key(model):
-    cfg = PlannerConfig(planner="opt", samples=8, refine=4, iters=2, short_points=6, seed=1)
+    cfg = PlannerConfig(planner="opt", samples=8, refine=4, iters=2, seed=1)
+    assert cfg.short_points == 6  # on by default
     short = cfg.short_group()
     assert (short.num_points, short.samples, short.refine, short.short_points) == (6, 4, 2, 0)
     assert short.spacing_range == pytest.approx(cfg.spacing_range)
     s = blob()
     task = Task("gather", GRID, [GOAL])
     plan = plan_push(model, s, task, cfg)
-    assert len(plan.waypoints) in (6, 13)
+    assert len(plan.waypoints) in (6, 17)
     long_only = plan_push(model, s, task, PlannerConfig(**{**cfg.__dict__, "short_points": 0}))
     assert plan.predicted_cost <= long_only.predicted_cost + 1e-4  # the long group is searched too
     with pytest.raises(ValueError, match="short_points"):
-        PlannerConfig(short_points=13)
+        PlannerConfig(short_points=17)
+    with pytest.raises(ValueError, match="short_points"):
+        PlannerConfig(num_points=5)  # the default short group would be longer than the push
 
 
 def test_edge_margin_lets_the_blade_get_behind_mass_beside_a_side(model):
@@ -312,7 +319,7 @@ def test_planner_config_defaults_fit_the_budget_and_spacing():
     lo, hi = PlannerConfig().spacing_range
     assert 0.0075 - 1e-9 <= lo and hi <= 0.015 + 1e-9  # inside the training pushes' spacing
     m = NFDModel()
-    assert config_for_model(m).max_length == pytest.approx(12 * 0.015)  # nothing recorded
+    assert config_for_model(m).max_length == pytest.approx(16 * 0.015)  # nothing recorded
     m.training_info = {"dataset": {"push": {"waypoint_spacing": 0.01}}}
     cfg = config_for_model(m, planner="curve")
     assert cfg.spacing_range == pytest.approx((0.005, 0.01)) and cfg.planner == "curve"

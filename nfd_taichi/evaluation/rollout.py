@@ -84,12 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_key(setting: str, planner: str, cfg, trial: int, weights=None) -> str:
-    from ..planning import PlannerConfig
 
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
-    points = f"p{cfg.num_points}" if cfg.num_points != PlannerConfig.num_points else ""
-    budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}{points}"
+    budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}p{cfg.num_points}"
     changed = weight_changes(weights or Weights())
     tag = "".join(f"+{k}={v}" for k, v in changed.items())
     return f"{setting}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
@@ -351,7 +349,7 @@ def run_sample_sweep(args, model, env, planners: list[str], out: Path) -> int:
                     iters=args.iters,
                     seed=trial,
                 )
-                key = f"sweep/{planner}/s{n}r{cfg.refine}i{cfg.iters}/trial{trial}"
+                key = run_key("sweep", planner, cfg, trial)
                 if key in done:
                     continue
                 obs, info = env.reset(seed=seed, options=scene)
@@ -399,7 +397,6 @@ def main(args: argparse.Namespace) -> int:
         return 2
     from ..planning import (
         PLANNERS,
-        PlannerConfig,
         config_for_model,
         env_for_model,
         planner_options,
@@ -471,9 +468,12 @@ def main(args: argparse.Namespace) -> int:
                     else f"{cfg.samples}/{cfg.refine}/{cfg.iters}"
                 )
                 if (short := cfg.short_group()) is not None:
-                    budget += f" + short {short.samples}/{short.refine}/{short.iters}"
-                if cfg.num_points != PlannerConfig.num_points:
-                    budget += f", {cfg.num_points - 1} steps"
+                    budget += (
+                        f" + short {short.samples} fwd only"
+                        if planner == "rs"
+                        else f" + short {short.samples}/{short.refine}/{short.iters}"
+                    )
+                budget += f", {cfg.num_points - 1} steps"
                 if cfg.edge_margin is not None:
                     budget += f", edge {cfg.edge_margin:g} m"
                 for k, v in weight_changes(weights).items():
