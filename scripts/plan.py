@@ -12,6 +12,7 @@ Bad input → a message on stderr and exit status 2, with nothing written.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -55,8 +56,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--threads",
         type=int,
-        default=1,
-        help="torch threads (1 is faster on a busy 2-core machine)",
+        default=os.cpu_count() or 1,
+        help="torch threads (default: one per core; 1 is faster on a busy machine)",
     )
     return p.parse_args(argv)
 
