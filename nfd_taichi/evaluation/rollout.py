@@ -84,13 +84,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_key(setting: str, planner: str, cfg, trial: int, weights=None) -> str:
-
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
     budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}p{cfg.num_points}"
     changed = weight_changes(weights or Weights())
     tag = "".join(f"+{k}={v}" for k, v in changed.items())
     return f"{setting}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
+
+
+def budget_label(planner: str, cfg, weights=None) -> str:
+    """The readable form of ``run_key``'s budget, push shape and changed weights."""
+
+    def group(c) -> str:
+        return f"{c.samples} fwd only" if planner == "rs" else f"{c.samples}/{c.refine}/{c.iters}"
+
+    label = group(cfg)
+    if (short := cfg.short_group()) is not None:
+        label += f" + short {group(short)}"
+    label += f", {cfg.num_points - 1} steps"
+    if cfg.edge_margin is not None:
+        label += f", edge {cfg.edge_margin:g} m"
+    for k, v in weight_changes(weights or Weights()).items():
+        label += f", {k} {v}"
+    return label
 
 
 def parse_weights(items: list[str]) -> Weights:
@@ -189,6 +205,7 @@ def summarize(records: list[dict]) -> list[dict]:
         times = [p["planning_time"] for r in rs for p in r["pushes"]]
         paper = PAPER.get((setting, planner))
         left = [leftover_counts(r) for r in rs if r["goals"]]
+        shortest = min(len(r["pushes"]) for r in rs)  # by-push means over pushes all trials have
         rows.append(
             {
                 "setting": setting,
@@ -197,13 +214,8 @@ def summarize(records: list[dict]) -> list[dict]:
                 "trials": len(rs),
                 "mean_normalized_cost": float(np.mean([p["normalized_cost"] for p in last])),
                 "mean_success": float(np.mean([p["success"] for p in last])),
-                # after each push (trials of unequal length are cut to the shortest)
                 "mean_success_by_push": np.mean(
-                    [
-                        [p["success"] for p in r["pushes"]][: min(len(r["pushes"]) for r in rs)]
-                        for r in rs
-                    ],
-                    axis=0,
+                    [[p["success"] for p in r["pushes"][:shortest]] for r in rs], axis=0
                 ).tolist(),
                 "median_planning_time": float(np.median(times)),
                 "p90_planning_time": float(np.percentile(times, 90)),
@@ -462,22 +474,7 @@ def main(args: argparse.Namespace) -> int:
                 key = run_key(setting, planner, cfg, trial, weights)
                 if key in done:
                     continue
-                budget = (
-                    f"{cfg.samples} fwd only"
-                    if planner == "rs"
-                    else f"{cfg.samples}/{cfg.refine}/{cfg.iters}"
-                )
-                if (short := cfg.short_group()) is not None:
-                    budget += (
-                        f" + short {short.samples} fwd only"
-                        if planner == "rs"
-                        else f" + short {short.samples}/{short.refine}/{short.iters}"
-                    )
-                budget += f", {cfg.num_points - 1} steps"
-                if cfg.edge_margin is not None:
-                    budget += f", edge {cfg.edge_margin:g} m"
-                for k, v in weight_changes(weights).items():
-                    budget += f", {k} {v}"
+                budget = budget_label(planner, cfg, weights)
                 rec = run_episode(
                     env, model, kind, cfg, args.seed + trial, args.pushes, obstacle, weights=weights
                 )
