@@ -14,9 +14,9 @@ import time
 import numpy as np
 import torch
 
-from ..correlation import cross_correlation_fft, cross_correlation_sparse, unit_norm_magnitudes
+from ..analysis.pairs import cross_correlation_fft, cross_correlation_sparse, unit_norm_magnitudes
+from ..fields.rasterize import render_pusher
 from ..grid import Grid
-from ..rasterize import render_pusher
 
 
 def synthetic_changes(n: int, grid: Grid, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -22,14 +22,14 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from nfd_taichi.distance import (
+from nfd_taichi.fields.distance import (
     distance_field,
     geodesic_distance_dijkstra,
     geodesic_distance_field,
     geodesic_graph,
 )
+from nfd_taichi.fields.rasterize import render_pusher, render_pusher_dense
 from nfd_taichi.grid import Grid
-from nfd_taichi.rasterize import render_pusher, render_pusher_dense
 from nfd_taichi.ti_runtime import ensure_taichi
 
 

@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from ..datagen import PushConfig, generate_dataset
-from ..sim import scene
+from ..data.generate import PushConfig, generate_dataset
+from ..sim import bodies as scene
 from ..sim.env import EnvConfig, PileEnv
 
 

@@ -1,33 +1,30 @@
 """Prediction accuracy on held-out episodes: NFD vs DVF vs DVF-improved (paper Fig. 4a, Table 5).
 
-    python scripts/evaluate.py --prediction --data data/train.h5 --checkpoint nfd_taichi/checkpoints/nfd_default.pt
-    python scripts/evaluate.py --prediction --data data/train.h5 --sizes 2000 6000 20000 --steps 600 --out runs/prediction.json
-
 Single-step MSE: every held-out transition predicted from its true ``s_t``. Sequential MSE:
 every held-out push rolled out from its first field along its recorded poses, every predicted
 field compared with the simulated one (mean over all steps and pixels).
 
 The comparison trains each model on the first ``size`` training transitions (whole episodes,
 nested subsets) for the same fixed number of gradient steps, batch and learning rate; results
-are appended to ``--out`` as they finish, and a rerun with the same settings skips finished
-entries (resumable).
+are written to the result file as they finish, and a rerun with the same settings skips
+finished entries (resumable).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..atomic_io import atomic_write_json
-
-MODELS = ("nfd", "dvf", "dvf_improved")
-LABELS = {"nfd": "NFD (ours)", "dvf": "DVF", "dvf_improved": "DVF-improved"}
+from ..models import MODELS, build_model
+from ..training.data import load_transitions, subset_by_episode
+from ..training.loop import TrainConfig, train_model
 
 
 @torch.no_grad()
@@ -82,28 +79,9 @@ def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> di
     return out
 
 
-def build_model(name: str, dataset, channels=(6, 12, 24), head: str = "gated"):
-    """A fresh model ``name`` (one of ``MODELS``) for the dataset's grid and pusher."""
-    from ..baselines import DVFModel
-    from ..model import ModelConfig, NFDModel
-
-    pusher = dataset.meta.get("pusher", {})
-    kw = {
-        "pusher_length": float(pusher.get("length", 0.05)),
-        "pusher_thickness": float(pusher.get("thickness", 0.01)),
-    }
-    if name == "nfd":
-        return NFDModel(dataset.grid, ModelConfig(tuple(channels), head), **kw)
-    if name == "dvf":
-        return DVFModel(dataset.grid, "vector", **kw)
-    if name == "dvf_improved":
-        return DVFModel(dataset.grid, "field", **kw)
-    raise ValueError(f"unknown model {name!r}; expected one of {MODELS}")
-
-
 def evaluate_model(model, dataset, val_rows: np.ndarray, val) -> dict[str, float]:
     """Single-step and sequential MSE of ``model`` on the held-out rows."""
-    from ..training import single_step_mse
+    from ..training.loop import single_step_mse
 
     out = {"single_mse": single_step_mse(model, val)}
     out.update(sequential_mse(model, dataset, val_rows))
@@ -122,119 +100,84 @@ def identity_baseline(dataset, val_rows: np.ndarray, val) -> dict[str, float]:
     return {"single_mse": single, "seq_mse": total / count}
 
 
-def format_table(results: dict, sizes: list[int], models: list[str]) -> str:
-    """Markdown table: one row per model, single/sequential MSE per training-set size."""
-    head = "| model | " + " | ".join(f"single @{s} | seq @{s}" for s in sizes) + " |"
-    rule = "|---|" + "---|---|" * len(sizes)
-    lines = [head, rule]
-    for m in models:
-        cells = []
-        for s in sizes:
-            r = results.get(f"{m}@{s}")
-            cells += [f"{r['single_mse']:.2e}", f"{r['seq_mse']:.2e}"] if r else ["–", "–"]
-        lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(cells) + " |")
-    ident = results.get("identity")
-    if ident:
-        cells = [f"{ident['single_mse']:.2e}", f"{ident['seq_mse']:.2e}"] * len(sizes)
-        lines.append("| identity (s_t+1 = s_t) | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+def held_out_rows(dataset, model, val_fraction: float, seed: int) -> np.ndarray:
+    """Rows of the episodes ``model`` never trained on (``training_info["train_episodes"]``),
+    else the validation split of ``split_by_episode(val_fraction, seed)``."""
+    seen = getattr(model, "training_info", {}).get("train_episodes")
+    if seen is not None:
+        return np.flatnonzero(~np.isin(dataset.episode, np.asarray(seen)))
+    return dataset.split_by_episode(val_fraction, seed)[1]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="HDF5 transition dataset")
-    parser.add_argument("--checkpoint", help="evaluate this NFD checkpoint only (no training)")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 6000, 20000])
-    parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
-    parser.add_argument("--steps", type=int, default=600, help="gradient steps per model")
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=2e-3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--val-fraction", type=float, default=0.1)
-    parser.add_argument("--threads", type=int, help="torch CPU threads")
-    parser.add_argument("--out", help="JSON file for the results (resumable)")
-
-
-def main(args: argparse.Namespace) -> int:
-    from ..dataset import TransitionDataset
-    from ..model import NFDModel
-    from ..training import TrainConfig, load_transitions, subset_by_episode, train_model
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    ds = TransitionDataset(args.data)
-    train_idx, val_idx = ds.split_by_episode(args.val_fraction, args.seed)
-    val = load_transitions(ds, val_idx)
-    print(
-        f"{args.data}: {len(ds)} transitions; held out {len(val_idx)} "
-        f"({len(np.unique(val.episode))} episodes, {len(ds.pushes(val_idx))} pushes)",
-        flush=True,
-    )
-    if args.checkpoint:
-        model = NFDModel.load(args.checkpoint, grid=ds.grid)
-        seen = model.training_info.get("train_episodes")
-        if seen is not None:  # hold out every episode the model never trained on
-            val_idx = np.flatnonzero(~np.isin(ds.episode, np.asarray(seen)))
-            val = load_transitions(ds, val_idx)
-            print(
-                f"held out: the {len(val_idx)} transitions of {len(np.unique(val.episode))} "
-                "episodes the checkpoint did not train on",
-                flush=True,
-            )
-        res = evaluate_model(model, ds, val_idx, val)
-        res["identity"] = identity_baseline(ds, val_idx, val)
-        print(json.dumps(res, indent=1))
-        if args.out:
-            atomic_write_json(args.out, res)
-        return 0
-    settings = {
-        "data": os.path.abspath(args.data),
-        "steps": args.steps,
-        "batch_size": args.batch_size,
-        "lr": args.lr,
-        "seed": args.seed,
-        "val_fraction": args.val_fraction,
+def evaluate_checkpoint(model, dataset, val_fraction: float = 0.1, seed: int = 0) -> dict:
+    """Single-step and sequential MSE of a trained ``model`` and of "nothing moves" on the
+    held-out episodes (``held_out_rows``)."""
+    rows = held_out_rows(dataset, model, val_fraction, seed)
+    val = load_transitions(dataset, rows)
+    res = evaluate_model(model, dataset, rows, val)
+    res["identity"] = identity_baseline(dataset, rows, val)
+    res["held_out"] = {
+        "transitions": len(rows),
+        "episodes": int(len(np.unique(val.episode))),
+        "pushes": len(dataset.pushes(rows)),
     }
-    out = Path(args.out) if args.out else None
+    return res
+
+
+def prediction_sweep(
+    dataset,
+    sizes: list[int],
+    models: list[str],
+    train: TrainConfig,
+    state_path: str | Path | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Train every model of ``models`` on the first ``size`` training transitions (nested
+    subsets, ``train.max_steps`` Adam steps each) and evaluate it on the held-out episodes.
+
+    With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
+    atomically after each model) and a rerun with the same settings resumes."""
+    bad = [m for m in models if m not in MODELS]
+    if bad or any(n < 1 for n in sizes):
+        raise ValueError(f"models must be among {MODELS} and sizes positive, got {models}, {sizes}")
+    train_idx, val_idx = dataset.split_by_episode(train.val_fraction, train.seed)
+    val = load_transitions(dataset, val_idx)
+    settings = {
+        "data": os.path.abspath(dataset.path),
+        "steps": train.max_steps,
+        "batch_size": train.batch_size,
+        "lr": train.lr,
+        "seed": train.seed,
+        "val_fraction": train.val_fraction,
+    }
     results: dict = {}
-    if out is not None and out.exists():
-        old = json.loads(out.read_text())
+    state = Path(state_path) if state_path is not None else None
+    if state is not None and state.exists():
+        old = json.loads(state.read_text())
         if old.get("settings") == settings:
             results = old["results"]
-            print(f"resuming: {sorted(results)} already done", flush=True)
+            log(f"resuming: {sorted(results)} already done")
     if "identity" not in results:
-        results["identity"] = identity_baseline(ds, val_idx, val)
-    for size in args.sizes:
-        rows = subset_by_episode(ds, train_idx, size, args.seed)
-        train = load_transitions(ds, rows)
-        for name in args.models:
+        results["identity"] = identity_baseline(dataset, val_idx, val)
+    for size in sizes:
+        rows = subset_by_episode(dataset, train_idx, size, train.seed)
+        data = load_transitions(dataset, rows)
+        for name in models:
             key = f"{name}@{size}"
             if key in results:
                 continue
-            torch.manual_seed(args.seed)
-            model = build_model(name, ds)
-            cfg = TrainConfig(
-                epochs=10**6,
-                batch_size=args.batch_size,
-                lr=args.lr,
-                seed=args.seed,
-                max_steps=args.steps,
-                val_fraction=args.val_fraction,
-            )
+            torch.manual_seed(train.seed)
+            model = build_model(name, dataset.grid, dataset.pusher)
             t0 = time.perf_counter()
-            train_model(model, train, None, cfg, progress=False)
-            seconds = time.perf_counter() - t0
-            res = evaluate_model(model, ds, val_idx, val)
+            train_model(model, data, None, train, progress=False)
+            res = evaluate_model(model, dataset, val_idx, val)
             res.update(
-                train_transitions=len(train),
+                train_transitions=len(data),
                 params=int(model.num_parameters()),
-                train_seconds=round(seconds, 1),
+                train_seconds=round(time.perf_counter() - t0, 1),
             )
             results[key] = res
-            print(key, json.dumps(res), flush=True)
-            if out is not None:
-                atomic_write_json(out, {"settings": settings, "results": results})
-    print(format_table(results, args.sizes, args.models))
-    return 0
-
-
-__all__ = ["add_arguments", "main", "sequential_mse", "format_table", "identity_baseline"]
+            log(f"{key} {json.dumps(res)}")
+            if state is not None:
+                atomic_write_json(state, {"settings": settings, "results": results})
+    return {"settings": settings, "results": results}

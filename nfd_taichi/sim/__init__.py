@@ -1,2 +1,6 @@
-"""PyBullet ground truth: the pile scene, its top-down density-field camera, the push
-environment and its metrics. Imports pybullet; the model side never imports this."""
+"""PyBullet ground truth: the pile's bodies (``bodies``), the top-down density-field camera
+(``camera``) and the push environment (``env``). The model side never imports this."""
+
+from .env import EnvConfig, PileEnv
+
+__all__ = ["EnvConfig", "PileEnv"]

@@ -15,8 +15,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .. import metrics
+from .. import scene as scene_spec
 from ..grid import Grid
-from . import metrics, scene
+from . import bodies as scene
 from .camera import TopDownCamera
 
 CONSTRAINT_ERP = 0.25  # pybullet's fraction of a constraint's error corrected per step
@@ -167,9 +169,7 @@ class PileEnv:
         self.num_pushes = 0
         self._masks()
         obs = self.observe()
-        self._goal_distance = (
-            metrics.goal_distance_pixels(self.goal_mask, self.grid) if self.goals else None
-        )
+        self._goal_distance = self._goal_distance_pixels() if self.goals else None
         self._cost0 = self._cost(obs)
         self._last_cost = self._cost0
         info = self._info(obs)
@@ -235,22 +235,18 @@ class PileEnv:
         return np.array([p[0], p[1], yaw_of(q)])
 
     def _masks(self) -> None:
-        g = self.grid
-        gm = [g.box_mask(o["center"], o["half_size"]).numpy() for o in self.goals]
-        self.goal_masks = np.stack(gm) if gm else np.zeros((0, *g.shape), dtype=bool)
-        self.goal_mask = self.goal_masks.any(axis=0) if gm else np.zeros(g.shape, dtype=bool)
-        self.obstacle_mask = np.zeros(g.shape, dtype=bool)
-        X, Y = (a.numpy() for a in g.pixel_centers())
-        for o in self.obstacles:
-            cx, cy = o["center"]
-            if o["shape"] == "cylinder":
-                self.obstacle_mask |= g.disk_mask((cx, cy), float(o["radius"])).numpy()
-            else:
-                yaw = float(o.get("yaw", 0.0))
-                u = np.cos(yaw) * (X - cx) + np.sin(yaw) * (Y - cy)
-                v = -np.sin(yaw) * (X - cx) + np.cos(yaw) * (Y - cy)
-                hx, hy = o["half_size"]
-                self.obstacle_mask |= (np.abs(u) <= hx) & (np.abs(v) <= hy)
+        self.goal_masks = scene_spec.goal_masks(self.goals, self.grid)
+        self.goal_mask = self.goal_masks.any(axis=0)
+        self.obstacle_mask = scene_spec.obstacle_mask(self.obstacles, self.grid)
+
+    def _goal_distance_pixels(self) -> np.ndarray:
+        """EDF of the goal zones in pixels (the evaluation cost's weights)."""
+        import torch
+
+        from ..fields.costs import goal_distance_pixels
+
+        edf, _ = goal_distance_pixels(torch.from_numpy(self.goal_mask), self.grid, torch.float64)
+        return edf.numpy()
 
     def _cost(self, obs: np.ndarray) -> float:
         if self._goal_distance is None:
@@ -267,7 +263,9 @@ class PileEnv:
             "goal_masks": self.goal_masks,
             "goals": [dict(g) for g in self.goals],
             "obstacle_mask": self.obstacle_mask,
-            "success": metrics.success_fraction(poses[:, :2], self.goals),
+            "success": metrics.success("gather", poses[:, :2], self.goals, self.grid)
+            if self.goals
+            else float("nan"),
             "cost": cost,
             "normalized_cost": cost / self._cost0
             if self._cost0 and self._cost0 > 0

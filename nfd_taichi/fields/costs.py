@@ -18,10 +18,10 @@ import math
 import torch
 from torch.autograd.function import once_differentiable
 
+from ..grid import Grid
+from ..ti_runtime import ensure_taichi
 from .distance import as_region_masks, distance_field, geodesic_distance_field, voronoi_labels
-from .grid import Grid
 from .rasterize import taichi_float
-from .ti_runtime import ensure_taichi
 
 
 def _check_density(s: torch.Tensor, grid: Grid, name: str = "s") -> None:
@@ -123,7 +123,7 @@ def goal_geodesic_pixels(goal_mask, blocked, grid: Grid) -> torch.Tensor:
 def gather_cost(
     s: torch.Tensor,
     goal_mask,
-    grid: Grid,
+    grid: Grid | None = None,
     alpha1: float = 1.0,
     alpha2: float = 2.0,
     distance: torch.Tensor | None = None,
@@ -132,6 +132,7 @@ def gather_cost(
 
     ``distance [H, W]`` (pixels) replaces the EDF, e.g. the geodesic distance around
     obstacles of ``goal_geodesic_pixels``."""
+    grid = grid or Grid()
     _check_density(s, grid)
     alpha1, alpha2 = _check_weight("alpha1", alpha1), _check_weight("alpha2", alpha2)
     edf, inside = goal_distance_pixels(goal_mask, grid, s.dtype, distance)
@@ -141,7 +142,7 @@ def gather_cost(
 def split_cost(
     s: torch.Tensor,
     goal_masks,
-    grid: Grid,
+    grid: Grid | None = None,
     alpha1: float = 1.0,
     alpha2: float = 2.0,
     split_weight: float = 1.0,
@@ -150,6 +151,7 @@ def split_cost(
     """Gather cost to the ``N`` goals plus ``split_weight`` × the population std of the mass in
     each goal's Voronoi cell (appendix: an even split across goals). ``goal_masks [N, H, W]``;
     ``distance`` as for ``gather_cost``."""
+    grid = grid or Grid()
     _check_density(s, grid)
     split_weight = _check_weight("split_weight", split_weight)
     goals = as_region_masks(goal_masks, grid, "goal_masks")
@@ -176,8 +178,11 @@ def coarse_cell_labels(grid: Grid, cells: tuple[int, int] = (4, 4)) -> torch.Ten
     return rows[:, None] * cj + cols[None, :]
 
 
-def spread_cost(s: torch.Tensor, grid: Grid, cells: tuple[int, int] = (4, 4)) -> torch.Tensor:
+def spread_cost(
+    s: torch.Tensor, grid: Grid | None = None, cells: tuple[int, int] = (4, 4)
+) -> torch.Tensor:
     """Population std of the mass over a coarse ``cells`` grid (appendix: even spreading)."""
+    grid = grid or Grid()
     _check_density(s, grid)
     labels = coarse_cell_labels(grid, cells)
     return torch.std(cell_masses(s, labels, int(labels.max()) + 1), dim=-1, correction=0)

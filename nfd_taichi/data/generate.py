@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 import os
 import time
+from pathlib import Path
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .sim.env import EnvConfig, PileEnv
+from ..sim.env import EnvConfig, PileEnv
 
 
 @dataclass
@@ -323,3 +324,20 @@ def generate_dataset(
         "seconds_this_run": round(elapsed, 1),
         "transitions_per_s": round((rows - start_rows) / max(elapsed, 1e-9), 2),
     }
+
+
+def ensure_dataset(
+    path: str | Path, transitions: int = 300, seed: int = 0, progress: bool = True
+) -> str:
+    """A small random-push dataset at ``path`` made with pybullet unless it is already there
+    (a killed run resumes), so the analysis works on a fresh install."""
+    path = str(path)
+    if not os.path.exists(path):
+        generate_dataset(
+            path,
+            transitions,
+            seed=seed,
+            resume=os.path.exists(path + ".partial"),
+            progress=progress,
+        )
+    return path

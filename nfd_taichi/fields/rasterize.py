@@ -24,8 +24,8 @@ import math
 import torch
 from torch.autograd.function import once_differentiable
 
-from .grid import Grid
-from .ti_runtime import ensure_taichi
+from ..grid import Grid
+from ..ti_runtime import ensure_taichi
 
 MARGIN_TAUS = 8.0
 
@@ -117,7 +117,7 @@ class _RenderPusher(torch.autograd.Function):
 
 def render_pusher(
     poses: torch.Tensor,
-    grid: Grid,
+    grid: Grid | None = None,
     length: float = 0.05,
     thickness: float = 0.01,
     softness: float | None = None,
@@ -128,6 +128,7 @@ def render_pusher(
     three pose coordinates; float32 or float64, any batch shape. Forward and backward are
     Taichi kernels that visit only the pixels of each pose's footprint window.
     """
+    grid = grid or Grid()
     _check_poses(poses)
     if poses.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"poses must be float32 or float64, got {poses.dtype}")

@@ -8,25 +8,20 @@ of the paper's Eq. 2–3 (pixel units, see ``nfd_taichi.costs``)::
 with ``ℓ_task`` = ``gather_cost`` (one goal), ``split_cost`` (several goals balanced by Voronoi
 cell) or ``spread_cost`` (uniform over a coarse grid). It also gives the evaluation metrics:
 ``eval_cost`` (the paper's ⟨EDF(G), s⟩, or the spread cost for spread) and ``success`` from
-object positions. :func:`sample_scene` draws a random pile, goals and an optional obstacle
-between pile and goal.
+object positions (``nfd_taichi.metrics``).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from . import costs
-from .grid import Grid
-
-TASKS = ("gather", "split", "spread")
-GOAL_HALF_SIZE = 0.06  # 12 cm × 12 cm goal zones, as in the paper's appendix
-OBSTACLE_RADIUS = 0.02
-PILE_SPREAD = 0.04
+from .. import metrics
+from ..fields import costs
+from ..grid import Grid
+from ..scene import TASKS, check_goal
 
 
 @dataclass(frozen=True)
@@ -214,128 +209,7 @@ class Task:
         return costs.gather_cost(s, self.goal_mask, self.grid, 1.0, 0.0)
 
     def success(self, object_xy: np.ndarray) -> float:
-        """Gather/split: fraction of objects whose centre lies in a goal zone. Spread: fraction
-        of the coarse cells holding at least half their uniform share of the objects."""
-        xy = np.asarray(object_xy, dtype=np.float64).reshape(-1, 2)
-        if len(xy) == 0:
-            raise ValueError("no object positions given")
-        if self.kind == "spread":
-            counts = spread_counts(xy, self.grid, self.weights.spread_cells)
-            return float((counts >= 0.5 * len(xy) / counts.size).mean())
-        inside = np.zeros(len(xy), dtype=bool)
-        for g in self.goals:
-            (cx, cy), (hx, hy) = g["center"], g["half_size"]
-            inside |= (np.abs(xy[:, 0] - cx) <= hx) & (np.abs(xy[:, 1] - cy) <= hy)
-        return float(inside.mean())
-
-
-def spread_counts(xy: np.ndarray, grid: Grid, cells: tuple[int, int]) -> np.ndarray:
-    """Objects per coarse cell ``[cx, cy]`` (objects outside the workspace count nowhere)."""
-    counts, _, _ = np.histogram2d(
-        xy[:, 0], xy[:, 1], bins=cells, range=[[grid.x_min, grid.x_max], [grid.y_min, grid.y_max]]
-    )
-    return counts
-
-
-def check_goal(goal: dict, grid: Grid) -> dict:
-    """A validated copy ``{"center": (x, y), "half_size": (hx, hy)}``; zones must lie inside the
-    workspace and cover at least one pixel centre."""
-    try:
-        cx, cy = (float(v) for v in goal["center"])
-        hx, hy = (float(v) for v in goal["half_size"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(
-            f"a goal zone needs 'center' (x, y) and 'half_size' (hx, hy): {goal}"
-        ) from e
-    if not all(math.isfinite(v) for v in (cx, cy, hx, hy)) or hx <= 0 or hy <= 0:
-        raise ValueError(f"goal zone {goal} must have a finite centre and positive half sizes")
-    if cx - hx < grid.x_min or cx + hx > grid.x_max or cy - hy < grid.y_min or cy + hy > grid.y_max:
-        raise ValueError(
-            f"goal zone centred at ({cx}, {cy}) with half size ({hx}, {hy}) lies outside the "
-            f"workspace x∈[{grid.x_min}, {grid.x_max}], y∈[{grid.y_min}, {grid.y_max}]"
+        """``metrics.success`` of object centres ``[K, 2]`` for this task."""
+        return metrics.success(
+            self.kind, object_xy, self.goals, self.grid, self.weights.spread_cells
         )
-    if not grid.box_mask((cx, cy), (hx, hy)).any():
-        raise ValueError(f"goal zone {goal} covers no pixel centre of the grid")
-    return {"center": (cx, cy), "half_size": (hx, hy)}
-
-
-def sample_scene(
-    kind: str,
-    rng: np.random.Generator,
-    grid: Grid | None = None,
-    obstacle: bool = False,
-    goals: list[dict] | None = None,
-) -> dict:
-    """Random ``{"pile_center", "goals", "obstacles"}`` for ``PileEnv.reset(options=...)``.
-
-    The pile (radius ``PILE_SPREAD``) is placed at least 6 cm clear of the goal zones (12 cm
-    squares), so no object starts inside one; with ``obstacle`` a cylinder sits halfway between the pile and
-    the (first) goal, or at the pile's side for spread. Given ``goals`` are kept (the pile is
-    then placed clear of them where possible).
-    """
-    if kind not in TASKS:
-        raise ValueError(f"unknown task {kind!r}: expected one of {TASKS}")
-    g = grid or Grid()
-    h, m = GOAL_HALF_SIZE, 0.005
-
-    def uniform_in(margin: float) -> np.ndarray:
-        return np.array(
-            [
-                rng.uniform(g.x_min + margin, g.x_max - margin),
-                rng.uniform(g.y_min + margin, g.y_max - margin),
-            ]
-        )
-
-    n_goals = {"gather": 1, "split": 2, "spread": 0}[kind]
-    fixed = None if goals is None else [check_goal(z, g) for z in goals]
-    for _ in range(10_000):
-        if kind == "spread":
-            pile = np.array(g.center) + rng.uniform(-0.05, 0.05, 2)
-        else:
-            pile = uniform_in(PILE_SPREAD + 0.03)
-        if fixed is None:
-            zones = [
-                {"center": tuple(float(v) for v in uniform_in(h + m)), "half_size": (h, h)}
-                for _ in range(n_goals)
-            ]
-            clearance = 0.06
-        else:
-            zones, clearance = fixed, 0.02
-        centers = [np.array(z["center"]) for z in zones]
-        # Chebyshev clearance between the pile disc and each zone, zones apart from each other
-        far = all(
-            np.abs(c - pile).max() >= z["half_size"][0] + PILE_SPREAD + clearance
-            for c, z in zip(centers, zones, strict=True)
-        )
-        apart = fixed is not None or all(
-            np.abs(a - b).max() >= 2 * h + 0.02
-            for i, a in enumerate(centers)
-            for b in centers[i + 1 :]
-        )
-        if far and apart:
-            break
-    else:
-        if fixed is None:  # pragma: no cover - the workspace is large enough for these sizes
-            raise ValueError("could not place the pile and goals in the workspace")
-    obstacles = []
-    if obstacle:
-        if centers:
-            at = pile + 0.5 * (centers[0] - pile)
-        else:
-            phi = rng.uniform(0, 2 * np.pi)
-            at = pile + (PILE_SPREAD + OBSTACLE_RADIUS + 0.03) * np.array(
-                [math.cos(phi), math.sin(phi)]
-            )
-        obstacles.append(
-            {
-                "shape": "cylinder",
-                "center": (float(at[0]), float(at[1])),
-                "radius": OBSTACLE_RADIUS,
-                "height": 0.1,
-            }
-        )
-    return {
-        "pile_center": (float(pile[0]), float(pile[1])),
-        "goals": zones,
-        "obstacles": obstacles,
-    }

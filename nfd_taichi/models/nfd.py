@@ -15,23 +15,20 @@ of 4 are padded and cropped back.
 
 from __future__ import annotations
 
-import io
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .atomic_io import atomic_write
-from .grid import Grid
-from .rasterize import default_softness, render_pusher
+from ..fields.rasterize import default_softness, render_pusher
+from ..grid import Grid
+from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint, save_atomic
 
 CHECKPOINT_FORMAT = "nfd_taichi.NFDModel"
 CHECKPOINT_VERSION = 1
-DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "nfd_default.pt"
 HEADS = ("absolute", "gated")
 
 
@@ -263,21 +260,4 @@ class NFDModel(nn.Module):
         return cls.load(DEFAULT_CHECKPOINT, grid)
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """``torch.load`` (weights only) with every failure turned into a ``ValueError``."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {path} does not exist")
-    try:
-        data = path.read_bytes()
-        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for damaged zips/pickles
-        raise ValueError(f"checkpoint {path} is damaged or not a torch file: {e}") from e
-
-
-def save_atomic(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` to a temp file next to ``path``, then rename over it."""
-    atomic_write(path, lambda tmp: torch.save(obj, tmp))
-
-
-__all__ = ["NFDModel", "ModelConfig", "read_checkpoint", "save_atomic"]
+__all__ = ["NFDModel", "ModelConfig", "CHECKPOINT_FORMAT"]

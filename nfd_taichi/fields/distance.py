@@ -13,8 +13,8 @@ import math
 import numpy as np
 import torch
 
-from .grid import Grid
-from .ti_runtime import ensure_taichi
+from ..grid import Grid
+from ..ti_runtime import ensure_taichi
 
 
 def as_region_masks(masks, grid: Grid, name: str = "mask") -> torch.Tensor:
@@ -67,7 +67,9 @@ def squared_pixel_distance(masks: torch.Tensor, name: str = "mask") -> torch.Ten
     return _transform(masks, out, 1.0, False, name)
 
 
-def distance_field(mask, grid: Grid, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def distance_field(
+    mask, grid: Grid | None = None, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
     """Distance in metres ``[..., H, W]`` from each pixel centre to the nearest region pixel.
 
     ``mask`` bool ``[..., H, W]`` (any batch shape); 0 inside the region. An empty mask has
@@ -75,6 +77,7 @@ def distance_field(mask, grid: Grid, dtype: torch.dtype = torch.float32) -> torc
     """
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    grid = grid or Grid()
     masks = as_region_masks(mask, grid)
     flat = masks.reshape(-1, *grid.shape).cpu()
     out = torch.empty(flat.shape, dtype=dtype)
@@ -82,12 +85,13 @@ def distance_field(mask, grid: Grid, dtype: torch.dtype = torch.float32) -> torc
     return out.reshape(masks.shape).to(masks.device)
 
 
-def voronoi_labels(masks, grid: Grid) -> torch.Tensor:
+def voronoi_labels(masks, grid: Grid | None = None) -> torch.Tensor:
     """Index of the nearest of ``N`` regions ``masks [N, H, W]`` for every pixel, int64 ``[H, W]``.
 
     "Nearest" is by the exact distance of ``distance_field``; ties go to the lower index
     (a pixel inside several regions gets the first of them).
     """
+    grid = grid or Grid()
     masks = as_region_masks(masks, grid, "masks")
     if masks.dim() != 3 or masks.shape[0] < 1:
         raise ValueError(f"masks must be [N, H, W] with N >= 1, got shape {tuple(masks.shape)}")
@@ -100,7 +104,7 @@ def voronoi_labels(masks, grid: Grid) -> torch.Tensor:
     return labels.to(masks.device)
 
 
-def geodesic_distance_field(mask, blocked, grid: Grid) -> torch.Tensor:
+def geodesic_distance_field(mask, blocked, grid: Grid | None = None) -> torch.Tensor:
     """Distance in metres ``[H, W]`` (float64) from each pixel to the region ``mask`` along
     paths that avoid the ``blocked`` pixels (obstacles), on the 16-neighbourhood chamfer metric
     of ``nfd_taichi.kernels.geodesic`` (within 3 % of the Euclidean distance in open space).
@@ -109,6 +113,7 @@ def geodesic_distance_field(mask, blocked, grid: Grid) -> torch.Tensor:
     there is as far from the goal as any). ``mask``/``blocked`` bool ``[H, W]``; a region
     pixel that is also blocked stays a region pixel. An empty region raises ``ValueError``.
     """
+    grid = grid or Grid()
     region = as_region_masks(mask, grid, "mask").cpu()
     wall = as_region_masks(blocked, grid, "blocked").cpu()
     if region.dim() != 2 or wall.dim() != 2:

@@ -1,6 +1,6 @@
 """Pictures of a pushing episode: a PNG of fields, goals and executed pushes, and a GIF.
 
-Both take the record of ``planning.run_episode`` (with ``keep_frames=True`` for the GIF) and
+Both take the record of ``evaluation.episode.run_episode`` (with ``keep_frames=True`` for the GIF) and
 write atomically (temp file in the target folder, then ``os.replace``).
 """
 
@@ -10,8 +10,8 @@ import os
 
 import numpy as np
 
-from .atomic_io import atomic_write
-from .grid import Grid
+from ..atomic_io import atomic_write
+from ..grid import Grid
 
 
 def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> None:
@@ -82,7 +82,7 @@ def episode_frames_rgb(record: dict, grid: Grid, scale: int = 4) -> list[np.ndar
             obstacle |= grid.disk_mask(o["center"], o["radius"]).numpy()
     import torch
 
-    from .rasterize import render_pusher_dense
+    from ..fields.rasterize import render_pusher_dense
 
     poses = record.get("frame_poses") or [None] * len(record["frames"])
     length = record.get("pusher", {}).get("length", 0.05)

@@ -19,7 +19,7 @@ import os
 import h5py
 import numpy as np
 
-from .grid import Grid
+from ..grid import Grid
 
 FIELD_CHUNK = 32  # rows per chunk of the [N, H, W] arrays (~0.5 MB raw at 64²)
 ROW_CHUNK = 1024
@@ -189,6 +189,17 @@ class TransitionDataset:
 
     def __len__(self) -> int:
         return self.n
+
+    @property
+    def pusher(self) -> dict:
+        """The pusher the data was made with: ``{"length", "thickness"}`` in metres, plus
+        ``waypoint_spacing`` where recorded (the defaults for files that predate them)."""
+        recorded = self.meta.get("pusher", {}) if isinstance(self.meta, dict) else {}
+        return {
+            **recorded,
+            "length": float(recorded.get("length", 0.05)),
+            "thickness": float(recorded.get("thickness", 0.01)),
+        }
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name not in ARRAY_NAMES:

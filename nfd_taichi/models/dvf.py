@@ -20,8 +20,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .grid import Grid
-from .rasterize import default_softness, render_pusher
+from ..fields.rasterize import default_softness, render_pusher
+from ..grid import Grid
 
 ACTIONS = ("vector", "field")
 

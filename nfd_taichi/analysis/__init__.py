@@ -1,0 +1,9 @@
+"""Locality analysis (paper Fig. 3): pixel-pair accumulation (``pairs``), correlation
+curves C(d) and Ĉ(d) (``curves``), exp(-d/ξ) fits (``fit``), the figure and table (``plot``),
+the whole analysis (``locality``)."""
+
+from .curves import dataset_correlation, model_correlation
+from .fit import fit_correlation_length
+from .locality import analyse
+
+__all__ = ["analyse", "dataset_correlation", "fit_correlation_length", "model_correlation"]

@@ -1,0 +1,67 @@
+"""Benchmarks: every figure is a ratio against a reference measured in the same run.
+
+    nfd-benchmark                                   # all sections
+    nfd-benchmark --only kernels --out docs/results/benchmark_kernels
+
+Each section lives in ``nfd_taichi.benchmarks.<name>`` and exposes ``run(quick) -> dict``;
+with --out the results are written as a report (STEM.md and STEM.json).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+
+from ..reports import command_line
+from .common import make_parser, run
+
+PROG = "benchmark.py"
+SECTIONS = ("kernels", "sim", "correlation")
+
+
+def build_parser():
+    p = make_parser(PROG, __doc__)
+    p.add_argument("--only", choices=SECTIONS, action="append", help="run only these sections")
+    p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
+    p.add_argument("--out", help="report stem: writes STEM.md and STEM.json")
+    return p
+
+
+def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    rows = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            rows += _flatten(v, f"{prefix}{k}.")
+        else:
+            rows.append((f"{prefix}{k}", f"{v:.4g}" if isinstance(v, float) else v))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run(PROG, lambda: _main(args, command_line(f"python scripts/{PROG}", argv)))
+
+
+def _main(args, command: str) -> int:
+    from ..reports import markdown_table, provenance, write_report
+
+    results = {}
+    for name in args.only or SECTIONS:
+        module = importlib.import_module(f"nfd_taichi.benchmarks.{name}")
+        print(f"== {name} ==", flush=True)
+        results[name] = module.run(quick=args.quick)
+    if args.out:
+        body = "".join(
+            f"## {name}\n\n{markdown_table(['measure', 'value'], _flatten(res))}\n"
+            for name, res in results.items()
+        )
+        write_report(args.out, "Benchmarks", body, {"results": results}, provenance(command))
+        print(f"wrote {args.out}.md and {args.out}.json")
+    else:
+        print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

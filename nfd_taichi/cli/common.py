@@ -1,0 +1,134 @@
+"""Shared pieces of the command lines: the parser style, the planner options, the error
+convention (a ``ValueError`` is bad input: one line on stderr, exit status 2)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Sequence
+
+from ..planning import PLANNERS, PlannerConfig
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows every option's default and keeps the description's line breaks."""
+
+
+def make_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=HelpFormatter
+    )
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be non-negative, got {value}")
+    return value
+
+
+def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
+    """An argparse type for ``a,b,c`` lists whose items must be in ``choices``."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        items = tuple(t for t in text.split(",") if t)
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"{text!r}: choose from {','.join(choices)}")
+        return items
+
+    return parse
+
+
+PLANNER_OPTIONS = ("samples", "refine", "iters", "short_points", "num_points", "edge_margin")
+
+
+def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``PlannerConfig`` budget and push-shape options, defaults read from it."""
+    d = PlannerConfig()
+    g = parser.add_argument_group("planner budget and push shape")
+    g.add_argument(
+        "--samples",
+        type=positive_int,
+        default=None,
+        help="random pushes drawn (default: 256 for rs, 128 for opt/curve)",
+    )
+    g.add_argument(
+        "--refine", type=positive_int, default=d.refine, help="best draws refined by Adam"
+    )
+    g.add_argument(
+        "--iters", type=non_negative_int, default=d.iters, help="Adam steps (opt, curve)"
+    )
+    g.add_argument(
+        "--short-points",
+        type=non_negative_int,
+        default=d.short_points,
+        help="waypoints of the short-push group (0: off)",
+    )
+    g.add_argument(
+        "--num-points",
+        type=positive_int,
+        default=d.num_points,
+        help="waypoints a push (the length range scales with it)",
+    )
+    g.add_argument(
+        "--edge-margin",
+        type=float,
+        default=d.edge_margin,
+        help="waypoint clearance from the workspace sides, m",
+    )
+
+
+def planner_options(args: argparse.Namespace) -> dict:
+    """The ``add_planner_arguments`` options of parsed ``args`` as ``PlannerConfig`` fields."""
+    return {name: getattr(args, name) for name in PLANNER_OPTIONS}
+
+
+def add_threads_argument(parser: argparse.ArgumentParser, default: int | None) -> None:
+    parser.add_argument(
+        "--threads",
+        type=positive_int,
+        default=default,
+        help="torch CPU threads (None: torch's default)",
+    )
+
+
+def set_threads(threads: int | None) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def cpu_count() -> int:
+    return os.cpu_count() or 1
+
+
+def run(prog: str, main: Callable[[], int]) -> int:
+    """Call ``main``; a ``ValueError`` (bad input) becomes ``prog: error: ...`` and status 2."""
+    try:
+        return main()
+    except ValueError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+
+
+__all__ = [
+    "PLANNERS",
+    "add_planner_arguments",
+    "add_threads_argument",
+    "comma_list",
+    "make_parser",
+    "planner_options",
+    "positive_int",
+    "run",
+    "set_threads",
+]

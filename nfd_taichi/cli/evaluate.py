@@ -1,0 +1,242 @@
+"""Evaluations behind the result tables; each writes a generated report (markdown + JSON
+headed by its command, commit, date, machine and seeds).
+
+    nfd-evaluate rollout --settings gather --planners opt --out out/gather     # closed loop
+    nfd-evaluate summarize out/gather out/obstacle --report docs/results/rollout
+    nfd-evaluate sweep --samples 32,128,256 --trials 4 --split dev --out out/sweep
+    nfd-evaluate prediction --data data/train.h5 --out docs/results/prediction
+
+Rollouts and sweeps resume: a rerun skips the trials already in OUT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..evaluation.rollout import SETTINGS, RolloutConfig
+from ..evaluation.seeds import SPLITS
+from ..models import MODELS
+from ..planning import PLANNERS
+from ..reports import command_line
+from .common import (
+    HelpFormatter,
+    add_planner_arguments,
+    add_threads_argument,
+    comma_list,
+    make_parser,
+    planner_options,
+    positive_int,
+    run,
+    set_threads,
+)
+
+PROG = "evaluate.py"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = make_parser(PROG, __doc__)
+    sub = parser.add_subparsers(dest="mode", required=True, metavar="MODE")
+    d = RolloutConfig()
+
+    r = sub.add_parser(
+        "rollout",
+        help="closed-loop pushing in pybullet (paper Tables 2, 4)",
+        description="Closed-loop rollouts: random piles and goals, planners × settings, "
+        "on a seed split. Resumable; OUT/report.{md,json} after every trial.",
+        formatter_class=HelpFormatter,
+    )
+    r.add_argument("--settings", type=comma_list(tuple(SETTINGS)), default=d.settings,
+                   help=f"comma-separated subset of {','.join(SETTINGS)}")  # fmt: skip
+    r.add_argument("--planners", type=comma_list(PLANNERS), default=d.planners,
+                   help="planners for gather (with and without an obstacle)")  # fmt: skip
+    r.add_argument("--other-planners", type=comma_list(PLANNERS), default=d.other_planners,
+                   help="planners for split and spread")  # fmt: skip
+    r.add_argument("--split", choices=sorted(SPLITS), default=d.split,
+                   help="scene seeds: dev for tuning, test for reported tables")  # fmt: skip
+    r.add_argument("--trials", type=positive_int, default=d.trials, help="trials 0..TRIALS-1")
+    r.add_argument("--first-trial", type=int, default=d.first_trial,
+                   help="start at this trial (split one evaluation over processes)")  # fmt: skip
+    r.add_argument("--pushes", type=positive_int, default=d.pushes, help="pushes a trial")
+    r.add_argument("--num-objects", type=positive_int, default=d.num_objects, help="objects")
+    add_planner_arguments(r)
+    r.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a planning cost weight (repeatable), e.g. alpha3=5")  # fmt: skip
+    r.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
+    r.add_argument("--out", required=True, help="folder of trials.jsonl, config.json, report")
+    add_threads_argument(r, 1)
+
+    s = sub.add_parser(
+        "summarize",
+        help="one report over the trials of one or more rollout folders",
+        description="Summarize the trials.jsonl of one or more rollout folders into one "
+        "report (means ± standard errors); --paired adds success differences against the "
+        "same trials of a base folder.",
+        formatter_class=HelpFormatter,
+    )
+    s.add_argument("dirs", nargs="+", help="rollout folders (their trials.jsonl)")
+    s.add_argument("--report", required=True, help="report stem: writes STEM.md and STEM.json")
+    s.add_argument("--paired", metavar="BASE_DIR", nargs="+",
+                   help="base rollout folders to pair the trials with")  # fmt: skip
+
+    w = sub.add_parser(
+        "sweep",
+        help="one gather push per trial at several sample counts",
+        description="The effect of the sample budget on one gather push (refine = samples/8).",
+        formatter_class=HelpFormatter,
+    )
+    w.add_argument("--samples", required=True, help="comma-separated counts, e.g. 32,128,256")
+    w.add_argument("--planners", type=comma_list(PLANNERS), default=("opt",), help="planners")
+    w.add_argument("--trials", type=positive_int, default=4, help="trials (scenes)")
+    w.add_argument("--split", choices=sorted(SPLITS), default="dev", help="scene seeds")
+    w.add_argument("--iters", type=int, default=6, help="Adam steps")
+    w.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
+    w.add_argument("--out", required=True, help="folder of sweep.jsonl and the report")
+    add_threads_argument(w, 1)
+
+    p = sub.add_parser(
+        "prediction",
+        help="single-step and sequential MSE on held-out episodes (paper Fig. 4a)",
+        description="With --checkpoint: that model on the episodes it never trained on. "
+        "Without: train each of --models on nested subsets of --sizes transitions for "
+        "--steps Adam steps and compare (resumable through STEM.json).",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="HDF5 transition dataset")
+    p.add_argument("--checkpoint", help="evaluate this checkpoint only (no training)")
+    p.add_argument("--sizes", type=positive_int, nargs="+", default=[2000, 6000, 20000],
+                   help="training-set sizes (transitions, whole episodes)")  # fmt: skip
+    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="models")
+    p.add_argument("--steps", type=positive_int, default=600, help="Adam steps per model")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="batch size")
+    p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate")
+    p.add_argument("--seed", type=int, default=0, help="split, subset and init seed")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out episodes")
+    p.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
+    add_threads_argument(p, None)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    command = command_line(f"python scripts/{PROG}", argv)
+    handler = {"rollout": _rollout, "summarize": _summarize, "sweep": _sweep,
+               "prediction": _prediction}[args.mode]  # fmt: skip
+    return run(f"{PROG} {args.mode}", lambda: handler(args, command))
+
+
+def _rollout(args, command: str) -> int:
+    from ..evaluation.rollout import parse_weights, run_rollouts, trial_line
+    from ..models import load_model
+
+    config = RolloutConfig(
+        settings=args.settings,
+        planners=args.planners,
+        other_planners=args.other_planners,
+        split=args.split,
+        trials=args.trials,
+        first_trial=args.first_trial,
+        pushes=args.pushes,
+        num_objects=args.num_objects,
+        weights=parse_weights(args.weight),
+        planner=planner_options(args),
+    )
+    set_threads(args.threads)
+    model = load_model(args.checkpoint)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    run_rollouts(
+        config, model, args.out, command, on_trial=lambda r: print(trial_line(r), flush=True)
+    )
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
+def _summarize(args, command: str) -> int:
+    from ..evaluation.render import paired_table
+    from ..evaluation.rollout import write_rollout_report
+    from ..evaluation.store import read_records
+    from ..evaluation.summary import paired_comparison
+    from ..reports import provenance, write_report
+
+    def load(dirs: list[str]) -> list[dict]:
+        records = []
+        for d in dirs:
+            found = read_records(Path(d) / "trials.jsonl")
+            if not found:
+                raise ValueError(f"no trials in {Path(d) / 'trials.jsonl'}")
+            records += found
+        return records
+
+    records = load(args.dirs)
+    base = load(args.paired) if args.paired else None
+    write_rollout_report(args.report, records, command)
+    print(Path(args.report).with_suffix(".md").read_text())
+    if base is not None:
+        from ..evaluation.rollout import seeds_of
+
+        rows = paired_comparison(records, base)
+        if not rows:
+            raise ValueError("--paired: no trial of the base folders matches these trials")
+        stem = f"{args.report}_paired"
+        body = paired_table(rows) + (
+            "\nPer-trial difference in final success against the base folders' trial of the "
+            "same split, setting, planner and number; ± is its standard error.\n"
+        )
+        write_report(stem, "Paired comparison", body, {"rows": rows},
+                     provenance(command, seeds_of(records)))  # fmt: skip
+        print(body)
+    return 0
+
+
+def _sweep(args, command: str) -> int:
+    from ..evaluation.sweep import run_sample_sweep
+    from ..models import load_model
+
+    try:
+        counts = [int(c) for c in args.samples.split(",") if c]
+    except ValueError as e:
+        raise ValueError(f"--samples {args.samples!r}: expected integers like 32,128") from e
+    set_threads(args.threads)
+    model = load_model(args.checkpoint)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    run_sample_sweep(model, counts, list(args.planners), args.trials, args.split, args.iters,
+                     args.out, command)  # fmt: skip
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
+def _prediction(args, command: str) -> int:
+    import json
+
+    from ..data.dataset import TransitionDataset
+    from ..evaluation.prediction import evaluate_checkpoint, prediction_sweep
+    from ..evaluation.render import prediction_table
+    from ..models import load_model
+    from ..reports import provenance, write_report
+    from ..training.loop import TrainConfig
+
+    set_threads(args.threads)
+    ds = TransitionDataset(args.data)
+    stem = Path(args.out)
+    prov = provenance(command, {"description": f"held-out episodes of {args.data}"})
+    if args.checkpoint:
+        res = evaluate_checkpoint(load_model(args.checkpoint, ds.grid), ds, args.val_fraction,
+                                  args.seed)  # fmt: skip
+        body = prediction_table({"nfd@all": res, "identity": res["identity"]}, ["all"], ["nfd"])
+        write_report(stem, f"Prediction accuracy of {args.checkpoint}", body, res, prov)
+        print(json.dumps(res, indent=1))
+        return 0
+    train = TrainConfig(epochs=10**6, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                        max_steps=args.steps, val_fraction=args.val_fraction)  # fmt: skip
+    result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"))
+    body = prediction_table(result["results"], args.sizes, args.models)
+    write_report(stem, "Prediction accuracy: NFD vs DVF", body, result, prov)
+    print(body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

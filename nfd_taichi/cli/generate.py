@@ -1,0 +1,76 @@
+"""Generate the random-push transition dataset (HDF5).
+
+    nfd-generate --out data/train.h5 --transitions 24000 --seed 0 --workers 2
+    nfd-generate --out data/train.h5 --transitions 24000 --seed 0 --workers 2 --resume
+
+A killed run loses at most the episode in flight; --resume continues it. The same seed gives
+the same bytes for any worker count. The resolved settings are the file's ``meta`` attribute.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from ..data.generate import PushConfig
+from ..sim.env import DEFAULT_SIZES, EnvConfig
+from .common import make_parser, positive_int, run
+
+PROG = "generate_data.py"
+
+
+def build_parser():
+    e, p_ = EnvConfig(), PushConfig()
+    p = make_parser(PROG, __doc__)
+    p.add_argument("--out", required=True, help="output .h5 path")
+    p.add_argument(
+        "--transitions", type=positive_int, required=True, help="at least this many rows"
+    )
+    p.add_argument("--seed", type=int, default=0, help="dataset seed (episode e: seed, e)")
+    p.add_argument("--workers", type=positive_int, default=1, help="simulation processes")
+    p.add_argument("--resume", action="store_true", help="continue a killed or finished run")
+    p.add_argument(
+        "--objects", default=e.objects, choices=sorted(DEFAULT_SIZES), help="object kind"
+    )
+    p.add_argument("--num-objects", type=positive_int, default=e.num_objects, help="objects")
+    p.add_argument("--pile-spread", type=float, default=e.pile_spread, help="pile radius, m")
+    p.add_argument("--pusher-length", type=float, default=e.pusher_length, help="blade length, m")
+    p.add_argument("--pushes-per-episode", type=positive_int, default=p_.pushes_per_episode,
+                   help="pushes between scene resets")  # fmt: skip
+    p.add_argument("--spacing", type=float, default=p_.waypoint_spacing,
+                   help="waypoint spacing along a push, m")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run(PROG, lambda: _main(args))
+
+
+def _main(args) -> int:
+    from ..data.generate import generate_dataset
+
+    env_cfg = EnvConfig(
+        objects=args.objects,
+        num_objects=args.num_objects,
+        pile_spread=args.pile_spread,
+        pusher_length=args.pusher_length,
+    )
+    push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode)
+    stats = generate_dataset(
+        args.out,
+        args.transitions,
+        seed=args.seed,
+        workers=args.workers,
+        resume=args.resume,
+        env_cfg=env_cfg,
+        push_cfg=push_cfg,
+        progress=not args.no_progress,
+    )
+    print(json.dumps(stats, indent=1), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

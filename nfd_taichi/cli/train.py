@@ -1,0 +1,91 @@
+"""Train the NFD U-Net on a transition dataset (split by episode, MSE, Adam).
+
+    nfd-train --data data/train.h5 --out runs/nfd --epochs 12
+    nfd-train --data data/train.h5 --out runs/nfd --epochs 12 --resume
+    nfd-train ... --export nfd_taichi/checkpoints/nfd_default.pt
+
+Writes OUT/config.json (the resolved settings), OUT/last.pt (resumable) every epoch,
+OUT/best.pt on the best validation MSE and OUT/history.json; --export copies best.pt there
+at the end (atomically).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict
+
+from ..models.nfd import HEADS, ModelConfig
+from ..reports import command_line
+from ..training.loop import TrainConfig
+from .common import add_threads_argument, make_parser, positive_int, run, set_threads
+
+PROG = "train.py"
+
+
+def build_parser():
+    t, m = TrainConfig(), ModelConfig()
+    p = make_parser(PROG, __doc__)
+    p.add_argument("--data", required=True, help="HDF5 transition dataset")
+    p.add_argument("--out", required=True, help="run folder for checkpoints")
+    p.add_argument("--epochs", type=positive_int, default=t.epochs, help="epochs")
+    p.add_argument("--batch-size", type=positive_int, default=t.batch_size, help="batch size")
+    p.add_argument("--lr", type=float, default=t.lr, help="Adam learning rate")
+    p.add_argument("--seed", type=int, default=t.seed, help="split, order and init seed")
+    p.add_argument("--val-fraction", type=float, default=t.val_fraction, help="validation episodes")
+    p.add_argument("--augment", action="store_true", help="D4 symmetry augmentation")
+    p.add_argument(
+        "--max-transitions", type=positive_int, help="train on this many (whole episodes)"
+    )
+    p.add_argument("--max-steps", type=positive_int, help="stop after this many gradient steps")
+    p.add_argument("--channels", type=positive_int, nargs=3, default=m.channels,
+                   help="U-Net widths at full, 1/2 and 1/4 resolution")  # fmt: skip
+    p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--export", help="copy the best checkpoint here when done")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(p, None)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run(PROG, lambda: _main(args, command_line(f"python scripts/{PROG}", argv)))
+
+
+def _main(args, command: str) -> int:
+    from pathlib import Path
+
+    from ..atomic_io import atomic_write_json
+    from ..models import NFDModel
+    from ..training.loop import train_nfd
+
+    set_threads(args.threads)
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        val_fraction=args.val_fraction,
+        augment=args.augment,
+        max_transitions=args.max_transitions,
+        max_steps=args.max_steps,
+        extra={"data": args.data, "command": command},
+    )
+    model_config = ModelConfig(tuple(args.channels), args.head)
+    atomic_write_json(
+        Path(args.out) / "config.json",
+        {"command": command, "train": asdict(config), "model": asdict(model_config)},
+    )
+    _, result = train_nfd(
+        args.data, config, model_config, args.out, args.resume, not args.no_progress
+    )
+    print(json.dumps({"best_val_mse": result["best_val_mse"], "steps": result["global_step"]}))
+    if args.export:
+        NFDModel.load(f"{args.out}/best.pt").save(args.export)
+        print(f"exported {args.out}/best.pt -> {args.export}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

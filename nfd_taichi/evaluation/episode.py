@@ -1,0 +1,103 @@
+"""One closed-loop episode in pybullet: reset a scene, then observe, plan and execute each
+push; the JSON-ready record every evaluation and ``plan.py`` store."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from ..planning import PlannerConfig, Task, Weights, plan_push
+from ..scene import sample_scene
+from ..sim.env import EnvConfig, PileEnv
+
+
+def env_for_model(model, **config) -> PileEnv:
+    """A ``PileEnv`` on the model's grid with the pusher the model renders (so plans execute
+    with the blade they were planned for); ``config`` sets the other ``EnvConfig`` fields."""
+    return PileEnv(
+        EnvConfig(
+            grid=model.grid,
+            pusher_length=model.pusher_length,
+            pusher_thickness=model.pusher_thickness,
+            **config,
+        )
+    )
+
+
+def run_episode(
+    env,
+    model,
+    kind: str,
+    cfg: PlannerConfig,
+    seed: int,
+    pushes: int = 10,
+    obstacle: bool = False,
+    keep_frames: bool = False,
+    goals: list[dict] | None = None,
+    weights: Weights | None = None,
+) -> dict:
+    """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute).
+
+    Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
+    executed and reached waypoints, the metrics after the push, and the final object poses.
+    ``keep_frames`` adds ``"frames"`` (numpy fields seen during the pushes) for animations;
+    ``goals`` replaces the random goal zones; ``weights`` the planning cost's weights.
+    """
+    scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, goals)
+    obs, info = env.reset(seed=seed, options=scene)
+    task = Task.from_info(kind, info, env.grid, weights)
+    cost0 = float(task.eval_cost(torch.from_numpy(obs).double()))
+    record = {
+        "seed": int(seed),
+        "task": kind,
+        "planner": asdict(cfg),
+        "weights": asdict(task.weights),
+        "scene": scene,
+        "grid": env.grid.to_dict(),
+        "goals": [
+            {"center": list(g["center"]), "half_size": list(g["half_size"])} for g in task.goals
+        ],
+        "pusher": {
+            "length": float(env.config.pusher_length),
+            "thickness": float(env.config.pusher_thickness),
+        },
+        "initial": {
+            "cost": cost0,
+            "success": task.success(info["object_poses"][:, :2]),
+            "object_poses": info["object_poses"].tolist(),
+        },
+        "pushes": [],
+    }
+    frames = [obs] if keep_frames else None
+    frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
+    for k in range(pushes):
+        plan = plan_push(model, obs, task, cfg, seed=seed * 1000 + k)
+        obs, _, _, _, info = env.step(plan.waypoints.numpy())
+        cost = float(task.eval_cost(torch.from_numpy(obs).double()))
+        record["pushes"].append(
+            {
+                "push": k,
+                "planning_time": plan.planning_time,
+                "predicted_cost": plan.predicted_cost,
+                "initial_predicted_cost": plan.initial_cost,
+                "feasible": plan.feasible,
+                "waypoints": plan.waypoints.tolist(),
+                "reached": np.asarray(info["reached"]).tolist(),
+                "blocked": bool(info["blocked"]),
+                "cost": cost,
+                "normalized_cost": cost / cost0 if cost0 > 0 else float("nan"),
+                "success": task.success(info["object_poses"][:, :2]),
+            }
+        )
+        if keep_frames:
+            frames.extend(list(info["fields"][1:]))
+            frame_poses.extend(np.asarray(info["reached"])[1:].tolist())
+            frames.append(obs)
+            frame_poses.append(None)
+    record["final_object_poses"] = info["object_poses"].tolist()
+    if keep_frames:
+        record["frames"] = frames
+        record["frame_poses"] = frame_poses
+    return record

@@ -1,0 +1,142 @@
+"""Markdown tables of evaluation results (the bodies of the generated reports)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..reports import markdown_table
+
+MODEL_LABELS = {"nfd": "NFD", "dvf": "DVF", "dvf_improved": "DVF-improved"}
+
+
+def _pm(mean: float, se: float, digits: int = 3) -> str:
+    return f"{mean:.{digits}f} ± {se:.{digits}f}" if np.isfinite(se) else f"{mean:.{digits}f}"
+
+
+def rollout_table(rows: list[dict]) -> str:
+    """One row per (split, setting, planner, budget) of ``summary.summarize``."""
+    headers = [
+        "split",
+        "setting",
+        "planner",
+        "budget (samples/refined/iters)",
+        "trials",
+        "norm. cost ± s.e.",
+        "success ± s.e.",
+        "plan time / push: median / p90 / max (s)",
+        "objects left outside (≤2 cm of goal, ≤3.5 cm of side)",
+        "paper cost / success",
+    ]
+    body = []
+    for r in rows:
+        paper = (
+            f"{r['paper_cost']:.4f} / {r['paper_success']:.3f}"
+            if r["paper_cost"] is not None
+            else "–"
+        )
+        left = r.get("leftover_objects")
+        left = f"{left['outside']} ({left['near_goal']}, {left['near_side']})" if left else "–"
+        times = (
+            f"{r['median_planning_time']:.2f} / {r['p90_planning_time']:.2f} / "
+            f"{r['max_planning_time']:.2f}"
+        )
+        body.append(
+            [
+                r["split"],
+                r["setting"],
+                r["planner"],
+                r["budget"],
+                r["trials"],
+                _pm(r["mean_normalized_cost"], r["se_normalized_cost"], 4),
+                _pm(r["mean_success"], r["se_success"]),
+                times,
+                left,
+                paper,
+            ]
+        )
+    return markdown_table(headers, body)
+
+
+def paired_table(rows: list[dict]) -> str:
+    """Paired success differences of ``summary.paired_comparison``."""
+    headers = [
+        "split",
+        "setting",
+        "planner",
+        "budget",
+        "trials",
+        "success base → this",
+        "paired difference ± s.e.",
+        "objects left outside base → this",
+    ]
+    body = []
+    for r in rows:
+        left = (
+            f"{r['left_outside_before']} → {r['left_outside_after']}"
+            if r["left_outside_before"] is not None
+            else "–"
+        )
+        body.append(
+            [
+                r["split"],
+                r["setting"],
+                r["planner"],
+                r["budget"],
+                r["trials"],
+                f"{r['success_before']:.3f} → {r['success_after']:.3f}",
+                f"{r['difference']:+.3f} ± {r['standard_error']:.3f}",
+                left,
+            ]
+        )
+    return markdown_table(headers, body)
+
+
+def sweep_table(records: list[dict]) -> str:
+    """The sample-count sweep: normalized cost after one push, per planner and budget."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["planner"], r["samples"], r["refine"], r["iters"]), []).append(r)
+    headers = [
+        "planner",
+        "samples",
+        "refine",
+        "iters",
+        "trials",
+        "norm. cost after 1 push ± s.e.",
+        "model-predicted norm. cost",
+        "median plan time (s)",
+    ]
+    body = []
+    for (planner, samples, refine, iters), rs in sorted(groups.items()):
+        cost = np.array([r["normalized_cost"] for r in rs])
+        se = cost.std(ddof=1) / np.sqrt(len(cost)) if len(cost) > 1 else float("nan")
+        body.append(
+            [
+                planner,
+                samples,
+                refine,
+                iters,
+                len(rs),
+                _pm(float(cost.mean()), float(se), 4),
+                f"{np.mean([r['predicted_normalized_cost'] for r in rs]):.4f}",
+                f"{np.median([r['planning_time'] for r in rs]):.2f}",
+            ]
+        )
+    return markdown_table(headers, body)
+
+
+def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
+    """One row per model: single/sequential MSE per training-set size."""
+    headers = ["model"] + [h for s in sizes for h in (f"single @{s}", f"seq @{s}")]
+    body = []
+    for m in models:
+        cells = []
+        for s in sizes:
+            r = results.get(f"{m}@{s}")
+            cells += [f"{r['single_mse']:.2e}", f"{r['seq_mse']:.2e}"] if r else ["–", "–"]
+        body.append([MODEL_LABELS.get(m, m), *cells])
+    ident = results.get("identity")
+    if ident:
+        cells = [f"{ident['single_mse']:.2e}", f"{ident['seq_mse']:.2e}"] * len(sizes)
+        body.append(["nothing moves (s_t+1 = s_t)", *cells])
+    return markdown_table(headers, body)

@@ -1,0 +1,116 @@
+"""Statistics of rollout records: one row per (split, setting, planner, budget) with means
+and standard errors over trials, and paired differences against a base run."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import metrics
+from ..grid import Grid
+
+# the paper's Table 2 (w/o obstacle) and Table 4 (w/ obstacle): (cost, success)
+PAPER = {
+    ("gather", "opt"): (0.0197, 0.966),
+    ("gather", "curve"): (0.0416, 0.936),
+    ("gather+obstacle", "curve"): (0.1318, 0.838),
+    ("gather+obstacle", "opt"): (0.3820, 0.455),  # the paper's "Linear" row
+}
+
+
+def mean_and_se(values) -> tuple[float, float]:
+    """Mean and standard error of the mean (sample std / √n; NaN for fewer than 2 values)."""
+    v = np.asarray(values, dtype=np.float64)
+    se = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    return float(v.mean()), se
+
+
+def record_leftovers(record: dict) -> dict[str, int]:
+    """``metrics.leftover_counts`` of a trial record's final object poses."""
+    grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
+    xy = np.asarray(record["final_object_poses"], dtype=np.float64)[:, :2]
+    return metrics.leftover_counts(xy, record["goals"], grid)
+
+
+def _group(r: dict) -> tuple:
+    return (r.get("split", "dev"), r["setting"], r["planner_name"], r["budget"])
+
+
+def summarize(records: list[dict]) -> list[dict]:
+    """One row per (split, setting, planner, budget): means ± standard errors over trials of
+    the last push's metrics, planning-time percentiles, leftovers."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault(_group(r), []).append(r)
+    rows = []
+    for (split, setting, planner, budget), rs in sorted(groups.items()):
+        last = [r["pushes"][-1] for r in rs]
+        times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
+        paper = PAPER.get((setting, planner))
+        left = [record_leftovers(r) for r in rs if r["goals"]]
+        shortest = min(len(r["pushes"]) for r in rs)  # by-push means over pushes all trials have
+        cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
+        success, success_se = mean_and_se([p["success"] for p in last])
+        rows.append(
+            {
+                "split": split,
+                "setting": setting,
+                "planner": planner,
+                "budget": budget,
+                "trials": len(rs),
+                "mean_normalized_cost": cost,
+                "se_normalized_cost": cost_se,
+                "mean_success": success,
+                "se_success": success_se,
+                "mean_success_by_push": np.mean(
+                    [[p["success"] for p in r["pushes"][:shortest]] for r in rs], axis=0
+                ).tolist(),
+                "median_planning_time": float(np.median(times)),
+                "p90_planning_time": float(np.percentile(times, 90)),
+                "max_planning_time": float(np.max(times)),
+                "share_of_pushes_over_10s": float(np.mean(times > 10.0)),
+                "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
+                "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
+                "paper_cost": paper[0] if paper else None,
+                "paper_success": paper[1] if paper else None,
+            }
+        )
+    return rows
+
+
+def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
+    """Per group of ``records``: final success against ``base``'s trial of the same split,
+    setting, planner and trial number (any budget), over the trials both have — the mean of
+    each, the mean difference and its standard error, and the objects left outside."""
+    by_trial = {
+        (r.get("split", "dev"), r["setting"], r["planner_name"], r["trial"]): r for r in base
+    }
+    groups: dict[tuple, list[tuple[dict, dict]]] = {}
+    for r in records:
+        b = by_trial.get((r.get("split", "dev"), r["setting"], r["planner_name"], r["trial"]))
+        if b is not None:
+            groups.setdefault(_group(r), []).append((r, b))
+    rows = []
+    for (split, setting, planner, budget), pairs in sorted(groups.items()):
+        after = np.array([r["pushes"][-1]["success"] for r, _ in pairs])
+        before = np.array([b["pushes"][-1]["success"] for _, b in pairs])
+        diff, se = mean_and_se(after - before)
+        left = [
+            sum(record_leftovers(x)["outside"] for x in side) if side[0]["goals"] else None
+            for side in ([b for _, b in pairs], [r for r, _ in pairs])
+        ]
+        rows.append(
+            {
+                "split": split,
+                "setting": setting,
+                "planner": planner,
+                "budget": budget,
+                "trials": len(pairs),
+                "success_before": float(before.mean()),
+                "success_after": float(after.mean()),
+                "difference": diff,
+                "standard_error": se,
+                "left_outside_before": left[0],
+                "left_outside_after": left[1],
+            }
+        )
+    return rows

@@ -1,0 +1,93 @@
+"""The effect of the sample budget: one planned and executed gather push per trial and sample
+count (refine = samples / 8), paired over the same scenes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..planning import Task, config_for_model, plan_push
+from ..reports import provenance, write_report
+from ..scene import sample_scene
+from . import seeds
+from .episode import env_for_model
+from .render import sweep_table
+from .rollout import run_key
+from .store import append_record, read_records
+
+
+def run_sample_sweep(
+    model,
+    counts: list[int],
+    planners: list[str],
+    trials: int,
+    split: str,
+    iters: int,
+    out: str | Path,
+    command: str,
+) -> list[dict]:
+    """Run every missing (trial, planner, count) into ``OUT/sweep.jsonl`` and write
+    ``OUT/report.{md,json}``; returns all records."""
+    if not counts or any(c < 1 for c in counts):
+        raise ValueError(f"sample counts must be positive integers, got {counts}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "sweep.jsonl"
+    records = read_records(path)
+    done = {r["key"] for r in records}
+    env = env_for_model(model)
+    try:
+        for trial in range(trials):
+            seed = seeds.scene_seed(split, trial)
+            scene = sample_scene("gather", np.random.default_rng(seed), env.grid)
+            for planner in planners:
+                for n in counts:
+                    cfg = config_for_model(
+                        model, planner=planner, samples=n, refine=max(1, n // 8), iters=iters,
+                        seed=trial,
+                    )  # fmt: skip
+                    key = run_key(split, "sweep", planner, cfg, trial)
+                    if key in done:
+                        continue
+                    records.append(_one_push(model, env, scene, seed, cfg, key, trial, planner))
+                    append_record(path, records[-1])
+                    print(
+                        f"{key}: normalized cost {records[-1]['normalized_cost']:.4f}", flush=True
+                    )
+    finally:
+        env.close()
+    prov = provenance(command, seeds.describe(split, 0, trials))
+    write_report(
+        out / "report", "Sample-budget sweep", sweep_table(records), {"records": records}, prov
+    )
+    return records
+
+
+def _one_push(model, env, scene, seed, cfg, key, trial, planner) -> dict:
+    obs, info = env.reset(seed=seed, options=scene)
+    task = Task.from_info("gather", info, env.grid)
+    cost0 = float(task.eval_cost(torch.from_numpy(obs).double()))
+    plan = plan_push(model, obs, task, cfg, seed=seed * 1000)
+    with torch.no_grad():
+        s0 = torch.from_numpy(obs)[None]
+        predicted = model.rollout(s0, plan.waypoints[None])[0, -1]
+        if cfg.drift_correction:  # scored as the planner scores it
+            predicted = predicted - model.drift(s0, cfg.num_points - 1)[0, -1]
+        if task.weights.conserve_mass:
+            predicted = task.mass_balanced(predicted[None], s0)[0][0]
+    obs, _, _, _, info = env.step(plan.waypoints.numpy())
+    return {
+        "key": key,
+        "trial": trial,
+        "planner": planner,
+        "samples": cfg.samples,
+        "refine": cfg.refine,
+        "iters": cfg.iters,
+        "planning_time": plan.planning_time,
+        "predicted_normalized_cost": float(task.eval_cost(predicted.double())) / cost0,
+        "initial_cost": cost0,
+        "normalized_cost": float(task.eval_cost(torch.from_numpy(obs).double())) / cost0,
+        "success": task.success(info["object_poses"][:, :2]),
+    }

@@ -1,0 +1,64 @@
+"""Field dynamics models behind one interface: ``step(s, x_t, x_t1)``, ``rollout(s0, poses)``,
+``render(poses)``, ``grid`` and the pusher shape (``pusher_length``, ``pusher_thickness``).
+
+``nfd`` (the NFD U-Net), ``dvf`` (the DVF baselines), ``mlp`` (fully connected, for the
+locality analysis). ``build_model`` makes a fresh one by name for a grid and pusher;
+``load_model`` reads any checkpoint (the shipped one by default).
+"""
+
+from __future__ import annotations
+
+import os
+
+from ..grid import Grid
+from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint
+from .dvf import DVFModel
+from .mlp import MLPDynamics
+from .nfd import CHECKPOINT_FORMAT, ModelConfig, NFDModel
+
+MODELS = ("nfd", "dvf", "dvf_improved")
+_LOADERS = {CHECKPOINT_FORMAT: NFDModel.from_checkpoint}
+
+
+def build_model(
+    name: str,
+    grid: Grid,
+    pusher: dict,
+    config: ModelConfig | None = None,
+):
+    """A fresh model ``name`` (one of ``MODELS``) on ``grid`` rendering the pusher
+    ``{"length", "thickness"}`` (``TransitionDataset.pusher``); ``config`` for NFD."""
+    kw = {"pusher_length": pusher["length"], "pusher_thickness": pusher["thickness"]}
+    if name == "nfd":
+        return NFDModel(grid, config or ModelConfig(), **kw)
+    if name == "dvf":
+        return DVFModel(grid, "vector", **kw)
+    if name == "dvf_improved":
+        return DVFModel(grid, "field", **kw)
+    raise ValueError(f"unknown model {name!r}; expected one of {MODELS}")
+
+
+def load_model(checkpoint: str | os.PathLike | None = None, grid: Grid | None = None):
+    """The model in ``checkpoint`` (None: the shipped one), in eval mode; a missing, damaged
+    or unknown checkpoint, or one made for another ``grid``, raises ``ValueError``."""
+    if checkpoint is None:
+        return NFDModel.pretrained(grid)
+    ckpt = read_checkpoint(checkpoint)
+    fmt = ckpt.get("format") if isinstance(ckpt, dict) else None
+    if fmt not in _LOADERS:
+        raise ValueError(
+            f"checkpoint {checkpoint}: unknown format {fmt!r}; expected one of {sorted(_LOADERS)}"
+        )
+    return _LOADERS[fmt](ckpt, grid).eval()
+
+
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "MODELS",
+    "DVFModel",
+    "MLPDynamics",
+    "ModelConfig",
+    "NFDModel",
+    "build_model",
+    "load_model",
+]

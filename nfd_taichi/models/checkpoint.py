@@ -1,0 +1,32 @@
+"""Checkpoint files: read with every failure turned into a ``ValueError``, written atomically.
+The shipped model lives in ``nfd_taichi/checkpoints/``."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..atomic_io import atomic_write
+
+DEFAULT_CHECKPOINT = Path(__file__).parents[1] / "checkpoints" / "nfd_default.pt"
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """``torch.load`` (weights only) with every failure turned into a ``ValueError``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        data = path.read_bytes()
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for damaged zips/pickles
+        raise ValueError(f"checkpoint {path} is damaged or not a torch file: {e}") from e
+
+
+def save_atomic(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temp file next to ``path``, then rename over it."""
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))

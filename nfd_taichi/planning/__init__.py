@@ -1,0 +1,13 @@
+"""Push planning through a learned field dynamics model (paper §3.4).
+
+``config`` (planner choice and budget), ``trajectory`` (Bezier/B-spline bases from control
+points to SE(2) waypoints), ``task`` (the gather/split/spread objective of Eq. 2-3),
+``sampling`` (initial pushes behind mass), ``search`` (score, refine by Adam, pick). Nothing
+here runs pybullet or parses a command line.
+"""
+
+from .config import PLANNERS, PlannerConfig, config_for_model
+from .search import Plan, plan_push
+from .task import Task, Weights
+
+__all__ = ["PLANNERS", "Plan", "PlannerConfig", "Task", "Weights", "config_for_model", "plan_push"]

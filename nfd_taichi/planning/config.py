@@ -1,0 +1,135 @@
+"""Planner choice and budget (``PlannerConfig``), and the config that fits a model's
+training pushes (``config_for_model``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from .trajectory import DEFAULT_SPACING, CurveBasis, bezier_basis
+
+PLANNERS = ("rs", "opt", "curve")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner choice and budget. Lengths in metres; ``lr`` is Adam's step in metres.
+
+    Defaults (the decisions and their measured effect: ``docs/design.md``): rs scores 256
+    draws, forward only; opt/curve score 128 and refine the best 16 for 6 Adam steps. 17
+    waypoints (16 steps) over 12-24 cm keep the waypoint spacing at 0.75-1.5 cm, inside the
+    training pushes' range. A second group of short pushes (``short_points``) competes by the
+    same cost with half the budget.
+    """
+
+    planner: str = "opt"
+    samples: int | None = None  # None: 256 for rs (forward only, as the paper), 128 otherwise
+    refine: int = 16
+    iters: int = 6
+    lr: float = 0.01
+    num_points: int = 17
+    min_length: float = 0.12
+    max_length: float = 0.24
+    degree: int = 3
+    chunk: int = 64
+    seed: int = 0
+    # subtract the model's no-pusher drift (``NFDModel.drift``) from every rollout: the model
+    # changes the field a little even where nothing is touched, which would otherwise
+    # outweigh the effect of pushing a few stragglers
+    drift_correction: bool = True
+    # waypoints of the short-push group (0: off): samples // 2 draws, refine // 2 refined,
+    # the same spacing; nudges for objects just outside a goal
+    short_points: int = 6
+    # how far (m) waypoints stay inside the workspace sides (None: half the blade length, as
+    # the training pushes' centres); 8 mm lets a blade held parallel to a side get behind
+    # objects lying against it
+    edge_margin: float | None = 0.008
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"unknown planner {self.planner!r}: expected one of {PLANNERS}")
+        if self.samples is None:
+            object.__setattr__(self, "samples", 256 if self.planner == "rs" else 128)
+        for name in ("samples", "refine", "num_points", "degree", "chunk"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"PlannerConfig.{name} must be a positive integer, got {v}")
+        if int(self.iters) != self.iters or self.iters < 0:
+            raise ValueError(
+                f"PlannerConfig.iters must be a non-negative integer, got {self.iters}"
+            )
+        if self.num_points < 2:
+            raise ValueError(f"a push needs at least 2 waypoints, got num_points={self.num_points}")
+        if int(self.short_points) != self.short_points or not (
+            self.short_points == 0 or 2 <= self.short_points < self.num_points
+        ):
+            raise ValueError(
+                f"PlannerConfig.short_points must be 0 (off) or in [2, num_points), got "
+                f"{self.short_points} with num_points={self.num_points}"
+            )
+        if self.edge_margin is not None and not (0 <= self.edge_margin < 0.5):
+            raise ValueError(
+                f"PlannerConfig.edge_margin must be None or in [0, 0.5) m, got {self.edge_margin}"
+            )
+        if not (0 < self.min_length <= self.max_length) or not (self.lr > 0):
+            raise ValueError(
+                "need 0 < min_length <= max_length and lr > 0, got "
+                f"{self.min_length}, {self.max_length}, {self.lr}"
+            )
+
+    def short_group(self) -> PlannerConfig | None:
+        """The config of the short-push group (same spacing range, half the budget)."""
+        if not self.short_points:
+            return None
+        f = (self.short_points - 1) / (self.num_points - 1)
+        return replace(
+            self,
+            num_points=self.short_points,
+            short_points=0,
+            samples=max(1, self.samples // 2),
+            refine=max(1, self.refine // 2),
+            min_length=self.min_length * f,
+            max_length=self.max_length * f,
+        )
+
+    @property
+    def spacing_range(self) -> tuple[float, float]:
+        """Waypoint spacing (m) of the shortest and longest straight push allowed."""
+        steps = self.num_points - 1
+        return self.min_length / steps, self.max_length / steps
+
+
+def training_spacing(model) -> float | None:
+    """The waypoint spacing recorded anywhere in ``model.training_info`` (None if absent)."""
+
+    def find(d):
+        if isinstance(d, dict):
+            if "waypoint_spacing" in d:
+                return float(d["waypoint_spacing"])
+            for v in d.values():
+                if (found := find(v)) is not None:
+                    return found
+        return None
+
+    return find(getattr(model, "training_info", {}))
+
+
+def config_for_model(model, **kwargs) -> PlannerConfig:
+    """A config whose pushes keep the waypoint spacing in ``[1/2, 1] ×`` the training spacing
+    (read from ``model.training_info`` if recorded, else ``DEFAULT_SPACING`` = 1.5 cm)."""
+    spacing = training_spacing(model) or DEFAULT_SPACING
+    steps = int(kwargs.get("num_points", PlannerConfig.num_points)) - 1
+    return PlannerConfig(
+        **{"min_length": steps * spacing / 2, "max_length": steps * spacing, **kwargs}
+    )
+
+
+def planning_margin(model, cfg: PlannerConfig) -> float:
+    """How far (m) planned waypoints stay inside the workspace sides: ``cfg.edge_margin``, or
+    half the blade length (data generation keeps the training pushes' centres this far in)."""
+    return model.pusher_length / 2 if cfg.edge_margin is None else float(cfg.edge_margin)
+
+
+def curve_basis(cfg: PlannerConfig) -> CurveBasis:
+    """Straight pushes (degree 1) for rs/opt, Bezier curves of ``cfg.degree`` for curve."""
+    degree = 1 if cfg.planner in ("rs", "opt") else cfg.degree
+    return bezier_basis(degree, cfg.num_points)
