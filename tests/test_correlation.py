@@ -8,24 +8,26 @@ import pytest
 import torch
 
 from nfd_taichi import Grid
-from nfd_taichi.correlation import (
+from nfd_taichi.analysis.curves import (
     CorrelationCurve,
-    MLPDynamics,
     PairAccumulator,
     binned_curve,
-    cross_correlation_fft,
-    cross_correlation_sparse,
     dataset_correlation,
-    displacement_distances,
-    displacement_pair_counts,
     distance_bin_edges,
-    fit_correlation_length,
     jacobian_displacement_maps,
     model_correlation,
-    plot_curves,
     uniform_inputs,
-    write_json,
 )
+from nfd_taichi.analysis.fit import fit_correlation_length
+from nfd_taichi.analysis.pairs import (
+    cross_correlation_fft,
+    cross_correlation_sparse,
+    displacement_distances,
+    displacement_pair_counts,
+)
+from nfd_taichi.analysis.report import curve_records, plot_curves
+from nfd_taichi.atomic_io import atomic_write_json
+from nfd_taichi.models import MLPDynamics
 
 
 def brute_force_xcorr(a: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -191,7 +193,7 @@ def test_sampled_jacobian_rows_equal_the_known_kernel():
 
 
 def test_untrained_mlp_is_flat_and_untrained_fcn_decays():
-    from nfd_taichi.model import NFDModel
+    from nfd_taichi.models.nfd import NFDModel
 
     grid = Grid(size=0.2, n=32)
     edges = distance_bin_edges(grid, 16)
@@ -226,7 +228,7 @@ def test_outputs_are_written(tmp_path):
     curve = dataset_correlation([(a, s)], grid, distance_bin_edges(grid, 16))
     assert isinstance(curve, CorrelationCurve)
     fit = fit_correlation_length(curve.distance, curve.value)
-    write_json(tmp_path / "c.json", [curve], [fit], {"command": "test"})
+    atomic_write_json(tmp_path / "c.json", {"curves": curve_records([curve], [fit])})
     doc = json.loads((tmp_path / "c.json").read_text())
     assert doc["curves"][0]["fit"]["xi_m"] == pytest.approx(fit.xi)
     assert len(doc["curves"][0]["value"]) == 16
@@ -240,8 +242,8 @@ def test_script_on_one_real_pybullet_episode(tmp_path):
     import importlib.util
     from pathlib import Path
 
-    from nfd_taichi.datagen import generate_dataset
-    from nfd_taichi.model import NFDModel
+    from nfd_taichi.data.generate import generate_dataset
+    from nfd_taichi.models.nfd import NFDModel
 
     data = tmp_path / "one_episode.h5"
     generate_dataset(str(data), 10, seed=0, progress=False)  # stops after the first episode

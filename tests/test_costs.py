@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from scipy.ndimage import distance_transform_edt
 
 from nfd_taichi import Grid, gather_cost, obstacle_cost, split_cost, spread_cost
-from nfd_taichi.costs import cell_masses, coarse_cell_labels
+from nfd_taichi.fields.costs import cell_masses, coarse_cell_labels
 
 GRID = Grid()
 RES = GRID.resolution

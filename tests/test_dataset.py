@@ -13,7 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
-from nfd_taichi.datagen import (
+from nfd_taichi.data.dataset import ARRAY_NAMES, TransitionDataset, TransitionWriter
+from nfd_taichi.data.generate import (
     PushConfig,
     bezier_points,
     dataset_meta,
@@ -21,7 +22,6 @@ from nfd_taichi.datagen import (
     resample_path,
     sample_push,
 )
-from nfd_taichi.dataset import ARRAY_NAMES, TransitionDataset, TransitionWriter
 from nfd_taichi.sim.env import EnvConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -116,7 +116,7 @@ def test_bad_masks_raise():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_geodesic_distance_matches_dijkstra_on_the_same_graph(seed):
-    from nfd_taichi.distance import geodesic_distance_dijkstra, geodesic_distance_field
+    from nfd_taichi.fields.distance import geodesic_distance_dijkstra, geodesic_distance_field
 
     grid = Grid(size=0.2, n=24)
     rng = np.random.default_rng(seed)
@@ -133,7 +133,7 @@ def test_geodesic_distance_matches_dijkstra_on_the_same_graph(seed):
 
 
 def test_geodesic_distance_is_near_euclidean_in_the_open_and_longer_behind_a_wall():
-    from nfd_taichi.distance import geodesic_distance_field
+    from nfd_taichi.fields.distance import geodesic_distance_field
 
     goal = GRID.box_mask((0.5, -0.1), (0.03, 0.03))
     open_space = geodesic_distance_field(goal, torch.zeros_like(goal), GRID)

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from nfd_taichi import Grid
-from nfd_taichi.model import ModelConfig, NFDModel
-from nfd_taichi.rasterize import render_pusher_dense
+from nfd_taichi.fields.rasterize import render_pusher_dense
+from nfd_taichi.models.nfd import ModelConfig, NFDModel
 
 SMALL = Grid(size=0.1, n=8, center=(0.5, 0.0))
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from nfd_taichi.model import DEFAULT_CHECKPOINT, NFDModel
-from nfd_taichi.tasks import Task
+from nfd_taichi.models import DEFAULT_CHECKPOINT, NFDModel
+from nfd_taichi.planning import Task
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "plan.py"
 
@@ -41,7 +41,8 @@ SMALL = ["--samples", "4", "--refine", "2", "--iters", "1", "--pushes", "2", "--
 
 
 def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys):
-    out, js = tmp_path / "out", tmp_path / "run.json"
+    out = tmp_path / "out"
+    js = out / "episodes.json"
     argv = [
         *SMALL,
         "--checkpoint",
@@ -53,8 +54,6 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         "4",
         "--out",
         str(out),
-        "--json",
-        str(js),
     ]
     assert load_script().main(argv) == 0
     printed = capsys.readouterr().out
@@ -87,9 +86,11 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
     # success can be recomputed from the stored goal zones and final object positions
     from nfd_taichi.grid import Grid
 
-    task = Task("gather", Grid.from_dict(data["grid"]), ep["goals"])
+    task = Task("gather", Grid.from_dict(ep["grid"]), ep["goals"])
     assert task.success(final[:, :2]) == ep["pushes"][-1]["success"]
     assert data["mean_final_success"] == ep["pushes"][-1]["success"]
+    config = json.loads((out / "config.json").read_text())
+    assert config["planner"]["samples"] == 4 and config["args"]["seed"] == 4
 
 
 @pytest.mark.parametrize(
@@ -102,11 +103,16 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, checkpoint, capsys, bad, message):
-    out, js = tmp_path / "out", tmp_path / "run.json"
-    argv = [*SMALL, "--checkpoint", checkpoint, "--out", str(out), "--json", str(js), *bad]
-    assert load_script().main(argv) == 2
+    out = tmp_path / "out"
+    argv = [*SMALL, "--checkpoint", checkpoint, "--out", str(out), *bad]
+    if bad[0] == "--samples":  # argparse rejects it while parsing: SystemExit(2)
+        with pytest.raises(SystemExit) as e:
+            load_script().main(argv)
+        assert e.value.code == 2
+    else:
+        assert load_script().main(argv) == 2
     assert message in capsys.readouterr().err
-    assert not out.exists() and not js.exists()
+    assert not out.exists()
 
 
 def test_damaged_checkpoint_and_unknown_task_exit_2(tmp_path, capsys):
@@ -121,7 +127,7 @@ def test_damaged_checkpoint_and_unknown_task_exit_2(tmp_path, capsys):
 
 
 def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
-    from nfd_taichi.evaluation import rollout
+    from nfd_taichi.evaluation.store import read_records
 
     spec = importlib.util.spec_from_file_location(
         "evaluate_script", SCRIPT.with_name("evaluate.py")
@@ -130,7 +136,9 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     spec.loader.exec_module(evaluate)
     out = tmp_path / "rollout"
     argv = [
-        "--rollout",
+        "rollout",
+        "--split",
+        "dev",
         "--trials",
         "1",
         "--pushes",
@@ -159,22 +167,36 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert len(lines) == 2
     with open(out / "trials.jsonl", "a") as f:
         f.write('{"torn": ')  # a crash mid-write leaves a partial line
-    argv[2] = "2"  # one more trial: only the new ones run
+    argv[4] = "2"  # one more trial: only the new ones run
     assert evaluate.main(argv) == 0
-    records = rollout.read_trials(out / "trials.jsonl")
+    records = read_records(out / "trials.jsonl")
     assert sorted(r["key"] for r in records) == sorted(
-        f"{s}/rs/s4r1i0p17+short6+edge0.008/trial{t}" for s in ("gather", "spread") for t in (0, 1)
+        f"dev/{s}/rs/s4r1i0p17+short6+edge0.008/trial{t}"
+        for s in ("gather", "spread")
+        for t in (0, 1)
     )
-    rows = json.loads((out / "summary.json").read_text())
+    assert {r["seed"] for r in records} == {1000, 1001}  # the dev split's scene seeds
+    report = json.loads((out / "report.json").read_text())
+    rows = report["rows"]
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}
     assert all(len(r["mean_success_by_push"]) == 1 for r in rows)  # one push a trial
-    assert "| gather | rs |" in (out / "table.md").read_text()
-    assert evaluate.main([*argv[:-2], "--out", str(out), "--settings", "nope"]) == 2
+    assert report["provenance"]["seeds"]["splits"][0]["scene_seeds"] == [1000, 1001]
+    md = (out / "report.md").read_text()
+    assert "| dev | gather | rs |" in md and "- command: `python scripts/evaluate.py rollout" in md
+    with pytest.raises(SystemExit) as e:  # argparse: an unknown setting
+        evaluate.main([*argv[:-2], "--out", str(out), "--settings", "nope"])
+    assert e.value.code == 2
     assert evaluate.main([*argv, "--first-trial", "2"]) == 2  # trials 2..1: none
+    # the summary command rebuilds the same rows into a report elsewhere
+    stem = tmp_path / "summary"
+    assert evaluate.main(["summarize", str(out), "--report", str(stem), "--paired", str(out)]) == 0
+    assert json.loads(stem.with_suffix(".json").read_text())["rows"] == rows
+    paired = json.loads((tmp_path / "summary_paired.json").read_text())["rows"]
+    assert all(r["difference"] == 0.0 for r in paired)  # paired with itself
 
 
 def test_leftover_counts_classify_objects_outside_the_goal():
-    from nfd_taichi.evaluation.rollout import leftover_counts
+    from nfd_taichi.evaluation.summary import record_leftovers
 
     record = {
         "grid": {"size": 0.4, "n": 64, "center": [0.5, 0.0]},
@@ -187,11 +209,11 @@ def test_leftover_counts_classify_objects_outside_the_goal():
             [0.40, -0.10, 0.0],  # 4 cm outside, 10 cm from any side
         ],
     }
-    assert leftover_counts(record) == {"outside": 3, "near_goal": 1, "near_side": 1}
+    assert record_leftovers(record) == {"outside": 3, "near_goal": 1, "near_side": 1}
 
 
 def test_paired_comparison_matches_trials_by_setting_planner_and_number():
-    from nfd_taichi.evaluation.rollout import paired_comparison
+    from nfd_taichi.evaluation.summary import paired_comparison
 
     goal = [{"center": [0.5, 0.0], "half_size": [0.06, 0.06]}]
     inside, outside = [0.5, 0.0, 0.0], [0.3, 0.0, 0.0]

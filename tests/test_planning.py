@@ -5,19 +5,14 @@ import pytest
 import torch
 from scipy.ndimage import distance_transform_edt
 
-from nfd_taichi.costs import goal_distance_pixels
+from nfd_taichi.fields.costs import goal_distance_pixels
 from nfd_taichi.grid import Grid
-from nfd_taichi.model import DEFAULT_CHECKPOINT, NFDModel
-from nfd_taichi.planning import (
-    FEASIBLE_OVERLAP,
-    PlannerConfig,
-    config_for_model,
-    curve_basis,
-    initial_controls,
-    plan_push,
-)
-from nfd_taichi.tasks import Task, Weights, check_goal, sample_scene
-from nfd_taichi.trajectory import path_length
+from nfd_taichi.models import DEFAULT_CHECKPOINT, NFDModel
+from nfd_taichi.planning import PlannerConfig, Task, Weights, config_for_model, plan_push
+from nfd_taichi.planning.config import curve_basis
+from nfd_taichi.planning.sampling import FEASIBLE_OVERLAP, initial_controls
+from nfd_taichi.planning.trajectory import path_length
+from nfd_taichi.scene import check_goal, sample_scene
 
 GRID = Grid()
 GOAL = {"center": (0.58, 0.08), "half_size": (0.06, 0.06)}
@@ -120,7 +115,7 @@ def test_lost_mass_never_looks_like_progress(kind):
 
 
 def test_obstacle_tasks_plan_against_the_distance_round_the_obstacle():
-    from nfd_taichi.planning import _downhill
+    from nfd_taichi.planning.sampling import downhill_at
 
     goal = {"center": (0.5, -0.1), "half_size": (0.04, 0.04)}
     wall = GRID.box_mask((0.5, 0.0), (0.06, 0.01))
@@ -135,7 +130,7 @@ def test_obstacle_tasks_plan_against_the_distance_round_the_obstacle():
     assert float(task.terminal_cost(behind[None])) > 1.2 * float(plain.terminal_cost(behind[None]))
     assert float(task.seed_weights(behind).sum()) > float(plain.seed_weights(behind).sum())
     # and pushes drawn there head round the end of the wall, not into it
-    d = _downhill(task, torch.tensor([[0.5, 0.06], [0.5, -0.1]], dtype=torch.float64))
+    d = downhill_at(task, torch.tensor([[0.5, 0.06], [0.5, -0.1]], dtype=torch.float64))
     assert abs(float(d[0, 0])) > 0.4 and float(d[1].abs().sum()) == 0.0
 
 
@@ -339,7 +334,7 @@ def test_planner_config_rejects_bad_values():
 
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="needs the shipped checkpoint")
 def test_planned_push_moves_mass_toward_goal_in_pybullet(model):
-    from nfd_taichi.planning import run_episode
+    from nfd_taichi.evaluation.episode import run_episode
     from nfd_taichi.sim.env import EnvConfig, PileEnv
 
     env = PileEnv(EnvConfig(num_objects=12))

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from nfd_taichi import Grid
-from nfd_taichi.sim import metrics
+from nfd_taichi import Grid, metrics
+from nfd_taichi.fields.costs import goal_distance_pixels
 from nfd_taichi.sim.env import EnvConfig, PileEnv
 
 CUBE = 0.01
@@ -175,9 +175,11 @@ def test_goal_metric_helpers():
     goals = [{"center": (0.0, 0.0), "half_size": (0.1, 0.1)}]
     xy = np.array([[0.05, 0.0], [0.2, 0.0], [-0.1, 0.1]])
     np.testing.assert_array_equal(metrics.objects_in_goals(xy, goals), [True, False, True])
-    assert math.isnan(metrics.success_fraction(xy, []))
+    assert metrics.success("gather", xy, goals, Grid()) == pytest.approx(2 / 3)
+    with pytest.raises(ValueError, match="needs goal zones"):
+        metrics.success("gather", xy, [], Grid())
     with pytest.raises(ValueError, match="empty"):
-        metrics.goal_distance_pixels(np.zeros((64, 64), bool), Grid())
+        goal_distance_pixels(np.zeros((64, 64), bool), Grid())
 
 
 @pytest.mark.parametrize(
@@ -232,7 +234,7 @@ def test_octahedra_mass_matches_rendered_silhouettes():
     from scipy.spatial import ConvexHull
     from scipy.spatial.transform import Rotation
 
-    from nfd_taichi.sim.scene import octahedron_vertices
+    from nfd_taichi.sim.bodies import octahedron_vertices
 
     size = 0.02  # large enough that pixel quantisation stays well under the tolerance
     rng = np.random.default_rng(1)

@@ -5,25 +5,17 @@ import pytest
 import torch
 
 from nfd_taichi import Grid
-from nfd_taichi.model import ModelConfig, NFDModel
-from nfd_taichi.rasterize import render_pusher_dense
-from nfd_taichi.training import (
-    TrainConfig,
-    augment_batch,
-    d4_fields,
-    d4_poses,
-    load_transitions,
-    single_step_mse,
-    subset_by_episode,
-    train_model,
-    train_nfd,
-)
+from nfd_taichi.fields.rasterize import render_pusher_dense
+from nfd_taichi.models.nfd import ModelConfig, NFDModel
+from nfd_taichi.training.augment import augment_batch, d4_fields, d4_poses
+from nfd_taichi.training.data import load_transitions, subset_by_episode
+from nfd_taichi.training.loop import TrainConfig, single_step_mse, train_model, train_nfd
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """A real pybullet dataset on a 32² grid: 8 cubes, short pushes (~85 transitions, ~5 s)."""
-    from nfd_taichi.datagen import PushConfig, generate_dataset
+    from nfd_taichi.data.generate import PushConfig, generate_dataset
     from nfd_taichi.sim.env import EnvConfig
 
     path = str(tmp_path_factory.mktemp("data") / "tiny.h5")
@@ -93,7 +85,7 @@ def test_train_config_rejects_bad_values():
 
 
 def test_subsets_are_whole_nested_episodes(tiny_data):
-    from nfd_taichi.dataset import TransitionDataset
+    from nfd_taichi.data.dataset import TransitionDataset
 
     ds = TransitionDataset(tiny_data)
     train_idx, _ = ds.split_by_episode(0.25, 0)
@@ -112,7 +104,7 @@ def test_subsets_are_whole_nested_episodes(tiny_data):
 
 
 def test_tiny_training_on_real_data_lowers_the_loss_and_is_deterministic(tiny_data, tmp_path):
-    from nfd_taichi.dataset import TransitionDataset
+    from nfd_taichi.data.dataset import TransitionDataset
 
     cfg = TrainConfig(epochs=8, batch_size=4, lr=3e-3, seed=0, val_fraction=0.25)
     ds = TransitionDataset(tiny_data)
@@ -141,7 +133,7 @@ def test_tiny_training_on_real_data_lowers_the_loss_and_is_deterministic(tiny_da
 
 
 def test_resume_after_interruption_repeats_the_uninterrupted_run(tiny_data, tmp_path):
-    from nfd_taichi.dataset import TransitionDataset
+    from nfd_taichi.data.dataset import TransitionDataset
 
     ds = TransitionDataset(tiny_data)
     tr, va = ds.split_by_episode(0.25, 0)
@@ -180,7 +172,7 @@ def test_resume_after_interruption_repeats_the_uninterrupted_run(tiny_data, tmp_
 
 
 def test_dvf_baselines_shapes_and_actions():
-    from nfd_taichi.baselines import DVFModel
+    from nfd_taichi.models.dvf import DVFModel
 
     grid = Grid()
     torch.manual_seed(0)
@@ -204,7 +196,7 @@ def test_dvf_baselines_shapes_and_actions():
 
 
 def test_sequential_mse_matches_a_plain_loop(tiny_data):
-    from nfd_taichi.dataset import TransitionDataset
+    from nfd_taichi.data.dataset import TransitionDataset
     from nfd_taichi.evaluation.prediction import identity_baseline, sequential_mse
 
     ds = TransitionDataset(tiny_data)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfd_taichi.trajectory import (
+from nfd_taichi.planning.trajectory import (
     bezier_basis,
     bspline_basis,
     clamped_knots,

@@ -52,7 +52,7 @@ def _main(args, command: str) -> int:
     from pathlib import Path
 
     from ..analysis.locality import analyse
-    from ..analysis.plot import correlation_table, plot_curves
+    from ..analysis.report import correlation_table, curve_records, plot_curves
     from ..data.dataset import TransitionDataset
     from ..data.generate import ensure_dataset
     from ..models import DEFAULT_CHECKPOINT
@@ -85,7 +85,7 @@ def _main(args, command: str) -> int:
         "transitions": len(dataset),
         "checkpoint": checkpoint and os.path.relpath(checkpoint),
         "checkpoint_sha256": checkpoint and hashlib.sha256(checkpoint.read_bytes()).hexdigest(),
-        "curves": [{**c.to_dict(), "fit": f.to_dict()} for c, f in zip(curves, fits, strict=True)],
+        "curves": curve_records(curves, fits),
     }
     body = table + "\n![correlation functions](correlation.png)\n"
     prov = provenance(command, {"description": f"transitions of {data} (seed {args.seed})"})

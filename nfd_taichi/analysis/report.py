@@ -1,4 +1,5 @@
-"""The locality figure (paper Fig. 3) and its table of correlation lengths."""
+"""The pieces of the locality report: the figure (paper Fig. 3), the table of correlation
+lengths and the JSON records of the binned curves with their fits."""
 
 from __future__ import annotations
 
@@ -56,3 +57,8 @@ def correlation_table(curves: list[CorrelationCurve], fits: list[ExpFit]) -> str
         e = "never" if not math.isfinite(f.one_over_e) else f"{f.one_over_e:.4f}"
         rows.append([c.name, xi, frac, e, f"{f.rmse:.3f}"])
     return markdown_table(["curve", "ξ (m)", "ξ / workspace", "d at 1/e (m)", "fit RMSE"], rows)
+
+
+def curve_records(curves: list[CorrelationCurve], fits: list[ExpFit]) -> list[dict]:
+    """Each curve's binned values (``CorrelationCurve.to_dict``) with its fit."""
+    return [{**c.to_dict(), "fit": f.to_dict()} for c, f in zip(curves, fits, strict=True)]
