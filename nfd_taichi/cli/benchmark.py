@@ -13,15 +13,13 @@ import importlib
 import json
 import sys
 
-from ..reports import command_line
-from .common import make_parser, run
+from .common import entry_point, make_parser
 
-PROG = "benchmark.py"
 SECTIONS = ("kernels", "sim", "correlation")
 
 
 def build_parser():
-    p = make_parser(PROG, __doc__)
+    p = make_parser(__doc__)
     p.add_argument("--only", choices=SECTIONS, action="append", help="run only these sections")
     p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     p.add_argument("--out", help="report stem: writes STEM.md and STEM.json")
@@ -36,11 +34,6 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
         else:
             rows.append((f"{prefix}{k}", f"{v:.4g}" if isinstance(v, float) else v))
     return rows
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run(PROG, lambda: _main(args, command_line(f"python scripts/{PROG}", argv)))
 
 
 def _main(args, command: str) -> int:
@@ -62,6 +55,8 @@ def _main(args, command: str) -> int:
         print(json.dumps(results, indent=1))
     return 0
 
+
+main = entry_point(build_parser, _main, "benchmark.py")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -9,16 +9,16 @@ import sys
 from collections.abc import Callable, Sequence
 
 from ..planning import PLANNERS, PlannerConfig
+from ..reports import command_line
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Shows every option's default and keeps the description's line breaks."""
 
 
-def make_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
-    return argparse.ArgumentParser(
-        prog=prog, description=description, formatter_class=HelpFormatter
-    )
+def make_parser(description: str | None) -> argparse.ArgumentParser:
+    """A parser named after the command that runs it (``plan.py``, ``nfd-plan``)."""
+    return argparse.ArgumentParser(description=description, formatter_class=HelpFormatter)
 
 
 def positive_int(text: str) -> int:
@@ -33,6 +33,11 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be non-negative, got {value}")
     return value
+
+
+def optional_float(text: str) -> float | None:
+    """A float, or ``none`` for None."""
+    return None if text.strip().lower() == "none" else float(text)
 
 
 def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
@@ -81,9 +86,9 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--edge-margin",
-        type=float,
+        type=optional_float,
         default=d.edge_margin,
-        help="waypoint clearance from the workspace sides, m",
+        help="waypoint clearance from the workspace sides, m (none: half the blade length)",
     )
 
 
@@ -112,13 +117,26 @@ def cpu_count() -> int:
     return os.cpu_count() or 1
 
 
-def run(prog: str, main: Callable[[], int]) -> int:
-    """Call ``main``; a ``ValueError`` (bad input) becomes ``prog: error: ...`` and status 2."""
-    try:
-        return main()
-    except ValueError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
+def entry_point(
+    build_parser: Callable[[], argparse.ArgumentParser],
+    body: Callable[[argparse.Namespace, str], int],
+    script: str,
+) -> Callable[[list[str] | None], int]:
+    """The ``main(argv)`` of a command: parse (argparse exits 2 on bad syntax), then run
+    ``body(args, command)``; a ``ValueError`` (bad input) becomes one line on stderr and
+    status 2. ``command`` is the line as ``python scripts/SCRIPT ...``, for reports."""
+
+    def main(argv: list[str] | None = None) -> int:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        prog = f"{parser.prog} {args.mode}" if getattr(args, "mode", None) else parser.prog
+        try:
+            return body(args, command_line(f"python scripts/{script}", argv))
+        except ValueError as e:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+            return 2
+
+    return main
 
 
 __all__ = [
@@ -129,6 +147,6 @@ __all__ = [
     "make_parser",
     "planner_options",
     "positive_int",
-    "run",
+    "entry_point",
     "set_threads",
 ]

@@ -11,14 +11,11 @@ from __future__ import annotations
 
 import sys
 
-from ..reports import command_line
-from .common import make_parser, positive_int, run
-
-PROG = "correlation.py"
+from .common import entry_point, make_parser, positive_int
 
 
 def build_parser():
-    p = make_parser(PROG, __doc__)
+    p = make_parser(__doc__)
     p.add_argument("--data", help="transition dataset (.h5); None: generate a small one in OUT")
     p.add_argument("--samples", type=positive_int, help="transitions used for C(d) (None: all)")
     p.add_argument("--bins", type=positive_int, default=32, help="distance bins")
@@ -39,11 +36,6 @@ def build_parser():
     p.add_argument("--no-trained", action="store_true", help="skip the trained-model curve")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run(PROG, lambda: _main(args, command_line(f"python scripts/{PROG}", argv)))
 
 
 def _main(args, command: str) -> int:
@@ -94,6 +86,8 @@ def _main(args, command: str) -> int:
     print(f"wrote {out / 'correlation.png'} and {out / 'correlation.md'}")
     return 0
 
+
+main = entry_point(build_parser, _main, "correlation.py")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -19,24 +19,21 @@ from ..evaluation.rollout import SETTINGS, RolloutConfig
 from ..evaluation.seeds import SPLITS
 from ..models import MODELS
 from ..planning import PLANNERS
-from ..reports import command_line
 from .common import (
     HelpFormatter,
     add_planner_arguments,
     add_threads_argument,
     comma_list,
+    entry_point,
     make_parser,
     planner_options,
     positive_int,
-    run,
     set_threads,
 )
 
-PROG = "evaluate.py"
-
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = make_parser(PROG, __doc__)
+    parser = make_parser(__doc__)
     sub = parser.add_subparsers(dest="mode", required=True, metavar="MODE")
     d = RolloutConfig()
 
@@ -118,12 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    command = command_line(f"python scripts/{PROG}", argv)
-    handler = {"rollout": _rollout, "summarize": _summarize, "sweep": _sweep,
-               "prediction": _prediction}[args.mode]  # fmt: skip
-    return run(f"{PROG} {args.mode}", lambda: handler(args, command))
+def _dispatch(args, command: str) -> int:
+    handlers = {"rollout": _rollout, "summarize": _summarize, "sweep": _sweep,
+                "prediction": _prediction}  # fmt: skip
+    return handlers[args.mode](args, command)
 
 
 def _rollout(args, command: str) -> int:
@@ -237,6 +232,8 @@ def _prediction(args, command: str) -> int:
     print(body)
     return 0
 
+
+main = entry_point(build_parser, _dispatch, "evaluate.py")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -14,14 +14,12 @@ import sys
 
 from ..data.generate import PushConfig
 from ..sim.env import DEFAULT_SIZES, EnvConfig
-from .common import make_parser, positive_int, run
-
-PROG = "generate_data.py"
+from .common import entry_point, make_parser, positive_int
 
 
 def build_parser():
     e, p_ = EnvConfig(), PushConfig()
-    p = make_parser(PROG, __doc__)
+    p = make_parser(__doc__)
     p.add_argument("--out", required=True, help="output .h5 path")
     p.add_argument(
         "--transitions", type=positive_int, required=True, help="at least this many rows"
@@ -43,12 +41,7 @@ def build_parser():
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run(PROG, lambda: _main(args))
-
-
-def _main(args) -> int:
+def _main(args, command: str) -> int:
     from ..data.generate import generate_dataset
 
     env_cfg = EnvConfig(
@@ -71,6 +64,8 @@ def _main(args) -> int:
     print(json.dumps(stats, indent=1), flush=True)
     return 0
 
+
+main = entry_point(build_parser, _main, "generate_data.py")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -21,18 +21,16 @@ from .common import (
     add_planner_arguments,
     add_threads_argument,
     cpu_count,
+    entry_point,
     make_parser,
     planner_options,
     positive_int,
-    run,
     set_threads,
 )
 
-PROG = "plan.py"
-
 
 def build_parser():
-    p = make_parser(PROG, __doc__)
+    p = make_parser(__doc__)
     p.add_argument("--task", choices=TASKS, default="gather", help="what to do with the pile")
     p.add_argument("--obstacles", action="store_true", help="a cylinder between pile and goal")
     p.add_argument("--planner", choices=PLANNERS, default="opt", help="rs | opt | curve")
@@ -68,12 +66,7 @@ def build_parser():
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run(PROG, lambda: _main(args))
-
-
-def _main(args) -> int:
+def _main(args, command: str) -> int:
     import numpy as np
 
     from ..atomic_io import atomic_write_json
@@ -105,7 +98,12 @@ def _main(args) -> int:
     out = Path(args.out)
     atomic_write_json(
         out / "config.json",
-        {"args": vars(args), "planner": asdict(cfg), "env": env.config.to_dict()},
+        {
+            "command": command,
+            "args": vars(args),
+            "planner": asdict(cfg),
+            "env": env.config.to_dict(),
+        },
     )
     episodes = []
     try:
@@ -144,6 +142,8 @@ def _main(args) -> int:
     print(f"wrote {out / 'episodes.json'}")
     return 0
 
+
+main = entry_point(build_parser, _main, "plan.py")
 
 if __name__ == "__main__":
     sys.exit(main())

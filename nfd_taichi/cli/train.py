@@ -16,16 +16,13 @@ import sys
 from dataclasses import asdict
 
 from ..models.nfd import HEADS, ModelConfig
-from ..reports import command_line
 from ..training.loop import TrainConfig
-from .common import add_threads_argument, make_parser, positive_int, run, set_threads
-
-PROG = "train.py"
+from .common import add_threads_argument, entry_point, make_parser, positive_int, set_threads
 
 
 def build_parser():
     t, m = TrainConfig(), ModelConfig()
-    p = make_parser(PROG, __doc__)
+    p = make_parser(__doc__)
     p.add_argument("--data", required=True, help="HDF5 transition dataset")
     p.add_argument("--out", required=True, help="run folder for checkpoints")
     p.add_argument("--epochs", type=positive_int, default=t.epochs, help="epochs")
@@ -46,11 +43,6 @@ def build_parser():
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_threads_argument(p, None)
     return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run(PROG, lambda: _main(args, command_line(f"python scripts/{PROG}", argv)))
 
 
 def _main(args, command: str) -> int:
@@ -86,6 +78,8 @@ def _main(args, command: str) -> int:
         print(f"exported {args.out}/best.pt -> {args.export}")
     return 0
 
+
+main = entry_point(build_parser, _main, "train.py")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,6 +1,6 @@
 """Build the pybullet bodies of a pile scene: table, objects, pusher, obstacles, goal markers.
 
-Facts behind the choices (measured, see shared/design.md): a thick box table rather than a
+Facts behind the choices (measured; ``docs/design.md``): a thick box table rather than a
 plane (cubes sink into planes), all objects of a pile in one batched ``createMultiBody`` with
 maximal coordinates, and a 1 kg floating pusher held by a fixed constraint that the caller
 moves with ``changeConstraint`` every step (a teleported mass-0 body lets cubes through).
