@@ -197,8 +197,12 @@ def _sweep(args, command: str) -> int:
     model = load_model(args.checkpoint)
     for p in model.parameters():
         p.requires_grad_(False)
+
+    def show(r: dict) -> None:
+        print(f"{r['key']}: normalized cost {r['normalized_cost']:.4f}", flush=True)
+
     run_sample_sweep(model, counts, list(args.planners), args.trials, args.split, args.iters,
-                     args.out, command)  # fmt: skip
+                     args.out, command, on_record=show)  # fmt: skip
     print((Path(args.out) / "report.md").read_text())
     return 0
 

@@ -3,6 +3,7 @@ count (refine = samples / 8), paired over the same scenes."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ def run_sample_sweep(
     iters: int,
     out: str | Path,
     command: str,
+    on_record: Callable[[dict], None] | None = None,
 ) -> list[dict]:
     """Run every missing (trial, planner, count) into ``OUT/sweep.jsonl`` and write
     ``OUT/report.{md,json}``; returns all records."""

@@ -129,11 +129,8 @@ class PileEnv:
         options = dict(options or {})
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        self.goals = [dict(g) for g in options.get("goals", cfg.goals)]
+        self.goals = [scene_spec.check_goal(g, self.grid) for g in options.get("goals", cfg.goals)]
         self.obstacles = [dict(o) for o in options.get("obstacles", cfg.obstacles)]
-        for g in self.goals:
-            if len(g.get("center", ())) != 2 or len(g.get("half_size", ())) != 2:
-                raise ValueError(f"a goal needs 'center' (x, y) and 'half_size' (hx, hy): {g}")
         c = self.client
         scene.configure_world(c, cfg.time_step, cfg.solver_iterations)
         table = scene.add_table(c, cfg.friction)
