@@ -24,7 +24,8 @@ _ROOT = Path(__file__).resolve().parents[1]
 
 
 def git_commit(root: Path = _ROOT) -> str:
-    """The checkout's commit, with ``+dirty`` for uncommitted changes; ``unknown`` outside git."""
+    """The checkout's commit, with ``+dirty`` for uncommitted changes outside ``docs/``;
+    ``unknown`` outside git."""
     try:
         head = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
@@ -33,7 +34,18 @@ def git_commit(root: Path = _ROOT) -> str:
             check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            # reports and figures under docs/ are outputs, not code
+            [
+                "git",
+                "-C",
+                str(root),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                ".",
+                ":(exclude)docs",
+            ],  # fmt: skip
             capture_output=True,
             text=True,
             check=True,
