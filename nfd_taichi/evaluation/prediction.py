@@ -116,6 +116,9 @@ def evaluate_checkpoint(model, dataset, val_fraction: float = 0.1, seed: int = 0
     val = load_transitions(dataset, rows)
     res = evaluate_model(model, dataset, rows, val)
     res["identity"] = identity_baseline(dataset, rows, val)
+    if hasattr(model, "flops_per_prediction"):
+        res["params"] = int(model.num_parameters())
+        res["flops_per_prediction"] = int(model.flops_per_prediction())
     res["held_out"] = {
         "transitions": len(rows),
         "episodes": int(len(np.unique(val.episode))),

@@ -1,0 +1,23 @@
+"""The README's tour runs as written (real pybullet scene, shipped model)."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from nfd_taichi.models import DEFAULT_CHECKPOINT
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="needs the shipped checkpoint")
+def test_tour_runs_and_its_push_lowers_the_cost():
+    (code,) = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert tuple(scope["r"].shape) == (1, 64, 64)
+    assert tuple(scope["plan"].waypoints.shape) in ((17, 3), (6, 3))  # a long or a short push
+    gather_cost, s0, s_pred, goal = (scope[k] for k in ("gather_cost", "s0", "s_pred", "G"))
+    assert float(gather_cost(s_pred, goal)) < float(gather_cost(s0, goal))  # predicted progress
+    assert scope["info"]["normalized_cost"] < 1.0  # and real progress in pybullet
+    scope["env"].close()
