@@ -49,7 +49,13 @@ def _main(args, command: str) -> int:
             f"## {name}\n\n{markdown_table(['measure', 'value'], _flatten(res))}\n"
             for name, res in results.items()
         )
-        write_report(args.out, "Benchmarks", body, {"results": results}, provenance(command))
+        write_report(
+            args.out,
+            "Benchmarks",
+            body,
+            {"args": vars(args), "results": results},
+            provenance(command),
+        )
         print(f"wrote {args.out}.md and {args.out}.json")
     else:
         print(json.dumps(results, indent=1))

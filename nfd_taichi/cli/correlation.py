@@ -73,6 +73,7 @@ def _main(args, command: str) -> int:
     table = correlation_table(curves, fits)
     print(table)
     data_record = {
+        "args": vars(args),
         "data": os.fspath(data),
         "transitions": len(dataset),
         "checkpoint": checkpoint and os.path.relpath(checkpoint),

@@ -18,7 +18,7 @@ from pathlib import Path
 from ..evaluation.rollout import SETTINGS, RolloutConfig
 from ..evaluation.seeds import SPLITS
 from ..models import MODELS
-from ..planning import PLANNERS
+from ..planning import PLANNERS, PlannerConfig
 from .common import (
     HelpFormatter,
     add_planner_arguments,
@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--planners", type=comma_list(PLANNERS), default=("opt",), help="planners")
     w.add_argument("--trials", type=positive_int, default=4, help="trials (scenes)")
     w.add_argument("--split", choices=sorted(SPLITS), default="dev", help="scene seeds")
-    w.add_argument("--iters", type=int, default=6, help="Adam steps")
+    w.add_argument("--iters", type=int, default=PlannerConfig.iters, help="Adam steps")
     w.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     w.add_argument("--out", required=True, help="folder of sweep.jsonl and the report")
     add_threads_argument(w, 1)

@@ -15,6 +15,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from ..planning import PlannerConfig
 from ..scene import GOAL_HALF_SIZE, TASKS
 from .common import (
     PLANNERS,
@@ -33,7 +34,9 @@ def build_parser():
     p = make_parser(__doc__)
     p.add_argument("--task", choices=TASKS, default="gather", help="what to do with the pile")
     p.add_argument("--obstacles", action="store_true", help="a cylinder between pile and goal")
-    p.add_argument("--planner", choices=PLANNERS, default="opt", help="rs | opt | curve")
+    p.add_argument(
+        "--planner", choices=PLANNERS, default=PlannerConfig.planner, help="rs | opt | curve"
+    )
     add_planner_arguments(p)
     p.add_argument(
         "--episodes", type=positive_int, default=1, help="episodes (seeds seed, seed+1, ...)"

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..atomic_io import atomic_write_json
 from ..planning import Task, config_for_model, plan_push
 from ..reports import provenance, write_report
 from ..scene import sample_scene
@@ -36,6 +37,8 @@ def run_sample_sweep(
         raise ValueError(f"sample counts must be positive integers, got {counts}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    settings = {"counts": counts, "planners": planners, "trials": trials, "split": split}
+    atomic_write_json(out / "config.json", {"command": command, **settings, "iters": iters})
     path = out / "sweep.jsonl"
     records = read_records(path)
     done = {r["key"] for r in records}
