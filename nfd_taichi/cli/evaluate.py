@@ -12,6 +12,7 @@ Rollouts and sweeps resume: a rerun skips the trials already in OUT.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 from pathlib import Path
 
@@ -122,7 +123,7 @@ def _dispatch(args, command: str) -> int:
 
 
 def _rollout(args, command: str) -> int:
-    from ..evaluation.rollout import parse_weights, run_rollouts, trial_line
+    from ..evaluation.rollout import parse_weights, run_rollouts
     from ..models import load_model
 
     config = RolloutConfig(
@@ -148,9 +149,19 @@ def _rollout(args, command: str) -> int:
     return 0
 
 
+def trial_line(rec: dict) -> str:
+    """One progress line for a finished trial."""
+    last = rec["pushes"][-1]
+    median = statistics.median(p["planning_time"] for p in rec["pushes"])
+    return (
+        f"{rec['key']}: normalized cost {last['normalized_cost']:.4f} success "
+        f"{last['success']:.3f} median plan {median:.2f} s"
+    )
+
+
 def _summarize(args, command: str) -> int:
     from ..evaluation.render import paired_table
-    from ..evaluation.rollout import write_rollout_report
+    from ..evaluation.report import seeds_of, write_rollout_report
     from ..evaluation.store import read_records
     from ..evaluation.summary import paired_comparison
     from ..reports import provenance, write_report
@@ -169,8 +180,6 @@ def _summarize(args, command: str) -> int:
     write_rollout_report(args.report, records, command)
     print(Path(args.report).with_suffix(".md").read_text())
     if base is not None:
-        from ..evaluation.rollout import seeds_of
-
         rows = paired_comparison(records, base)
         if not rows:
             raise ValueError("--paired: no trial of the base folders matches these trials")

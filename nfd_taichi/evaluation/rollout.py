@@ -13,16 +13,13 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-import numpy as np
-
 from ..atomic_io import atomic_write_json
 from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model
-from ..reports import git_commit, provenance, write_report
+from ..reports import git_commit
 from . import seeds
 from .episode import env_for_model, run_episode
-from .render import rollout_table
+from .report import write_rollout_report
 from .store import append_record, read_records
-from .summary import summarize
 
 # setting -> (task, with an obstacle); split/spread run the ``other_planners``
 SETTINGS = {
@@ -130,28 +127,6 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
     return label
 
 
-def seeds_of(records: list[dict]) -> dict:
-    """The seed record of a report over ``records`` (every split and trial range in them)."""
-    parts = []
-    for split in sorted({r.get("split", "dev") for r in records}):
-        trials = sorted({r["trial"] for r in records if r.get("split", "dev") == split})
-        parts.append(seeds.describe(split, trials[0], trials[-1] + 1))
-    return {"splits": parts, "description": "; ".join(p["description"] for p in parts)}
-
-
-def write_rollout_report(stem: str | Path, records: list[dict], command: str) -> list[dict]:
-    """Summarize ``records`` into the report ``STEM.{md,json}``; returns the summary rows."""
-    rows = summarize(records)
-    commits = sorted({r.get("commit", "unknown") for r in records})
-    body = rollout_table(rows) + (
-        "\nMeans over trials of the last push; ± is the standard error of the mean. Trials "
-        f"from commit(s) {', '.join(commits)}.\n"
-    )
-    prov = provenance(command, seeds_of(records))
-    write_report(stem, "Closed-loop rollout evaluation", body, {"rows": rows}, prov)
-    return rows
-
-
 def run_rollouts(
     config: RolloutConfig,
     model,
@@ -199,13 +174,3 @@ def run_rollouts(
     finally:
         env.close()
     return records
-
-
-def trial_line(rec: dict) -> str:
-    """One progress line for a finished trial."""
-    last = rec["pushes"][-1]
-    median = np.median([p["planning_time"] for p in rec["pushes"]])
-    return (
-        f"{rec['key']}: normalized cost {last['normalized_cost']:.4f} success "
-        f"{last['success']:.3f} median plan {median:.2f} s"
-    )
