@@ -121,3 +121,21 @@ def test_public_imports_and_default_grid():
     torch.testing.assert_close(gather_cost(s, goal), gather_cost(s, goal, Grid()))
     torch.testing.assert_close(spread_cost(s), spread_cost(s, Grid()))
     assert not torch.equal(gather_cost(s, goal), gather_cost(s, goal, alpha2=0.0))
+
+
+def test_plan_split_replays_the_evaluation_trial(tmp_path):
+    """plan.py --split dev --seed K plans exactly what trial K of a dev rollout planned."""
+    import json
+
+    from nfd_taichi.cli import evaluate, plan
+
+    small = ["--samples", "4", "--refine", "1", "--iters", "1", "--pushes", "1"]
+    small += ["--num-objects", "6", "--short-points", "0"]
+    assert plan.main([*small, "--split", "dev", "--seed", "1", "--out", str(tmp_path / "p")]) == 0
+    (episode,) = json.loads((tmp_path / "p" / "episodes.json").read_text())["episodes"]
+    argv = ["rollout", "--split", "dev", "--trials", "2", "--first-trial", "1", "--settings"]
+    argv += ["gather", "--planners", "opt", *small, "--out", str(tmp_path / "r")]
+    assert evaluate.main(argv) == 0
+    (trial,) = [json.loads(line) for line in (tmp_path / "r" / "trials.jsonl").open()]
+    assert episode["seed"] == trial["seed"] == 1001
+    assert episode["pushes"][0]["waypoints"] == trial["pushes"][0]["waypoints"]

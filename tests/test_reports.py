@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from nfd_taichi.evaluation import seeds
 from nfd_taichi.reports import markdown_table, provenance, write_report
@@ -37,3 +38,40 @@ def test_seed_splits_never_overlap():
         seeds.scene_seed("test", seeds.SPLIT_SIZE)
     with pytest.raises(ValueError, match="unknown seed split"):
         seeds.scene_seed("train", 0)
+
+
+def test_standard_error_of_a_hand_worked_example():
+    from nfd_taichi.evaluation.summary import mean_and_se
+
+    # successes 1, 0, 1, 1: mean 0.75, sample variance (3 · 0.0625 + 0.5625) / 3 = 0.25, so
+    # sample std 0.5 and standard error 0.5 / sqrt(4)
+    mean, se = mean_and_se([1.0, 0.0, 1.0, 1.0])
+    assert mean == 0.75 and se == pytest.approx(0.25, abs=1e-12)
+    assert mean_and_se([0.5])[1] != mean_and_se([0.5])[1]  # one trial: NaN, no spread
+
+
+def test_scene_options_reach_the_env_and_the_model_render():
+    from nfd_taichi.evaluation.rollout import RolloutConfig, scene_label, scene_model_and_env
+    from nfd_taichi.models import load_model
+
+    model = load_model()
+    scene = {"objects": "octahedra", "num_objects": 7, "pusher_length": 0.075}
+    m, env = scene_model_and_env(model, scene)
+    try:
+        assert (env.config.objects, env.config.num_objects) == ("octahedra", 7)
+        assert env.config.pusher_length == m.pusher_length == 0.075
+        assert model.pusher_length == 0.05  # the shared model is left as it was
+        assert (
+            m.render(torch.tensor([[0.5, 0.0, 0.0]])).sum()
+            > model.render(torch.tensor([[0.5, 0.0, 0.0]])).sum()
+        )  # the longer blade covers more pixels
+        obs, info = env.reset(seed=3)
+        assert info["object_poses"].shape == (7, 3)
+    finally:
+        env.close()
+    assert scene_label(scene) == "num_objects=7,objects=octahedra,pusher_length=0.075"
+    assert scene_label({"num_objects": 50}) == ""  # the training scene has no label
+    with pytest.raises(ValueError, match="unknown scene options"):
+        RolloutConfig(scene={"gravity": 1.0})
+    with pytest.raises(ValueError, match="objects"):
+        RolloutConfig(scene={"objects": "spheres"})

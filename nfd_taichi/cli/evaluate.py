@@ -16,10 +16,11 @@ import statistics
 import sys
 from pathlib import Path
 
-from ..evaluation.rollout import SETTINGS, RolloutConfig
+from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, RolloutConfig
 from ..evaluation.seeds import SPLITS
 from ..models import MODELS
 from ..planning import PLANNERS, PlannerConfig
+from ..sim.env import DEFAULT_SIZES, EnvConfig
 from .common import (
     HelpFormatter,
     add_planner_arguments,
@@ -57,7 +58,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--first-trial", type=int, default=d.first_trial,
                    help="start at this trial (split one evaluation over processes)")  # fmt: skip
     r.add_argument("--pushes", type=positive_int, default=d.pushes, help="pushes a trial")
-    r.add_argument("--num-objects", type=positive_int, default=d.num_objects, help="objects")
+    e = EnvConfig()
+    g = r.add_argument_group("scene (zero-shot changes to the training scene)")
+    g.add_argument(
+        "--objects", choices=sorted(DEFAULT_SIZES), default=e.objects, help="object kind"
+    )
+    g.add_argument("--num-objects", type=positive_int, default=e.num_objects, help="objects")
+    g.add_argument("--object-size", type=float, help="object size, m (None: the kind's default)")
+    g.add_argument("--pusher-length", type=float, default=e.pusher_length,
+                   help="blade length, m (the model renders the same blade)")  # fmt: skip
+    g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")
+    g.add_argument("--friction", type=float, default=e.friction, help="lateral friction")
+    g.add_argument("--preset", choices=sorted(PRESETS),
+                   help="run each scene of a preset instead: " + "; ".join(
+                       f"{k}: {', '.join(v)}" for k, v in PRESETS.items()))  # fmt: skip
     add_planner_arguments(r)
     r.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
                    help="override a planning cost weight (repeatable), e.g. alpha3=5")  # fmt: skip
@@ -126,25 +140,35 @@ def _rollout(args, command: str) -> int:
     from ..evaluation.rollout import parse_weights, run_rollouts
     from ..models import load_model
 
-    config = RolloutConfig(
-        settings=args.settings,
-        planners=args.planners,
-        other_planners=args.other_planners,
-        split=args.split,
-        trials=args.trials,
-        first_trial=args.first_trial,
-        pushes=args.pushes,
-        num_objects=args.num_objects,
-        weights=parse_weights(args.weight),
-        planner=planner_options(args),
-    )
+    base = EnvConfig()
+    given = {k: getattr(args, k) for k in SCENE_OPTIONS if getattr(args, k) is not None}
+    scene = {k: v for k, v in given.items() if v != getattr(base, k)}
+    scenes = list(PRESETS[args.preset].values()) if args.preset else [scene]
+    if args.preset and scene:
+        raise ValueError(f"--preset {args.preset} sets the scene; drop {sorted(scene)}")
+    configs = [
+        RolloutConfig(
+            settings=args.settings,
+            planners=args.planners,
+            other_planners=args.other_planners,
+            split=args.split,
+            trials=args.trials,
+            first_trial=args.first_trial,
+            pushes=args.pushes,
+            weights=parse_weights(args.weight),
+            planner=planner_options(args),
+            scene=sc,
+        )
+        for sc in scenes
+    ]  # every configuration is checked before anything runs
     set_threads(args.threads)
     model = load_model(args.checkpoint)
     for p in model.parameters():
         p.requires_grad_(False)
-    run_rollouts(
-        config, model, args.out, command, on_trial=lambda r: print(trial_line(r), flush=True)
-    )
+    for config in configs:
+        run_rollouts(
+            config, model, args.out, command, on_trial=lambda r: print(trial_line(r), flush=True)
+        )
     print((Path(args.out) / "report.md").read_text())
     return 0
 

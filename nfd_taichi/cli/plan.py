@@ -12,9 +12,10 @@ metres, final object poses).
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
+from ..evaluation.seeds import SPLITS, scene_seed
 from ..planning import PlannerConfig
 from ..scene import GOAL_HALF_SIZE, TASKS
 from .common import (
@@ -44,6 +45,11 @@ def build_parser():
     p.add_argument("--pushes", type=positive_int, default=10, help="pushes per episode")
     p.add_argument(
         "--seed", type=int, default=0, help="scene and planner seed of the first episode"
+    )
+    p.add_argument(
+        "--split",
+        choices=sorted(SPLITS),
+        help="episode k is trial seed+k of this seed split (an evaluation's scene and planner seeds)",
     )
     p.add_argument(
         "--objects", choices=("cubes", "octahedra", "disk"), default="cubes", help="object kind"
@@ -111,9 +117,14 @@ def _main(args, command: str) -> int:
     episodes = []
     try:
         for e in range(args.episodes):
-            seed = args.seed + e
+            seed, plan_cfg = args.seed + e, cfg
+            if args.split:  # as trial seed+e of an evaluation: its scene and planner seeds
+                seed, plan_cfg = (
+                    scene_seed(args.split, args.seed + e),
+                    replace(cfg, seed=args.seed + e),
+                )
             rec = run_episode(
-                env, model, args.task, cfg, seed, args.pushes, args.obstacles,
+                env, model, args.task, plan_cfg, seed, args.pushes, args.obstacles,
                 keep_frames=True, goals=goals,
             )  # fmt: skip
             print(f"episode {e} (seed {seed}, {args.task}, {args.planner}):", flush=True)

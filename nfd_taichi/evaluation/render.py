@@ -18,6 +18,7 @@ def rollout_table(rows: list[dict]) -> str:
     headers = [
         "split",
         "setting",
+        "scene",
         "planner",
         "budget (samples/refined/iters)",
         "trials",
@@ -29,10 +30,9 @@ def rollout_table(rows: list[dict]) -> str:
     ]
     body = []
     for r in rows:
-        paper = (
-            f"{r['paper_cost']:.4f} / {r['paper_success']:.3f}"
-            if r["paper_cost"] is not None
-            else "–"
+        paper = " / ".join(
+            "–" if v is None else f"{v:.{d}f}"
+            for v, d in ((r["paper_cost"], 4), (r["paper_success"], 3))
         )
         left = r.get("leftover_objects")
         left = f"{left['outside']} ({left['near_goal']}, {left['near_side']})" if left else "–"
@@ -44,6 +44,7 @@ def rollout_table(rows: list[dict]) -> str:
             [
                 r["split"],
                 r["setting"],
+                r.get("scene") or "training",
                 r["planner"],
                 r["budget"],
                 r["trials"],
@@ -62,6 +63,7 @@ def paired_table(rows: list[dict]) -> str:
     headers = [
         "split",
         "setting",
+        "scene",
         "planner",
         "budget",
         "trials",
@@ -80,6 +82,7 @@ def paired_table(rows: list[dict]) -> str:
             [
                 r["split"],
                 r["setting"],
+                r.get("scene") or "training",
                 r["planner"],
                 r["budget"],
                 r["trials"],

@@ -9,6 +9,7 @@ rewritten after every trial.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -16,10 +17,32 @@ from pathlib import Path
 from ..atomic_io import atomic_write_json
 from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model
 from ..reports import git_commit
+from ..sim.env import EnvConfig
 from . import seeds
 from .episode import env_for_model, run_episode
 from .report import write_rollout_report
 from .store import append_record, read_records
+
+# the EnvConfig fields a rollout may change: objects, pusher and physics
+SCENE_OPTIONS = ("objects", "num_objects", "object_size", "pusher_length", "mass", "friction")
+# zero-shot scenes of the paper's Table 5 and beyond it: name -> EnvConfig overrides
+PRESETS = {
+    "generalization": {
+        "50 cubes (training)": {},
+        "200 octahedra": {"objects": "octahedra", "num_objects": 200},
+        "1 disk": {"objects": "disk", "num_objects": 1},
+        "pusher x1.5": {"pusher_length": 0.075},
+        "pusher x0.8": {"pusher_length": 0.04},
+    },
+    "physics": {
+        "friction 0.2": {"friction": 0.2},
+        "friction 1.0": {"friction": 1.0},
+        "mass x0.1": {"mass": 0.001},
+        "mass x10": {"mass": 0.1},
+        "25 cubes": {"num_objects": 25},
+        "100 cubes": {"num_objects": 100},
+    },
+}
 
 # setting -> (task, with an obstacle); split/spread run the ``other_planners``
 SETTINGS = {
@@ -41,9 +64,9 @@ class RolloutConfig:
     trials: int = 20
     first_trial: int = 0
     pushes: int = 10
-    num_objects: int = 50
     weights: Weights = field(default_factory=Weights)
     planner: dict = field(default_factory=dict)
+    scene: dict = field(default_factory=dict)  # EnvConfig overrides (objects, pusher, physics)
 
     def __post_init__(self) -> None:
         bad = [s for s in self.settings if s not in SETTINGS]
@@ -54,8 +77,8 @@ class RolloutConfig:
             raise ValueError(f"unknown planners {bad}: choose from {list(PLANNERS)}")
         if self.split not in seeds.SPLITS:
             raise ValueError(f"split {self.split!r}: choose from {sorted(seeds.SPLITS)}")
-        if self.trials < 1 or self.pushes < 1 or self.num_objects < 1:
-            raise ValueError("trials, pushes and num_objects must be at least 1")
+        if self.trials < 1 or self.pushes < 1:
+            raise ValueError("trials and pushes must be at least 1")
         if not 0 <= self.first_trial < self.trials:
             raise ValueError(f"first_trial {self.first_trial} outside [0, trials={self.trials})")
         seeds.scene_seed(self.split, self.trials - 1)  # the split holds this many trials
@@ -64,6 +87,10 @@ class RolloutConfig:
         if unknown:
             raise ValueError(f"unknown planner options {unknown}: choose from {sorted(names)}")
         PlannerConfig(**self.planner)  # the options themselves are valid
+        unknown = sorted(set(self.scene) - set(SCENE_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown scene options {unknown}: choose from {list(SCENE_OPTIONS)}")
+        EnvConfig(**self.scene)  # the scene itself is valid
 
     def planners_for(self, setting: str) -> tuple[str, ...]:
         return self.planners if SETTINGS[setting][0] == "gather" else self.other_planners
@@ -100,14 +127,32 @@ def parse_weights(items: list[str]) -> Weights:
     return out
 
 
-def run_key(split: str, setting: str, planner: str, cfg: PlannerConfig, trial: int, weights=None):
+def scene_label(scene: dict) -> str:
+    """The scene options that differ from ``EnvConfig``'s defaults, ``name=value,...`` ('' if none)."""
+    base = EnvConfig()
+    changed = {k: v for k, v in sorted(scene.items()) if getattr(base, k) != v}
+    return ",".join(
+        f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in changed.items()
+    )
+
+
+def run_key(
+    split: str,
+    setting: str,
+    planner: str,
+    cfg: PlannerConfig,
+    trial: int,
+    weights=None,
+    scene: dict | None = None,
+) -> str:
     """The identity of one trial in the store: split, setting, planner, budget, push shape,
-    changed weights and trial number."""
+    changed weights, changed scene options and trial number."""
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
     budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}p{cfg.num_points}"
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
-    return f"{split}/{setting}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
+    where = f"[{label}]" if (label := scene_label(scene or {})) else ""
+    return f"{split}/{setting}{where}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
 
 
 def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
@@ -127,6 +172,15 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
     return label
 
 
+def scene_model_and_env(model, scene: dict):
+    """The env of ``scene`` (``EnvConfig`` overrides) on the model's grid, and the model
+    rendering the blade that env pushes with (a shallow copy when the length changes)."""
+    if "pusher_length" in scene:  # a longer blade is a different input, not a different model
+        model = copy.copy(model)
+        model.pusher_length = float(scene["pusher_length"])
+    return model, env_for_model(model, **{k: v for k, v in scene.items() if k != "pusher_length"})
+
+
 def run_rollouts(
     config: RolloutConfig,
     model,
@@ -143,7 +197,7 @@ def run_rollouts(
     records = read_records(store)
     done = {r["key"] for r in records}
     commit = git_commit()
-    env = env_for_model(model, num_objects=config.num_objects)
+    model, env = scene_model_and_env(model, config.scene)
     try:
         for trial in range(config.first_trial, config.trials):
             seed = seeds.scene_seed(config.split, trial)
@@ -151,7 +205,9 @@ def run_rollouts(
                 kind, obstacle = SETTINGS[setting]
                 for planner in config.planners_for(setting):
                     cfg = config_for_model(model, planner=planner, **config.planner, seed=trial)
-                    key = run_key(config.split, setting, planner, cfg, trial, config.weights)
+                    key = run_key(
+                        config.split, setting, planner, cfg, trial, config.weights, config.scene
+                    )
                     if key in done:
                         continue
                     rec = run_episode(
@@ -164,6 +220,8 @@ def run_rollouts(
                         planner_name=planner,
                         budget=budget_label(planner, cfg, config.weights),
                         trial=trial,
+                        scene_options=dict(config.scene),
+                        scene_label=scene_label(config.scene),
                         commit=commit,
                     )
                     append_record(store, rec)

@@ -15,6 +15,22 @@ PAPER = {
     ("gather+obstacle", "curve"): (0.1318, 0.838),
     ("gather+obstacle", "opt"): (0.3820, 0.455),  # the paper's "Linear" row
 }
+# the paper's Table 5: NFD-Curve gather cost, zero-shot, by scene label (``scene_label``)
+PAPER_ZERO_SHOT = {
+    "num_objects=200,objects=octahedra": 0.0905,
+    "num_objects=1,objects=disk": 0.0003,
+    "pusher_length=0.075": 0.0156,
+    "pusher_length=0.04": 0.1179,
+}
+
+
+def paper_numbers(setting: str, planner: str, scene: str) -> tuple[float | None, float | None]:
+    """The paper's (cost, success) for a row, where it reports one."""
+    if not scene:
+        return PAPER.get((setting, planner), (None, None))
+    if (setting, planner) == ("gather", "curve") and scene in PAPER_ZERO_SHOT:
+        return PAPER_ZERO_SHOT[scene], None
+    return None, None
 
 
 def mean_and_se(values) -> tuple[float, float]:
@@ -32,7 +48,8 @@ def record_leftovers(record: dict) -> dict[str, int]:
 
 
 def _group(r: dict) -> tuple:
-    return (r.get("split", "dev"), r["setting"], r["planner_name"], r["budget"])
+    return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
+            r["budget"])  # fmt: skip
 
 
 def summarize(records: list[dict]) -> list[dict]:
@@ -42,10 +59,10 @@ def summarize(records: list[dict]) -> list[dict]:
     for r in records:
         groups.setdefault(_group(r), []).append(r)
     rows = []
-    for (split, setting, planner, budget), rs in sorted(groups.items()):
+    for (split, setting, scene, planner, budget), rs in sorted(groups.items()):
         last = [r["pushes"][-1] for r in rs]
         times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
-        paper = PAPER.get((setting, planner))
+        paper_cost, paper_success = paper_numbers(setting, planner, scene)
         left = [record_leftovers(r) for r in rs if r["goals"]]
         shortest = min(len(r["pushes"]) for r in rs)  # by-push means over pushes all trials have
         cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
@@ -54,6 +71,7 @@ def summarize(records: list[dict]) -> list[dict]:
             {
                 "split": split,
                 "setting": setting,
+                "scene": scene,
                 "planner": planner,
                 "budget": budget,
                 "trials": len(rs),
@@ -70,8 +88,8 @@ def summarize(records: list[dict]) -> list[dict]:
                 "share_of_pushes_over_10s": float(np.mean(times > 10.0)),
                 "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
                 "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
-                "paper_cost": paper[0] if paper else None,
-                "paper_success": paper[1] if paper else None,
+                "paper_cost": paper_cost,
+                "paper_success": paper_success,
             }
         )
     return rows
@@ -79,18 +97,21 @@ def summarize(records: list[dict]) -> list[dict]:
 
 def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
-    setting, planner and trial number (any budget), over the trials both have — the mean of
+    setting, scene, planner and trial number (any budget), over the trials both have — the mean of
     each, the mean difference and its standard error, and the objects left outside."""
-    by_trial = {
-        (r.get("split", "dev"), r["setting"], r["planner_name"], r["trial"]): r for r in base
-    }
+
+    def trial_of(r: dict) -> tuple:
+        return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
+                r["trial"])  # fmt: skip
+
+    by_trial = {trial_of(r): r for r in base}
     groups: dict[tuple, list[tuple[dict, dict]]] = {}
     for r in records:
-        b = by_trial.get((r.get("split", "dev"), r["setting"], r["planner_name"], r["trial"]))
+        b = by_trial.get(trial_of(r))
         if b is not None:
             groups.setdefault(_group(r), []).append((r, b))
     rows = []
-    for (split, setting, planner, budget), pairs in sorted(groups.items()):
+    for (split, setting, scene, planner, budget), pairs in sorted(groups.items()):
         after = np.array([r["pushes"][-1]["success"] for r, _ in pairs])
         before = np.array([b["pushes"][-1]["success"] for _, b in pairs])
         diff, se = mean_and_se(after - before)
@@ -102,6 +123,7 @@ def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
             {
                 "split": split,
                 "setting": setting,
+                "scene": scene,
                 "planner": planner,
                 "budget": budget,
                 "trials": len(pairs),
