@@ -2,6 +2,7 @@
 
     nfd-benchmark                                   # all sections
     nfd-benchmark --only kernels --out docs/results/benchmark_kernels
+    nfd-benchmark --only planner --out docs/results/benchmark_planner
 
 Each section lives in ``nfd_taichi.benchmarks.<name>`` and exposes ``run(quick) -> dict``;
 with --out the results are written as a report (STEM.md and STEM.json).
@@ -15,7 +16,7 @@ import sys
 
 from .common import entry_point, make_parser
 
-SECTIONS = ("kernels", "sim", "correlation")
+SECTIONS = ("kernels", "sim", "correlation", "planner")
 
 
 def build_parser():
