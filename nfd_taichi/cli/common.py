@@ -113,6 +113,17 @@ def set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
+def planning_model(checkpoint: str | None):
+    """``load_model(checkpoint)`` with its weights frozen: planners differentiate the poses
+    only."""
+    from ..models import load_model
+
+    model = load_model(checkpoint)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
 def cpu_count() -> int:
     return os.cpu_count() or 1
 

@@ -29,6 +29,7 @@ from .common import (
     entry_point,
     make_parser,
     planner_options,
+    planning_model,
     positive_int,
     set_threads,
 )
@@ -138,7 +139,6 @@ def _dispatch(args, command: str) -> int:
 
 def _rollout(args, command: str) -> int:
     from ..evaluation.rollout import parse_weights, run_rollouts
-    from ..models import load_model
 
     base = EnvConfig()
     given = {k: getattr(args, k) for k in SCENE_OPTIONS if getattr(args, k) is not None}
@@ -162,9 +162,7 @@ def _rollout(args, command: str) -> int:
         for sc in scenes
     ]  # every configuration is checked before anything runs
     set_threads(args.threads)
-    model = load_model(args.checkpoint)
-    for p in model.parameters():
-        p.requires_grad_(False)
+    model = planning_model(args.checkpoint)
     for config in configs:
         run_rollouts(
             config, model, args.out, command, on_trial=lambda r: print(trial_line(r), flush=True)
@@ -210,7 +208,7 @@ def _summarize(args, command: str) -> int:
         stem = f"{args.report}_paired"
         body = paired_table(rows) + (
             "\nPer-trial difference in final success against the base folders' trial of the "
-            "same split, setting, planner and number; ± is its standard error.\n"
+            "same split, setting, scene, planner and number; ± is its standard error.\n"
         )
         write_report(stem, "Paired comparison", body, {"rows": rows},
                      provenance(command, seeds_of(records)))  # fmt: skip
@@ -220,16 +218,13 @@ def _summarize(args, command: str) -> int:
 
 def _sweep(args, command: str) -> int:
     from ..evaluation.sweep import run_sample_sweep
-    from ..models import load_model
 
     try:
         counts = [int(c) for c in args.samples.split(",") if c]
     except ValueError as e:
         raise ValueError(f"--samples {args.samples!r}: expected integers like 32,128") from e
     set_threads(args.threads)
-    model = load_model(args.checkpoint)
-    for p in model.parameters():
-        p.requires_grad_(False)
+    model = planning_model(args.checkpoint)
 
     def show(r: dict) -> None:
         print(f"{r['key']}: normalized cost {r['normalized_cost']:.4f}", flush=True)

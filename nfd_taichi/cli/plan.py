@@ -26,6 +26,7 @@ from .common import (
     entry_point,
     make_parser,
     planner_options,
+    planning_model,
     positive_int,
     set_threads,
 )
@@ -81,16 +82,13 @@ def _main(args, command: str) -> int:
     from ..atomic_io import atomic_write_json
     from ..evaluation.episode import env_for_model, run_episode
     from ..evaluation.media import save_episode_figure, save_episode_gif
-    from ..models import load_model
     from ..planning import Task, config_for_model
     from ..scene import check_goal
 
     set_threads(args.threads)
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
-    model = load_model(args.checkpoint)
+    model = planning_model(args.checkpoint)
     cfg = config_for_model(model, planner=args.planner, **planner_options(args), seed=args.seed)
-    for p in model.parameters():
-        p.requires_grad_(False)
     if args.pusher_length is not None:
         if not args.pusher_length > 0:
             raise ValueError(f"--pusher-length must be positive, got {args.pusher_length}")

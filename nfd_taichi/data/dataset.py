@@ -13,6 +13,7 @@ recorded end row, so a killed run loses at most the episode in flight.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
@@ -25,6 +26,17 @@ FIELD_CHUNK = 32  # rows per chunk of the [N, H, W] arrays (~0.5 MB raw at 64²)
 ROW_CHUNK = 1024
 ARRAY_NAMES = ("s_t", "s_t1", "x_t", "x_t1", "episode", "push", "step", "objects_t1")
 DONE_COLUMNS = ("episode", "end_row", "pushes_kept", "pushes_dropped")
+
+
+@contextlib.contextmanager
+def _removed_on_error(tmp: str):
+    """Delete the temp file ``tmp`` if the block writing it fails, then re-raise."""
+    try:
+        yield
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def _specs(n: int, k: int) -> dict[str, tuple[tuple[int, ...], type, int]]:
@@ -57,7 +69,7 @@ class TransitionWriter:
 
     def _create(self, meta: dict) -> None:
         tmp = self.path + ".tmp"
-        with h5py.File(tmp, "w", libver="latest") as f:
+        with _removed_on_error(tmp), h5py.File(tmp, "w", libver="latest") as f:
             f.attrs["meta"] = json.dumps(meta, sort_keys=True)
             for name, (shape, dtype, chunk) in self.specs.items():
                 big = len(shape) >= 2
@@ -100,7 +112,7 @@ class TransitionWriter:
                 )
             done = src["episodes_done"][...]
             end = int(done[-1, 1]) if len(done) else 0
-            with h5py.File(tmp, "w", libver="latest") as dst:
+            with _removed_on_error(tmp), h5py.File(tmp, "w", libver="latest") as dst:
                 for key, value in src.attrs.items():
                     dst.attrs[key] = value
                 for name in (*ARRAY_NAMES, "episodes_done"):
@@ -160,7 +172,8 @@ class TransitionWriter:
 class TransitionDataset:
     """Reads a transition file and checks it is whole (ValueError if truncated or corrupt).
 
-    Arrays load on first access (``ds.s_t``, ``ds["x_t"]``) and are cached."""
+    Arrays load on first access (``ds.s_t``, ``ds["x_t"]``) and are cached; one holding NaN
+    or inf raises ValueError then."""
 
     def __init__(self, path: str) -> None:
         self.path = path
@@ -207,9 +220,17 @@ class TransitionDataset:
         if name not in self._cache:
             try:
                 with h5py.File(self.path, "r") as f:
-                    self._cache[name] = f[name][...]
+                    a = f[name][...]
             except OSError as e:
                 raise ValueError(f"{self.path} is corrupt: cannot read {name}: {e}") from e
+            # a float64 sum is finite exactly when every float32 value is
+            if a.dtype.kind == "f" and not np.isfinite(a.sum(dtype=np.float64)):
+                bad = np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(1))
+                raise ValueError(
+                    f"{self.path} is corrupt: {name} has NaN or inf in {len(bad)} rows "
+                    f"(first {bad[:5].tolist()})"
+                )
+            self._cache[name] = a
         return self._cache[name]
 
     def __getattr__(self, name: str) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,11 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"checkpoint {path} does not exist")
     try:
         data = path.read_bytes()
+        if zipfile.is_zipfile(io.BytesIO(data)):
+            # torch.load does not check the zip's CRCs: a flipped byte would load as a weight
+            bad = zipfile.ZipFile(io.BytesIO(data)).testzip()
+            if bad is not None:
+                raise ValueError(f"checksum mismatch in {bad}")
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for damaged zips/pickles
         raise ValueError(f"checkpoint {path} is damaged or not a torch file: {e}") from e
