@@ -82,7 +82,7 @@ def test_rollout_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert main(["rollout", "--out", str(out), "--trials", "1001"]) == 2  # beyond the split
     assert not out.exists()
     assert main(["summarize", str(tmp_path / "empty"), "--report", str(tmp_path / "s")]) == 2
-    assert "no trials" in capsys.readouterr().err
+    assert "no trial records" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 

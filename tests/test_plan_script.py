@@ -192,8 +192,14 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert evaluate.main([*argv, "--first-trial", "2"]) == 2  # trials 2..1: none
     # the summary command rebuilds the same rows into a report elsewhere
     stem = tmp_path / "summary"
-    assert evaluate.main(["summarize", str(out), "--report", str(stem), "--paired", str(out)]) == 0
+    archive = tmp_path / "trials.jsonl.gz"
+    argv_summary = ["summarize", str(out), "--report", str(stem), "--paired", str(out)]
+    assert evaluate.main([*argv_summary, "--archive", str(archive)]) == 0
     assert json.loads(stem.with_suffix(".json").read_text())["rows"] == rows
+    assert read_records(archive) == read_records(out / "trials.jsonl")  # the archive reads back
+    again = tmp_path / "again"
+    assert evaluate.main(["summarize", str(archive), "--report", str(again)]) == 0
+    assert json.loads(again.with_suffix(".json").read_text())["rows"] == rows
     paired = json.loads((tmp_path / "summary_paired.json").read_text())["rows"]
     assert all(r["difference"] == 0.0 for r in paired)  # paired with itself
 

@@ -88,10 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
         "same trials of a base folder.",
         formatter_class=HelpFormatter,
     )
-    s.add_argument("dirs", nargs="+", help="rollout folders (their trials.jsonl)")
+    s.add_argument("dirs", nargs="+", metavar="SOURCE",
+                   help="rollout folders (their trials.jsonl) or .jsonl[.gz] record files")  # fmt: skip
     s.add_argument("--report", required=True, help="report stem: writes STEM.md and STEM.json")
-    s.add_argument("--paired", metavar="BASE_DIR", nargs="+",
-                   help="base rollout folders to pair the trials with")  # fmt: skip
+    s.add_argument("--paired", metavar="BASE", nargs="+",
+                   help="base rollout folders or record files to pair the trials with")  # fmt: skip
+    s.add_argument("--archive", metavar="FILE.jsonl.gz",
+                   help="also write every record, gzipped, for later pairing and resuming")  # fmt: skip
 
     w = sub.add_parser(
         "sweep",
@@ -184,22 +187,15 @@ def trial_line(rec: dict) -> str:
 def _summarize(args, command: str) -> int:
     from ..evaluation.render import paired_table
     from ..evaluation.report import seeds_of, write_rollout_report
-    from ..evaluation.store import read_records
+    from ..evaluation.store import records_of, write_archive
     from ..evaluation.summary import paired_comparison
     from ..reports import provenance, write_report
 
-    def load(dirs: list[str]) -> list[dict]:
-        records = []
-        for d in dirs:
-            found = read_records(Path(d) / "trials.jsonl")
-            if not found:
-                raise ValueError(f"no trials in {Path(d) / 'trials.jsonl'}")
-            records += found
-        return records
-
-    records = load(args.dirs)
-    base = load(args.paired) if args.paired else None
+    records = [r for source in args.dirs for r in records_of(source)]
+    base = [r for source in args.paired for r in records_of(source)] if args.paired else None
     write_rollout_report(args.report, records, command)
+    if args.archive:
+        write_archive(args.archive, records)
     print(Path(args.report).with_suffix(".md").read_text())
     if base is not None:
         rows = paired_comparison(records, base)
