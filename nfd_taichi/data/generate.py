@@ -10,9 +10,9 @@ from __future__ import annotations
 import math
 import os
 import time
-from pathlib import Path
 from collections import Counter
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
