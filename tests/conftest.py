@@ -1,4 +1,6 @@
+import contextlib
 import os
+import resource
 
 import pytest
 
@@ -25,3 +27,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def _disk_full_after(nbytes: int):
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+
+
+@pytest.fixture
+def disk_full():
+    """``with disk_full(n):`` makes writes past byte ``n`` of any file fail with EFBIG, as on a
+    full disk, whatever the writer (Python ignores SIGXFSZ, so the write raises instead of
+    killing the process)."""
+    return _disk_full_after

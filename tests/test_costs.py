@@ -195,3 +195,55 @@ def test_bad_inputs_raise():
         obstacle_cost(s, goal[:10])
     with pytest.raises(ValueError, match=r"labels must lie in \[0, n_cells\)"):
         cell_masses(s, torch.full((64, 64), 3), 3)
+
+
+GOAL_BOXES = st.tuples(
+    st.floats(0.35, 0.65), st.floats(-0.15, 0.15), st.floats(0.02, 0.06), st.floats(0.02, 0.06)
+)
+
+
+def _pattern(seed: int) -> np.ndarray:
+    """A 3x3 patch of random mass."""
+    return np.random.default_rng(seed).uniform(0.1, 1.0, (3, 3))
+
+
+@settings(max_examples=25, deadline=None)
+@given(box=GOAL_BOXES, seed=st.integers(0, 2**31 - 1), alpha2=st.floats(0.0, 5.0))
+def test_translating_mass_inside_a_goal_leaves_the_gather_cost_unchanged(box, seed, alpha2):
+    cx, cy, hx, hy = box
+    goal = GRID.box_mask((cx, cy), (hx, hy))
+    rng = np.random.default_rng(seed)
+    patch = _pattern(seed)
+    # every placement of the patch whose 3x3 pixels all lie in the goal
+    inner = goal.numpy()
+    fits = np.argwhere(np.lib.stride_tricks.sliding_window_view(inner, (3, 3)).all(axis=(-2, -1)))
+    a, b = fits[rng.choice(len(fits), size=2)]
+    fields = np.zeros((2, 64, 64))
+    fields[0, a[0] : a[0] + 3, a[1] : a[1] + 3] = patch
+    fields[1, b[0] : b[0] + 3, b[1] : b[1] + 3] = patch
+    cost = gather_cost(torch.from_numpy(fields), goal, GRID, alpha2=alpha2)
+    # inside, the EDF is 0: each unit of mass earns -alpha2 wherever it sits
+    np.testing.assert_allclose(cost.numpy(), -alpha2 * patch.sum(), rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(box=GOAL_BOXES, seed=st.integers(0, 2**31 - 1))
+def test_moving_mass_away_from_a_goal_raises_the_gather_cost(box, seed):
+    cx, cy, hx, hy = box
+    goal = GRID.box_mask((cx, cy), (hx, hy))
+    rng = np.random.default_rng(seed)
+    goal_ij = np.argwhere(goal.numpy())
+    outside = np.argwhere(~goal.numpy())
+    picks = outside[rng.choice(len(outside), size=6, replace=False)]
+    fields = np.zeros((7, 64, 64))
+    i0, j0 = goal_ij[rng.integers(len(goal_ij))]
+    fields[0, i0, j0] = 0.5  # half a pixel of mass inside the goal ...
+    for k, (i, j) in enumerate(picks, start=1):
+        fields[k, i, j] = 0.5  # ... and the same mass at pixels outside it
+    cost = gather_cost(torch.from_numpy(fields), goal, GRID).numpy()
+    # brute force: pixels to the nearest goal pixel centre
+    dist = np.hypot(*(picks[:, None, :] - goal_ij[None]).transpose(2, 0, 1)).min(1)
+    np.testing.assert_allclose(cost[1:], 0.5 * dist, rtol=1e-9)
+    assert (cost[1:] > cost[0]).all()
+    order = np.argsort(dist)  # farther from the goal costs more
+    assert (np.diff(cost[1:][order]) >= -1e-9).all()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 import signal
 import subprocess
@@ -73,8 +74,9 @@ def test_split_by_episode(small_run):
     train, val = ds.split_by_episode(0.4, seed=0)
     assert len(np.intersect1d(train, val)) == 0 and len(train) + len(val) == len(ds)
     assert not set(ds.episode[train]) & set(ds.episode[val]) and len(val) > 0
-    again = ds.split_by_episode(0.4, seed=0)
-    np.testing.assert_array_equal(again[1], val)
+    # determinism: the same seed gives the same split, and the seed does choose it
+    np.testing.assert_array_equal(ds.split_by_episode(0.4, seed=0)[1], val)
+    assert len({tuple(ds.split_by_episode(0.4, seed=k)[1]) for k in range(10)}) > 1
     sub = ds.pushes(val)
     assert sum(len(p) for p in sub) == len(val) and all(np.isin(p, val).all() for p in sub)
     with pytest.raises(ValueError, match="val_fraction"):
@@ -218,3 +220,159 @@ def test_bezier_and_resample_references():
     line = resample_path(np.array([[0.0, 0.0], [0.1, 0.1]]), 0.015)
     np.testing.assert_allclose(line[:, 2], np.pi / 4)
     np.testing.assert_allclose(np.hypot(*np.diff(line[:, :2], axis=0).T), 0.015, atol=1e-12)
+
+
+def _angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(np.angle(np.exp(1j * (a - b))))
+
+
+@pytest.mark.parametrize("direction", [(0.1, 0.03), (-0.05, 0.12), (0.02, -0.11), (-0.1, -0.02)])
+def test_resampled_pushes_face_their_motion(direction):
+    # directions off the diagonals: atan2(dx, dy) would differ from atan2(dy, dx)
+    dx, dy = direction
+    line = resample_path(np.array([[0.4, 0.0], [0.4 + dx, dy]]), 0.015)
+    np.testing.assert_allclose(line[:, 2], math.atan2(dy, dx), atol=1e-12)
+    control = np.array([[0.0, 0.0], [dx, 0.0], [dx, dy], [2 * dx, dy]])
+    curve = resample_path(bezier_points(control, 512), 0.01)
+    # the Bezier tangent at each resampled point, from the nearest curve parameter
+    u = np.linspace(0, 1, 512)
+    dense = bezier_points(control, 512)
+    k = np.argmin(np.hypot(*(curve[:, None, :2] - dense[None]).transpose(2, 0, 1)), axis=1)
+    uu = u[k][:, None]
+    tangent = (
+        3 * (1 - uu) ** 2 * (control[1] - control[0])
+        + 6 * (1 - uu) * uu * (control[2] - control[1])
+        + 3 * uu**2 * (control[3] - control[2])
+    )
+    ref = np.arctan2(tangent[:, 1], tangent[:, 0])
+    assert _angle_error(curve[:, 2], ref).max() < 0.02
+    assert _angle_error(curve[:, 2], curve[0, 2]).max() > 0.15  # the yaw turns on the curve
+
+
+def test_sampled_and_generated_pushes_face_their_motion(small_run):
+    cfg, pcfg = EnvConfig(), PushConfig()
+    rng = np.random.default_rng(1)
+    pile = np.array([0.5, 0.0]) + rng.uniform(-0.03, 0.03, (30, 2))
+    yaws = []
+    for _ in range(40):
+        w = sample_push(rng, pile, cfg, pcfg)
+        d = np.diff(w[:, :2], axis=0)
+        # each step's direction against the mean yaw of its two ends
+        mid = np.angle(np.exp(1j * w[:-1, 2]) + np.exp(1j * w[1:, 2]))
+        assert _angle_error(np.arctan2(d[:, 1], d[:, 0]), mid).max() < 0.05
+        yaws.append(w[0, 2])
+    assert np.ptp(yaws) > 5.0  # every heading occurs, not only the diagonals
+    # the recorded transitions: the reached blade poses of each step, from the simulation
+    ds = TransitionDataset(small_run[0])
+    d = ds.x_t1[:, :2] - ds.x_t[:, :2]
+    mid = np.angle(np.exp(1j * ds.x_t[:, 2]) + np.exp(1j * ds.x_t1[:, 2]))
+    err = _angle_error(np.arctan2(d[:, 1], d[:, 0]), mid)
+    assert np.median(err) < 0.02 and np.quantile(err, 0.95) < 0.1
+    assert np.ptp(ds.x_t[:, 2]) > 2.0
+
+
+class Crash(Exception):
+    pass
+
+
+def _tiny_meta() -> dict:
+    from nfd_taichi import Grid
+
+    env = EnvConfig(grid=Grid(size=0.2, n=16), num_objects=2)
+    return dataset_meta(env, PushConfig(), seed=0, workers=1)
+
+
+def _tiny_episode(rows: int, value: float) -> dict:
+    return {
+        "s_t": np.full((rows, 16, 16), value),
+        "s_t1": np.full((rows, 16, 16), value),
+        "x_t": np.full((rows, 3), value),
+        "x_t1": np.full((rows, 3), value),
+        "episode": np.zeros(rows),
+        "push": np.zeros(rows),
+        "step": np.arange(rows),
+        "objects_t1": np.zeros((rows, 2, 3)),
+    }
+
+
+def test_writer_failing_half_way_keeps_the_previous_file(tmp_path, disk_full):
+    path = tmp_path / "d.h5"
+    w = TransitionWriter(str(path), _tiny_meta())
+    w.append_episode(0, _tiny_episode(3, 0.25), 1, 0)
+    w.finish({"transitions": 3})
+    before = path.read_bytes()
+    with pytest.raises((OSError, RuntimeError)), disk_full(2000):
+        TransitionWriter(str(path), _tiny_meta())  # a new file over the old one
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]  # no temp file left
+    ds = TransitionDataset(str(path))
+    assert len(ds) == 3 and float(ds.s_t.mean()) == 0.25
+    # resuming rebuilds the file through a temp copy: a failure there keeps the old one too
+    with pytest.raises((OSError, RuntimeError)), disk_full(2000):
+        TransitionWriter(str(path), _tiny_meta(), resume=True)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]
+
+
+def test_run_failing_at_the_finish_leaves_a_partial_file_that_resumes(
+    small_run, tmp_path, monkeypatch
+):
+    out = tmp_path / "f.h5"
+    kw = dict(env_cfg=EnvConfig(**SMALL), push_cfg=PushConfig(**PUSHES), progress=False)
+
+    def crash(self, stats):
+        self.close()
+        raise Crash
+
+    with monkeypatch.context() as m:
+        m.setattr(TransitionWriter, "finish", crash)
+        with pytest.raises(Crash):
+            generate_dataset(str(out), 40, seed=11, **kw)
+    assert not out.exists() and Path(str(out) + ".partial").exists()
+    stats = generate_dataset(str(out), 40, seed=11, resume=True, **kw)
+    assert stats["new_transitions"] == 0  # every row was kept
+    a, b = TransitionDataset(str(out)), TransitionDataset(small_run[0])
+    assert a.stats == b.stats
+    for name in ARRAY_NAMES:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@pytest.mark.parametrize("name, value", [("s_t", np.nan), ("x_t1", np.inf), ("s_t1", -np.inf)])
+def test_nan_rows_raise_on_read(small_run, tmp_path, name, value):
+    from nfd_taichi.training.data import load_transitions
+
+    out = tmp_path / "nan.h5"
+    shutil.copy(small_run[0], out)
+    with h5py.File(out, "r+") as f:
+        row = f[name][5]
+        row.flat[0] = value
+        f[name][5] = row
+    ds = TransitionDataset(str(out))  # the file itself is whole
+    with pytest.raises(ValueError, match=rf"{name} has NaN or inf in 1 rows \(first \[5\]\)"):
+        ds[name]
+    with pytest.raises(ValueError, match="NaN or inf"):
+        load_transitions(ds, np.arange(len(ds)))
+
+
+def test_physics_blow_up_mid_push_is_dropped_and_counted(monkeypatch):
+    from nfd_taichi.data.generate import generate_episode
+    from nfd_taichi.sim.env import PileEnv
+
+    real_step = PileEnv.step
+    calls = []
+
+    def step_with_blow_up(self, waypoints):
+        calls.append(len(waypoints))
+        if len(calls) == 2:  # a NaN velocity: the solver spreads it through the real world
+            self.client.resetBaseVelocity(self.bodies.objects[0], [float("nan"), 0, 0], [0, 0, 0])
+        return real_step(self, waypoints)
+
+    monkeypatch.setattr(PileEnv, "step", step_with_blow_up)
+    env_cfg, push_cfg = EnvConfig(**SMALL), PushConfig(pushes_per_episode=3)
+    res = generate_episode(0, 5, env_cfg, push_cfg)
+    assert len(calls) == 2  # the episode ends at the fault
+    assert res.pushes_kept == 1 and res.faults == {"nan": 1}
+    assert res.transitions == calls[0] - 1  # only the first push's rows are kept
+    assert set(res.arrays["push"]) == {0}
+    for name, a in res.arrays.items():
+        assert np.isfinite(a).all(), name

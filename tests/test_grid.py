@@ -1,6 +1,8 @@
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nfd_taichi import Grid
 
@@ -49,3 +51,46 @@ def test_contains_and_bad_grid():
 def test_dict_round_trip():
     g = Grid(size=0.5, n=32, center=(0.4, -0.1))
     assert Grid.from_dict(g.to_dict()) == g
+
+
+GRIDS = st.builds(
+    Grid,
+    size=st.floats(0.05, 2.0),
+    n=st.integers(2, 96),
+    center=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    grid=GRIDS,
+    u=st.lists(st.tuples(st.floats(-0.2, 1.2), st.floats(-0.2, 1.2)), min_size=1, max_size=20),
+)
+def test_world_pixel_transforms_are_inverse_and_agree_with_contains(grid, u):
+    # points from a little outside to a little inside the square, by fraction of its side
+    frac = np.array(u, dtype=np.float64)
+    xy = np.array([grid.x_min, grid.y_min]) + frac * grid.size
+    ij = grid.world_to_pixel(xy)
+    np.testing.assert_allclose(ij, frac * grid.n, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(grid.pixel_to_world(ij), xy, rtol=0, atol=1e-12)
+    t = torch.from_numpy(xy)
+    torch.testing.assert_close(grid.world_to_pixel(t), torch.from_numpy(ij))
+    # away from the sides (rounding), inside the workspace = pixel coordinates in [0, n]
+    clear = (np.abs(frac) > 1e-9).all(1) & (np.abs(frac - 1.0) > 1e-9).all(1)
+    inside = ((ij >= 0) & (ij <= grid.n)).all(1)
+    np.testing.assert_array_equal(grid.contains(xy)[clear], inside[clear])
+
+
+@settings(max_examples=20, deadline=None)
+@given(grid=GRIDS)
+def test_pixel_centres_map_to_their_own_indices(grid):
+    X, Y = grid.pixel_centers(torch.float64)
+    ij = grid.world_to_pixel(torch.stack([X, Y], -1))
+    i, j = torch.meshgrid(torch.arange(grid.n), torch.arange(grid.n), indexing="ij")
+    torch.testing.assert_close(ij, torch.stack([i, j], -1).double() + 0.5)
+    # a box round one pixel centre, narrower than a pixel, selects exactly that pixel
+    k = grid.n // 3
+    box = grid.box_mask(
+        (float(X[k, grid.n - 1 - k]), float(Y[k, grid.n - 1 - k])), (0.1 * grid.resolution,) * 2
+    )
+    assert box.sum() == 1 and box[k, grid.n - 1 - k]

@@ -205,3 +205,109 @@ def test_pretrained_checkpoint_loads_for_the_default_grid():
     assert "val_mse" in model.training_info
     with pytest.raises(ValueError, match="trained for"):
         NFDModel.pretrained(grid=Grid(n=48))
+
+
+@pytest.mark.parametrize("head", ["gated", "absolute"])
+def test_heads_stay_in_range_for_large_logits(head):
+    torch.manual_seed(6)
+    model = NFDModel(config=ModelConfig(head=head)).eval()
+    s = _fields(4, model.grid)
+    r = model.render(_poses(4, 1, model.grid))
+    logits = []
+    hook = model.out.register_forward_hook(lambda mod, inp, out: logits.append(out))
+    with torch.no_grad():
+        model(s, r[:, 0], r[:, 1])
+        hook.remove()
+        # centre each output channel's logits on 0, then scale them to tens of units
+        model.out.bias.sub_(logits[0].transpose(0, 1).flatten(1).median(1).values)
+        model.out.weight.mul_(1e3)
+        model.out.bias.mul_(1e3)
+        out = model(s, r[:, 0], r[:, 1])
+    assert out.min() >= 0 and out.max() <= 1
+    if head == "absolute":  # the logits reach both ends of the range
+        assert (out < 1e-3).any() and (out > 1 - 1e-3).any()
+    else:  # the gate opens somewhere and the value saturates there
+        assert ((out - s).abs() > 0.5).any()
+
+
+@pytest.mark.parametrize("head", ["gated", "absolute"])
+@pytest.mark.parametrize("h, w", [(30, 42), (33, 29), (62, 64)])
+def test_odd_sides_equal_the_zero_padded_input_cropped(head, h, w):
+    torch.manual_seed(7)
+    model = NFDModel(config=ModelConfig(head=head)).eval()
+    with torch.no_grad():
+        model.out.bias.zero_()  # an open gate: the output depends on the net, not only on s
+    g = torch.Generator().manual_seed(h * w)
+    s, r0, r1 = (torch.rand(2, h, w, generator=g) for _ in range(3))
+    ph, pw = (-h) % 4, (-w) % 4
+    padded = [torch.nn.functional.pad(x, (0, pw, 0, ph)) for x in (s, r0, r1)]
+    with torch.no_grad():
+        out = model(s, r0, r1)
+        ref = model(*padded)[:, :h, :w]
+    assert out.shape == (2, h, w)
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=0)
+    # the pad is on the far sides: padding the near sides instead gives another answer
+    with torch.no_grad():
+        near = [torch.nn.functional.pad(x, (pw, 0, ph, 0)) for x in (s, r0, r1)]
+        other = model(*near)[:, ph:, pw:]
+    assert (other - out).abs().max() > 1e-4
+
+
+def _flip_bytes_in_largest_record(src, dst) -> None:
+    import zipfile
+
+    data = bytearray(src.read_bytes())
+    with zipfile.ZipFile(src) as z:
+        info = max(z.infolist(), key=lambda i: i.file_size)
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    for k in range(8):
+        data[start + info.file_size // 2 + k] ^= 0xFF
+    dst.write_bytes(bytes(data))
+
+
+def test_load_model_rejects_corrupt_and_foreign_checkpoints(tmp_path):
+    from nfd_taichi.models import load_model
+
+    torch.manual_seed(8)
+    path = tmp_path / "m.pt"
+    NFDModel().save(path)
+    assert isinstance(load_model(path), NFDModel)
+    corrupt = tmp_path / "corrupt.pt"
+    _flip_bytes_in_largest_record(path, corrupt)  # a weight's bytes, not the zip structure
+    with pytest.raises(ValueError, match="damaged"):
+        load_model(corrupt)
+    with pytest.raises(ValueError, match="trained for"):
+        load_model(path, grid=Grid(size=0.5))
+    truncated = tmp_path / "t.pt"
+    truncated.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(ValueError, match="damaged"):
+        load_model(truncated)
+    other = tmp_path / "o.pt"
+    torch.save({"format": "dvf"}, other)
+    with pytest.raises(ValueError, match="unknown format"):
+        load_model(other)
+
+
+def test_pretrained_model_beats_nothing_moves_on_held_out_pushes():
+    """The shipped model rolled out on pushes of episodes it never trained on (a small set
+    stored in tests/data, built by tests/data/make_heldout_small.py)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import identity_baseline, sequential_mse
+    from nfd_taichi.models import load_model
+    from nfd_taichi.training.data import load_transitions
+
+    ds = TransitionDataset(str(Path(__file__).parent / "data" / "heldout_small.h5"))
+    model = load_model()
+    assert model.grid == ds.grid and model.pusher_length == ds.pusher["length"]
+    assert not set(np.unique(ds.episode)) & set(model.training_info["train_episodes"])
+    rows = np.arange(len(ds))
+    assert len(ds.pushes(rows)) >= 10
+    got = sequential_mse(model, ds, rows)
+    still = identity_baseline(ds, rows, load_transitions(ds, rows))
+    # measured: 3.3e-3 against 1.17e-2 for "nothing moves"
+    assert got["seq_mse"] < 0.5 * still["seq_mse"]
+    assert got["seq_mse"] < 5e-3

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfd_taichi.models import DEFAULT_CHECKPOINT, NFDModel
-from nfd_taichi.planning import Task
+from nfd_taichi.models import DEFAULT_CHECKPOINT, load_model
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "plan.py"
 
@@ -20,14 +19,10 @@ def load_script():
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
-    """The shipped checkpoint, or (before it ships) a seeded random model saved to disk."""
-    if DEFAULT_CHECKPOINT.exists():
-        return str(DEFAULT_CHECKPOINT)
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
-    NFDModel().save(path)
-    return str(path)
+def checkpoint() -> str:
+    """The shipped checkpoint: a missing or broken one fails every test that uses it."""
+    load_model()
+    return str(DEFAULT_CHECKPOINT)
 
 
 @pytest.fixture(autouse=True)
@@ -83,11 +78,10 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
     assert len(ep["scene"]["obstacles"]) == 1
     final = np.array(ep["final_object_poses"])
     assert final.shape == (8, 3)
-    # success can be recomputed from the stored goal zones and final object positions
-    from nfd_taichi.grid import Grid
-
-    task = Task("gather", Grid.from_dict(ep["grid"]), ep["goals"])
-    assert task.success(final[:, :2]) == ep["pushes"][-1]["success"]
+    # success recomputed from the stored goal box and final object centres, by hand
+    centre, half = np.array(goal["center"]), np.array(goal["half_size"])
+    inside = (np.abs(final[:, :2] - centre) <= half).all(axis=1)
+    assert ep["pushes"][-1]["success"] == pytest.approx(inside.mean(), abs=1e-12)
     assert data["mean_final_success"] == ep["pushes"][-1]["success"]
     config = json.loads((out / "config.json").read_text())
     assert config["planner"]["samples"] == 4 and config["args"]["seed"] == 4
@@ -201,7 +195,12 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert evaluate.main(["summarize", str(archive), "--report", str(again)]) == 0
     assert json.loads(again.with_suffix(".json").read_text())["rows"] == rows
     paired = json.loads((tmp_path / "summary_paired.json").read_text())["rows"]
-    assert all(r["difference"] == 0.0 for r in paired)  # paired with itself
+    # paired with itself: every trial finds its own twin, at the summary's mean success
+    final = {r["setting"]: r["mean_success_by_push"][-1] for r in rows}
+    assert sorted((r["setting"], r["trials"]) for r in paired) == [("gather", 2), ("spread", 2)]
+    for r in paired:
+        assert r["success_after"] == r["success_before"] == pytest.approx(final[r["setting"]])
+        assert r["difference"] == 0.0
 
 
 def test_leftover_counts_classify_objects_outside_the_goal():

@@ -7,7 +7,7 @@ from scipy.ndimage import distance_transform_edt
 
 from nfd_taichi.fields.costs import goal_distance_pixels
 from nfd_taichi.grid import Grid
-from nfd_taichi.models import DEFAULT_CHECKPOINT, NFDModel
+from nfd_taichi.models import NFDModel, load_model
 from nfd_taichi.planning import PlannerConfig, Task, Weights, config_for_model, plan_push
 from nfd_taichi.planning.config import curve_basis
 from nfd_taichi.planning.sampling import FEASIBLE_OVERLAP, initial_controls
@@ -20,12 +20,8 @@ GOAL = {"center": (0.58, 0.08), "half_size": (0.06, 0.06)}
 
 @pytest.fixture(scope="module")
 def model():
-    """The shipped checkpoint; before it exists, a seeded randomly initialised NFDModel."""
-    try:
-        m = NFDModel.pretrained()
-    except ValueError:
-        torch.manual_seed(0)
-        m = NFDModel().eval()
+    """The shipped checkpoint: a missing or broken one fails every test that uses it."""
+    m = load_model()
     for p in m.parameters():
         p.requires_grad_(False)
     return m
@@ -332,7 +328,6 @@ def test_planner_config_rejects_bad_values():
 # ---- closed loop in pybullet --------------------------------------------------------------
 
 
-@pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="needs the shipped checkpoint")
 def test_planned_push_moves_mass_toward_goal_in_pybullet(model):
     from nfd_taichi.evaluation.episode import run_episode
     from nfd_taichi.sim.env import EnvConfig, PileEnv
@@ -346,3 +341,24 @@ def test_planned_push_moves_mass_toward_goal_in_pybullet(model):
     push = rec["pushes"][0]
     assert push["normalized_cost"] < 0.97  # the observed ⟨EDF, s⟩ fell by more than 3 %
     assert push["planning_time"] > 0
+
+
+def test_physics_blow_up_in_an_episode_raises_instead_of_scoring_it(model):
+    from nfd_taichi.evaluation.episode import run_episode
+    from nfd_taichi.sim.env import EnvConfig, PileEnv
+
+    env = PileEnv(EnvConfig(num_objects=6))
+    real_step = env.step
+
+    def step_with_blow_up(waypoints):
+        # a NaN velocity: the solver spreads it, the camera then sees an empty table
+        env.client.resetBaseVelocity(env.bodies.objects[0], [float("nan"), 0, 0], [0, 0, 0])
+        return real_step(waypoints)
+
+    env.step = step_with_blow_up
+    cfg = PlannerConfig(planner="rs", samples=4, seed=0)
+    try:
+        with pytest.raises(ValueError, match="push 0: the physics blew up"):
+            run_episode(env, model, "gather", cfg, seed=11, pushes=2)
+    finally:
+        env.close()

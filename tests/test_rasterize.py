@@ -177,10 +177,51 @@ def test_kernels_benchmark_quick_run_reports_every_section(capsys):
     out = capsys.readouterr().out
     assert "render_pusher fwd+bwd" in out and "distance_field" in out
     rast, dist = result["rasterizer"], result["distance_field"]
-    assert rast["taichi_s"] > 0 and rast["dense_torch_s"] > 0
-    assert rast["speedup"] == pytest.approx(rast["dense_torch_s"] / rast["taichi_s"])
+    assert rast["poses"] == 256 and dist["masks"] == 32
     assert rast["max_abs_diff"] < 1e-3  # float32; the f64 agreement is tested above
-    assert dist["max_abs_diff_m"] < 1e-12 and dist["scipy_s"] > 0
+    assert dist["max_abs_diff_m"] < 1e-12
     geo = result["geodesic"]
     assert "geodesic_distance_field" in out and geo["max_abs_diff_px"] < 1e-9
-    assert geo["speedup"] == pytest.approx(geo["scipy_dijkstra_s"] / geo["taichi_s"])
+
+
+def test_kernel_benchmark_times_functions_that_compute_the_same_thing():
+    from scipy.sparse.csgraph import dijkstra
+
+    from nfd_taichi.benchmarks import kernels
+    from nfd_taichi.fields.distance import geodesic_distance_field, geodesic_graph
+
+    # the rasterizer race: forward + backward of the same poses and upstream gradient
+    poses = kernels.benchmark_poses(64, GRID)
+    assert GRID.contains(poses[:, :2]).all()
+    upstream = torch.randn(64, 64, 64, generator=torch.Generator().manual_seed(1))
+    grads = []
+    for render in (render_pusher, render_pusher_dense):
+        leaf = poses.clone().requires_grad_()
+        render(leaf, GRID).backward(upstream)
+        grads.append(leaf.grad)
+    scale = float(grads[1].abs().max())
+    assert scale > 1.0
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=1e-5 * scale)  # float32
+    # the geodesic race: Dijkstra on the prebuilt graph gives the Taichi distances
+    goal = GRID.box_mask((0.58, -0.08), (0.06, 0.06))
+    obstacle = GRID.disk_mask((0.5, 0.0), 0.02)
+    ref = dijkstra(
+        geodesic_graph(goal.numpy(), obstacle.numpy()),
+        indices=np.flatnonzero(goal.numpy()),
+        min_only=True,
+    ).reshape(64, 64)
+    got = geodesic_distance_field(goal, obstacle, GRID).numpy() / GRID.resolution
+    reached = np.isfinite(ref)
+    assert reached.sum() == 64 * 64 - obstacle.sum()
+    np.testing.assert_allclose(got[reached], ref[reached], rtol=0, atol=1e-9)
+
+
+def test_benchmark_medians_interleave_and_warm_up():
+    from nfd_taichi.benchmarks import kernels
+
+    calls: list[str] = []
+    medians = kernels.median_seconds(
+        {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3
+    )
+    assert calls == ["a", "b"] * 4  # one untimed warm-up each, then alternating rounds
+    assert set(medians) == {"a", "b"}

@@ -3,14 +3,9 @@
 import re
 from pathlib import Path
 
-import pytest
-
-from nfd_taichi.models import DEFAULT_CHECKPOINT
-
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-@pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="needs the shipped checkpoint")
 def test_tour_runs_and_its_push_lowers_the_cost():
     (code,) = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
     scope: dict = {}

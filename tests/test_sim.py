@@ -62,12 +62,18 @@ def test_mass_matches_cube_footprint():
 
 def test_mass_matches_disk_footprint():
     e = PileEnv(EnvConfig(objects="disk", num_objects=1, pile_spread=0.0))
-    obs, info = e.reset(seed=0)
-    e.close()
     r = e.config.object_size / 2
-    assert obs.sum() * e.grid.resolution**2 == pytest.approx(math.pi * r**2, rel=0.02)
-    # the disk settled where it was dropped and lies flat
-    assert np.hypot(*(info["object_poses"][0, :2] - np.array([0.5, 0.0]))) < 0.002
+    excess = []
+    for seed in range(6):
+        obs, info = e.reset(seed=seed)
+        excess.append(obs.sum() * e.grid.resolution**2 / (math.pi * r**2) - 1)
+        # the disk settled where it was dropped and lies flat
+        assert np.hypot(*(info["object_poses"][0, :2] - np.array([0.5, 0.0]))) < 0.002
+    e.close()
+    # pybullet renders a cylinder visual as a polygon grown by ~1 mm (boxes are exact): the 8 cm
+    # disk covers 2.6 % too much at 16x supersampling, 2.0..2.9 % at the default 4x (measured)
+    assert 0.015 < min(excess) and max(excess) < 0.035
+    assert np.mean(excess) == pytest.approx(0.025, abs=0.005)
 
 
 def test_settled_pile_observation(env):
@@ -197,12 +203,22 @@ def test_bad_waypoints_raise(env, waypoints, message):
         env.step(waypoints)
 
 
-def test_torch_waypoints_accepted(env):
+def test_torch_waypoints_give_the_same_push_as_numpy(env):
     import torch
 
-    env.reset(options={"object_states": flat_states([(0.4, 0.1), (0.4, 0.0), (0.4, -0.1)])})
-    _, _, _, truncated, info = env.step(torch.tensor(straight(0.45, 0.5)))
-    assert info["reached"].shape == (4, 3) and not truncated
+    start = {"object_states": flat_states([(0.45, 0.0), (0.47, 0.012), (0.50, 0.12)])}
+    w = straight(0.39, 0.56, y=0.004)
+    results = []
+    for waypoints in (w, torch.tensor(w), torch.tensor(w, requires_grad=True)):
+        env.reset(options=start)
+        results.append(env.step(waypoints))
+    obs, _, _, truncated, info = results[0]
+    assert info["reached"].shape == (len(w), 3) and not truncated
+    assert np.hypot(*(info["object_poses"][0, :2] - [0.45, 0.0])) > 0.05  # a real push
+    for other in results[1:]:
+        np.testing.assert_array_equal(other[0], obs)
+        for key in ("fields", "reached", "object_states", "waypoint_object_poses"):
+            np.testing.assert_array_equal(other[4][key], info[key], err_msg=key)
 
 
 @pytest.mark.parametrize(

@@ -171,7 +171,84 @@ def test_resume_after_interruption_repeats_the_uninterrupted_run(tiny_data, tmp_
         )
 
 
-def test_dvf_baselines_shapes_and_actions():
+class Crash(Exception):
+    pass
+
+
+def test_crash_during_a_checkpoint_write_resumes_from_the_last_whole_one(
+    tiny_data, tmp_path, monkeypatch
+):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.models.checkpoint import read_checkpoint
+
+    ds = TransitionDataset(tiny_data)
+    tr, va = ds.split_by_episode(0.25, 0)
+    train, val = load_transitions(ds, tr), load_transitions(ds, va)
+    cfg = TrainConfig(epochs=3, batch_size=16, lr=3e-3, seed=2)
+
+    def fresh():
+        torch.manual_seed(2)
+        return NFDModel(ds.grid, ModelConfig(channels=(4, 8, 8)))
+
+    full = fresh()
+    train_model(full, train, val, cfg, tmp_path / "full", progress=False)
+    real_save = torch.save
+
+    def dies_writing_epoch_2(obj, f, *args, **kwargs):
+        real_save(obj, f, *args, **kwargs)
+        if isinstance(obj, dict) and obj.get("epoch") == 2 and "optimizer" in obj:
+            with open(f, "r+b") as fh:  # the process dies with half of last.pt on disk
+                fh.truncate(fh.seek(0, 2) // 2)
+            raise Crash
+
+    out = tmp_path / "crashed"
+    with monkeypatch.context() as m:
+        m.setattr(torch, "save", dies_writing_epoch_2)
+        with pytest.raises(Crash):
+            train_model(fresh(), train, val, cfg, out, progress=False)
+    assert read_checkpoint(out / "last.pt")["epoch"] == 1  # the last whole checkpoint
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+    resumed = fresh()
+    result = train_model(resumed, train, val, cfg, out, resume=True, progress=False)
+    assert [h["epoch"] for h in result["history"]] == [1, 2, 3]
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
+def test_resume_rejects_a_checkpoint_of_another_grid_or_pusher(tiny_data, tmp_path):
+    from nfd_taichi.data.dataset import TransitionDataset
+
+    ds = TransitionDataset(tiny_data)
+    train = load_transitions(ds, np.arange(16))
+    cfg = TrainConfig(epochs=1, batch_size=16, seed=0)
+    small = ModelConfig(channels=(2, 2, 2))
+    train_model(NFDModel(ds.grid, small), train, None, cfg, tmp_path, progress=False)
+    cfg2 = TrainConfig(epochs=2, batch_size=16, seed=0)
+    other_grid = Grid(size=0.4, n=ds.grid.n)  # as many pixels: the weights would load
+    with pytest.raises(ValueError, match="another grid"):
+        train_model(NFDModel(other_grid, small), train, None, cfg2, tmp_path, resume=True)
+    longer = NFDModel(ds.grid, small, pusher_length=0.07)
+    with pytest.raises(ValueError, match="another pusher"):
+        train_model(longer, train, None, cfg2, tmp_path, resume=True)
+    out = train_model(NFDModel(ds.grid, small), train, None, cfg2, tmp_path, resume=True)
+    assert [h["epoch"] for h in out["history"]] == [1, 2]
+
+
+def test_evaluating_a_checkpoint_on_data_of_another_grid_or_pusher_raises(tiny_data):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import evaluate_checkpoint
+
+    ds = TransitionDataset(tiny_data)
+    small = ModelConfig(channels=(2, 2, 2))
+    with pytest.raises(ValueError, match="0.07 x 0.01 m pusher"):
+        evaluate_checkpoint(NFDModel(ds.grid, small, pusher_length=0.07), ds)
+    with pytest.raises(ValueError, match="the model is for"):
+        evaluate_checkpoint(NFDModel(Grid(size=0.4, n=32), small), ds)
+    res = evaluate_checkpoint(NFDModel(ds.grid, small).eval(), ds, val_fraction=0.25)
+    assert res["seq_mse"] > 0 and res["held_out"]["pushes"] > 0
+
+
+def test_dvf_baselines_shapes_and_bad_input():
     from nfd_taichi.models.dvf import DVFModel
 
     grid = Grid()
@@ -182,17 +259,76 @@ def test_dvf_baselines_shapes_and_actions():
         m = DVFModel(grid, action).eval()
         with torch.no_grad():
             out = m.rollout(s, poses)
-            assert out.shape == (3, 1, 64, 64) and 0 <= out.min() and out.max() <= 1
+            assert out.shape == (3, 1, 64, 64)
             torch.testing.assert_close(out[:, 0], m.step(s, poses[:, 0], poses[:, 1]))
-            # the action reaches the prediction
-            other = m.step(s, poses[:, 0], poses[:, 0] + torch.tensor([0.05, 0.0, 0.0]))
-            assert (other - out[:, 0]).abs().max() > 0
-    vec = DVFModel(grid, "vector").push_vector(poses[:, 0], poses[:, 1])
-    assert vec.shape == (3, 4) and vec.abs().max() <= 1
     with pytest.raises(ValueError, match="action"):
         DVFModel(grid, "image")
     with pytest.raises(ValueError, match="multiple of 8"):
         DVFModel(Grid(n=36))
+
+
+def test_dvf_push_vector_is_the_step_scaled_to_the_workspace():
+    from nfd_taichi.models.dvf import DVFModel
+
+    grid = Grid()
+    start = torch.tensor([[grid.x_min, grid.y_max, 0.3], [0.5, 0.0, 1.0]])
+    end = torch.tensor([[grid.x_max, grid.y_min, -2.0], [0.55, 0.05, 1.0]])
+    vec = DVFModel(grid, "vector").push_vector(start, end)
+    torch.testing.assert_close(vec, torch.tensor([[-1.0, 1.0, 1.0, -1.0], [0.0, 0.0, 0.25, 0.25]]))
+
+
+@pytest.mark.parametrize("action", ["vector", "field"])
+def test_dvf_learns_a_tiny_batch_and_uses_its_action(tiny_data, action):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.models.dvf import DVFModel
+
+    ds = TransitionDataset(tiny_data)
+    batch = load_transitions(ds, np.arange(8))
+    torch.manual_seed(0)
+    model = DVFModel(ds.grid, action)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(100):
+        loss = ((model.step(batch.s_t, batch.x_t, batch.x_t1) - batch.s_t1) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0]  # measured: 0.0128 -> 0.0060 for both
+    model.eval()
+    with torch.no_grad():
+        out = model.step(batch.s_t, batch.x_t, batch.x_t1)
+        other_action = model.step(batch.s_t, batch.x_t.roll(1, 0), batch.x_t1.roll(1, 0))
+        other_field = model.step(batch.s_t.roll(1, 0), batch.x_t, batch.x_t1)
+    assert 0 <= out.min() and out.max() <= 1
+    # the action moves the prediction by a good fraction of what another field does
+    action_effect = float((out - other_action).abs().mean())
+    assert action_effect > 0.1 * float((out - other_field).abs().mean())
+
+
+@pytest.mark.parametrize("action", ["vector", "field"])
+def test_dvf_output_stays_in_range_for_large_logits(action):
+    from nfd_taichi.models.dvf import DVFModel
+
+    grid = Grid(size=0.2, n=32)
+    torch.manual_seed(1)
+    model = DVFModel(grid, action).eval()
+    s = (torch.rand(4, 32, 32) < 0.3).float()
+    p0 = torch.tensor(grid.center).expand(4, 2) + 0.05 * (torch.rand(4, 2) - 0.5)
+    p0 = torch.cat([p0, torch.zeros(4, 1)], -1)
+    p1 = p0 + torch.tensor([0.01, 0.0, 0.0])
+    last = model.decoder[-1]
+    logits = []
+    hook = last.register_forward_hook(lambda mod, inp, out: logits.append(out))
+    with torch.no_grad():
+        model.step(s, p0, p1)
+        hook.remove()
+        last.bias.sub_(logits[0].median())  # logits centred on 0, then scaled to tens of units
+        last.weight.mul_(1e4)
+        last.bias.mul_(1e4)
+        out = model.step(s, p0, p1)
+    assert out.min() >= 0 and out.max() <= 1
+    assert (out < 1e-3).any() and (out > 1 - 1e-3).any()
 
 
 def test_sequential_mse_matches_a_plain_loop(tiny_data):

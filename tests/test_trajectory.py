@@ -3,6 +3,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nfd_taichi.planning.trajectory import (
     bezier_basis,
@@ -144,3 +146,51 @@ def test_bad_input_raises():
         bspline_basis(3, 3, 5)
     with pytest.raises(ValueError, match="control points"):
         bezier_basis(3, 5).poses(torch.zeros(2, 3, 2))
+
+
+def _check_partition_and_ends(basis) -> None:
+    pos, vel = basis.position.numpy(), basis.velocity.numpy()
+    np.testing.assert_allclose(pos.sum(1), 1.0, atol=1e-12)  # affine: rows sum to 1
+    np.testing.assert_allclose(vel.sum(1), 0.0, atol=1e-9)  # so a constant curve stands still
+    assert pos.min() >= -1e-12
+    # the curve starts at the first control point and ends at the last
+    np.testing.assert_allclose(pos[0], np.eye(basis.num_ctrl)[0], atol=1e-12)
+    np.testing.assert_allclose(pos[-1], np.eye(basis.num_ctrl)[-1], atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(degree=st.integers(1, 7), num_points=st.integers(2, 40))
+def test_bezier_basis_is_a_partition_of_unity_through_the_end_points(degree, num_points):
+    _check_partition_and_ends(bezier_basis(degree, num_points, torch.float64))
+
+
+@settings(max_examples=25, deadline=None)
+@given(degree=st.integers(1, 5), extra=st.integers(0, 6), num_points=st.integers(2, 40))
+def test_bspline_basis_is_a_partition_of_unity_through_the_end_points(degree, extra, num_points):
+    _check_partition_and_ends(bspline_basis(degree + 1 + extra, degree, num_points, torch.float64))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    angle=st.floats(-math.pi, math.pi),
+    shift=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    bspline=st.booleans(),
+)
+def test_poses_move_with_their_control_points(seed, angle, shift, bspline):
+    basis = (
+        bspline_basis(6, 3, 15, torch.float64) if bspline else bezier_basis(3, 15, torch.float64)
+    )
+    g = torch.Generator().manual_seed(seed)
+    ctrl = torch.randn(basis.num_ctrl, 2, dtype=torch.float64, generator=g)
+    ctrl = ctrl + 0.5 * torch.arange(basis.num_ctrl, dtype=torch.float64)[:, None]  # moving
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    offset = torch.tensor(shift, dtype=torch.float64)
+    poses = basis.poses(ctrl)
+    moved = basis.poses(ctrl @ rot.T + offset)
+    # positions follow the rigid motion, and every yaw turns by its angle
+    torch.testing.assert_close(moved[:, :2], poses[:, :2] @ rot.T + offset)
+    turned = torch.remainder(moved[:, 2] - poses[:, 2] - angle + math.pi, 2 * math.pi) - math.pi
+    moving = basis.tangents(ctrl).norm(dim=-1) > 1e-6
+    assert turned[moving].abs().max() < 1e-9

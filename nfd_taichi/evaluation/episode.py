@@ -44,6 +44,7 @@ def run_episode(
     executed and reached waypoints, the metrics after the push, and the final object poses.
     ``keep_frames`` adds ``"frames"`` (numpy fields seen during the pushes) for animations;
     ``goals`` replaces the random goal zones; ``weights`` the planning cost's weights.
+    A physics blow-up (NaN object poses) raises ``ValueError``.
     """
     scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, goals)
     obs, info = env.reset(seed=seed, options=scene)
@@ -75,6 +76,8 @@ def run_episode(
     for k in range(pushes):
         plan = plan_push(model, obs, task, cfg, seed=seed * 1000 + k)
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
+        if not np.isfinite(info["object_poses"]).all():  # its field and success mean nothing
+            raise ValueError(f"scene seed {seed}, push {k}: the physics blew up (NaN poses)")
         cost = float(task.eval_cost(torch.from_numpy(obs).double()))
         record["pushes"].append(
             {

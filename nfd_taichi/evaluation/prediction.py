@@ -13,6 +13,7 @@ finished entries (resumable).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -109,9 +110,26 @@ def held_out_rows(dataset, model, val_fraction: float, seed: int) -> np.ndarray:
     return dataset.split_by_episode(val_fraction, seed)[1]
 
 
+def check_model_fits_data(model, dataset) -> None:
+    """``ValueError`` unless ``model`` renders the grid and pusher ``dataset`` was recorded
+    with (otherwise every prediction sees another blade than the one that moved the objects)."""
+    if model.grid != dataset.grid:
+        raise ValueError(f"the model is for {model.grid}, {dataset.path} for {dataset.grid}")
+    pusher = dataset.pusher
+    ours = (float(model.pusher_length), float(model.pusher_thickness))
+    theirs = (pusher["length"], pusher["thickness"])
+    if not all(math.isclose(a, b, rel_tol=1e-6) for a, b in zip(ours, theirs, strict=True)):
+        raise ValueError(
+            f"the model renders a {ours[0]} x {ours[1]} m pusher, {dataset.path} was recorded "
+            f"with {theirs[0]} x {theirs[1]} m"
+        )
+
+
 def evaluate_checkpoint(model, dataset, val_fraction: float = 0.1, seed: int = 0) -> dict:
     """Single-step and sequential MSE of a trained ``model`` and of "nothing moves" on the
-    held-out episodes (``held_out_rows``)."""
+    held-out episodes (``held_out_rows``); a model made for another grid or pusher than the
+    data's raises ``ValueError``."""
+    check_model_fits_data(model, dataset)
     rows = held_out_rows(dataset, model, val_fraction, seed)
     val = load_transitions(dataset, rows)
     res = evaluate_model(model, dataset, rows, val)

@@ -112,6 +112,12 @@ def train_model(
         if theirs != mine:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise ValueError(f"--resume: the training config differs from last.pt in {diff}")
+        # fully convolutional weights load for any grid: the record says what they were made for
+        for key, ours in (("grid", grid.to_dict()), ("pusher", _pusher_record(model))):
+            if key in state and state[key] != ours:
+                raise ValueError(
+                    f"--resume: last.pt was trained with another {key} ({state[key]}, not {ours})"
+                )
         try:
             model.load_state_dict(state["model_state"])
         except RuntimeError as e:
@@ -168,6 +174,8 @@ def train_model(
             save_atomic(
                 {
                     "config": _config_record(config),
+                    "grid": grid.to_dict(),
+                    "pusher": _pusher_record(model),
                     "model_state": model.state_dict(),
                     "optimizer": opt.state_dict(),
                     "epoch": epoch + 1,
@@ -187,6 +195,13 @@ def train_model(
 
 def _config_record(config: TrainConfig) -> dict[str, Any]:
     return asdict(config)
+
+
+def _pusher_record(model: nn.Module) -> dict[str, float]:
+    return {
+        "length": float(model.pusher_length),
+        "thickness": float(model.pusher_thickness),
+    }
 
 
 def train_nfd(
