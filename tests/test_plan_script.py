@@ -170,6 +170,8 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
         for t in (0, 1)
     )
     assert {r["seed"] for r in records} == {1000, 1001}  # the dev split's scene seeds
+    config = json.loads((out / "config.json").read_text())["num_objects=6"]  # one entry a scene
+    assert config["split"] == "dev" and config["planner"]["samples"] == 4
     report = json.loads((out / "report.json").read_text())
     rows = report["rows"]
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}

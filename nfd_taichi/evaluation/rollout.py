@@ -10,6 +10,7 @@ rewritten after every trial.
 from __future__ import annotations
 
 import copy
+import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -192,7 +193,12 @@ def run_rollouts(
     all records of the store. ``command`` heads the report."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "config.json", {"command": command, **config.to_dict()})
+    # one entry a scene, so the runs of a preset sharing OUT each keep their settings
+    configs = (
+        json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else {}
+    )
+    configs[scene_label(config.scene) or "training"] = {"command": command, **config.to_dict()}
+    atomic_write_json(out / "config.json", configs)
     store = out / "trials.jsonl"
     records = read_records(store)
     done = {r["key"] for r in records}
