@@ -9,6 +9,12 @@ from ..reports import markdown_table
 MODEL_LABELS = {"nfd": "NFD", "dvf": "DVF", "dvf_improved": "DVF-improved"}
 
 
+def _group_cells(r: dict) -> list:
+    """The cells that name a row: split, setting, scene, planner, budget, trials."""
+    return [r["split"], r["setting"], r.get("scene") or "training", r["planner"], r["budget"],
+            r["trials"]]  # fmt: skip
+
+
 def _pm(mean: float, se: float, digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {se:.{digits}f}" if np.isfinite(se) else f"{mean:.{digits}f}"
 
@@ -42,12 +48,7 @@ def rollout_table(rows: list[dict]) -> str:
         )
         body.append(
             [
-                r["split"],
-                r["setting"],
-                r.get("scene") or "training",
-                r["planner"],
-                r["budget"],
-                r["trials"],
+                *_group_cells(r),
                 _pm(r["mean_normalized_cost"], r["se_normalized_cost"], 4),
                 _pm(r["mean_success"], r["se_success"]),
                 times,
@@ -80,12 +81,7 @@ def paired_table(rows: list[dict]) -> str:
         )
         body.append(
             [
-                r["split"],
-                r["setting"],
-                r.get("scene") or "training",
-                r["planner"],
-                r["budget"],
-                r["trials"],
+                *_group_cells(r),
                 f"{r['success_before']:.3f} → {r['success_after']:.3f}",
                 f"{r['difference']:+.3f} ± {r['standard_error']:.3f}",
                 left,

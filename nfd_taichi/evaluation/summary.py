@@ -47,6 +47,9 @@ def record_leftovers(record: dict) -> dict[str, int]:
     return metrics.leftover_counts(xy, record["goals"], grid)
 
 
+GROUP_FIELDS = ("split", "setting", "scene", "planner", "budget")  # what makes a row
+
+
 def _group(r: dict) -> tuple:
     return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
             r["budget"])  # fmt: skip
@@ -59,7 +62,8 @@ def summarize(records: list[dict]) -> list[dict]:
     for r in records:
         groups.setdefault(_group(r), []).append(r)
     rows = []
-    for (split, setting, scene, planner, budget), rs in sorted(groups.items()):
+    for group, rs in sorted(groups.items()):
+        _, setting, scene, planner, _ = group
         last = [r["pushes"][-1] for r in rs]
         times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
         paper_cost, paper_success = paper_numbers(setting, planner, scene)
@@ -69,11 +73,7 @@ def summarize(records: list[dict]) -> list[dict]:
         success, success_se = mean_and_se([p["success"] for p in last])
         rows.append(
             {
-                "split": split,
-                "setting": setting,
-                "scene": scene,
-                "planner": planner,
-                "budget": budget,
+                **dict(zip(GROUP_FIELDS, group, strict=True)),
                 "trials": len(rs),
                 "mean_normalized_cost": cost,
                 "se_normalized_cost": cost_se,
@@ -111,7 +111,7 @@ def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
         if b is not None:
             groups.setdefault(_group(r), []).append((r, b))
     rows = []
-    for (split, setting, scene, planner, budget), pairs in sorted(groups.items()):
+    for group, pairs in sorted(groups.items()):
         after = np.array([r["pushes"][-1]["success"] for r, _ in pairs])
         before = np.array([b["pushes"][-1]["success"] for _, b in pairs])
         diff, se = mean_and_se(after - before)
@@ -121,11 +121,7 @@ def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
         ]
         rows.append(
             {
-                "split": split,
-                "setting": setting,
-                "scene": scene,
-                "planner": planner,
-                "budget": budget,
+                **dict(zip(GROUP_FIELDS, group, strict=True)),
                 "trials": len(pairs),
                 "success_before": float(before.mean()),
                 "success_after": float(after.mean()),
