@@ -311,3 +311,27 @@ def test_pretrained_model_beats_nothing_moves_on_held_out_pushes():
     # measured: 3.3e-3 against 1.17e-2 for "nothing moves"
     assert got["seq_mse"] < 0.5 * still["seq_mse"]
     assert got["seq_mse"] < 5e-3
+
+
+@pytest.mark.parametrize("channels", [(4, 8, 16, 32), (5, 7)])
+def test_other_depths_pad_to_their_pooling_multiple_and_round_trip(tmp_path, channels):
+    torch.manual_seed(3)
+    model = NFDModel(config=ModelConfig(channels)).eval()
+    with torch.no_grad():
+        model.out.bias.zero_()
+    multiple = 2 ** (len(channels) - 1)
+    g = torch.Generator().manual_seed(11)
+    s, r0, r1 = (torch.rand(2, 30, 42, generator=g) for _ in range(3))
+    ph, pw = (-30) % multiple, (-42) % multiple
+    with torch.no_grad():
+        out = model(s, r0, r1)
+        ref = model(*[torch.nn.functional.pad(x, (0, pw, 0, ph)) for x in (s, r0, r1)])
+    torch.testing.assert_close(out, ref[:, :30, :42], atol=1e-6, rtol=0)
+    assert 0 <= float(out.min()) and float(out.max()) <= 1
+    model.save(tmp_path / "m.pt")
+    back = NFDModel.load(tmp_path / "m.pt")
+    assert back.config.channels == channels
+    with torch.no_grad():
+        torch.testing.assert_close(back(s, r0, r1), out, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="two or more"):
+        ModelConfig((8,))

@@ -35,8 +35,8 @@ def build_parser():
         "--max-transitions", type=positive_int, help="train on this many (whole episodes)"
     )
     p.add_argument("--max-steps", type=positive_int, help="stop after this many gradient steps")
-    p.add_argument("--channels", type=positive_int, nargs=3, default=m.channels,
-                   help="U-Net widths at full, 1/2 and 1/4 resolution")  # fmt: skip
+    p.add_argument("--channels", type=positive_int, nargs="+", default=m.channels,
+                   help="U-Net widths from full resolution to the bottleneck (each level halves it)")  # fmt: skip
     p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--export", help="copy the best checkpoint here when done")

@@ -8,9 +8,9 @@ the step), output ``s_{t+1}``. Two output heads are available (``head``):
   ``c = σ(z_c)``; a convex combination of values in [0, 1], so the output stays in the field's
   range exactly, and "leave this pixel unchanged" is the easy ``g → 0``.
 
-The net has two 2× max-pool levels, so it is exactly translation equivariant for shifts by
-multiples of 4 pixels (away from the zero-padded border); inputs whose sides are not a multiple
-of 4 are padded and cropped back.
+With ``L`` widths the net has ``L - 1`` 2× max-pool levels, so it is exactly translation
+equivariant for shifts by multiples of ``2^(L-1)`` pixels (away from the zero-padded border);
+inputs whose sides are not a multiple of it are padded and cropped back.
 """
 
 from __future__ import annotations
@@ -34,14 +34,15 @@ HEADS = ("absolute", "gated")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Width of each U-Net level (full, 1/2, 1/4 resolution) and the output head."""
+    """Width of each U-Net level, from full resolution to the bottleneck (each level halves
+    the resolution), and the output head."""
 
-    channels: tuple[int, int, int] = (6, 12, 24)
+    channels: tuple[int, ...] = (6, 12, 24)
     head: str = "gated"
 
     def __post_init__(self) -> None:
-        if len(self.channels) != 3 or any(int(c) != c or c < 1 for c in self.channels):
-            raise ValueError(f"channels must be three positive integers, got {self.channels}")
+        if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
+            raise ValueError(f"channels must be two or more positive integers, got {self.channels}")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -82,13 +83,16 @@ class NFDModel(nn.Module):
         self.pusher_thickness = float(pusher_thickness)
         self.softness = default_softness(self.grid) if softness is None else float(softness)
         self.training_info: dict[str, Any] = {}
-        c0, c1, c2 = self.config.channels
-        self.enc0 = _double_conv(3, c0)
-        self.enc1 = _double_conv(c0, c1)
-        self.mid = _double_conv(c1, c2)
-        self.dec1 = _double_conv(c2 + c1, c1)
-        self.dec0 = _double_conv(c1 + c0, c0)
-        self.out = nn.Conv2d(c0, 2 if self.config.head == "gated" else 1, 1)
+        c = self.config.channels
+        self.levels = len(c) - 1  # pooling levels
+        # named enc0.., mid, ..dec0 and created in this order (the weights' names and the
+        # seeded initialisation do not depend on the depth's code path)
+        for k in range(self.levels):
+            setattr(self, f"enc{k}", _double_conv(3 if k == 0 else c[k - 1], c[k]))
+        self.mid = _double_conv(c[-2], c[-1])
+        for k in reversed(range(self.levels)):
+            setattr(self, f"dec{k}", _double_conv(c[k + 1] + c[k], c[k]))
+        self.out = nn.Conv2d(c[0], 2 if self.config.head == "gated" else 1, 1)
         if self.config.head == "gated":
             with torch.no_grad():  # start near the identity: most pixels do not change
                 self.out.bias[0] = -4.0
@@ -105,15 +109,19 @@ class NFDModel(nn.Module):
             )
         h, w = s.shape[-2:]
         x = torch.stack([s, r_t, r_t1], dim=1).contiguous(memory_format=torch.channels_last)
-        ph, pw = (-h) % 4, (-w) % 4
+        multiple = 2**self.levels
+        ph, pw = (-h) % multiple, (-w) % multiple
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph))
-        e0 = self.enc0(x)
-        e1 = self.enc1(F.max_pool2d(e0, 2))
-        m = self.mid(F.max_pool2d(e1, 2))
-        d1 = self.dec1(torch.cat([F.interpolate(m, scale_factor=2.0, mode="nearest"), e1], 1))
-        d0 = self.dec0(torch.cat([F.interpolate(d1, scale_factor=2.0, mode="nearest"), e0], 1))
-        z = self.out(d0)[..., :h, :w]
+        skips = []
+        for k in range(self.levels):
+            x = getattr(self, f"enc{k}")(x if k == 0 else F.max_pool2d(x, 2))
+            skips.append(x)
+        d = self.mid(F.max_pool2d(x, 2))
+        for k in reversed(range(self.levels)):
+            up = F.interpolate(d, scale_factor=2.0, mode="nearest")
+            d = getattr(self, f"dec{k}")(torch.cat([up, skips[k]], 1))
+        z = self.out(d)[..., :h, :w]
         if self.config.head == "absolute":
             return torch.sigmoid(z[:, 0])
         gate, value = torch.sigmoid(z[:, 0]), torch.sigmoid(z[:, 1])
