@@ -83,6 +83,32 @@ def test_split_by_episode(small_run):
         ds.split_by_episode(1.5)
 
 
+def test_split_of_the_first_rows_is_the_split_of_a_file_that_ended_there(small_run, tmp_path):
+    import h5py
+
+    ds = TransitionDataset(small_run[0])
+    ends = np.flatnonzero(np.diff(ds.episode)) + 1  # rows where a new episode starts
+    rows = int(ends[len(ends) // 2])
+    short = tmp_path / "short.h5"  # the same file cut after that episode
+    with h5py.File(small_run[0], "r") as src, h5py.File(short, "w") as dst:
+        for key, value in src.attrs.items():
+            dst.attrs[key] = value
+        for name in src:
+            data = src[name][...]
+            keep = data[data[:, 1] <= rows] if name == "episodes_done" else data[:rows]
+            dst.create_dataset(name, data=keep)
+    cut = TransitionDataset(str(short))
+    for a, b in zip(
+        ds.split_by_episode(0.4, 1, rows=rows), cut.split_by_episode(0.4, 1), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(
+        ds.split_by_episode(0.4, 1, rows=len(ds))[1], ds.split_by_episode(0.4, 1)[1]
+    )
+    with pytest.raises(ValueError, match="must end an episode"):
+        ds.split_by_episode(0.4, 1, rows=rows + 1)
+
+
 def test_same_seed_same_bytes(small_run, tmp_path):
     path, _ = small_run
     again = str(tmp_path / "again.h5")

@@ -35,6 +35,8 @@ def build_parser():
         "--max-transitions", type=positive_int, help="train on this many (whole episodes)"
     )
     p.add_argument("--max-steps", type=positive_int, help="stop after this many gradient steps")
+    p.add_argument("--rows", type=positive_int,
+                   help="use only the file's first ROWS rows (the split of a file that ended there)")  # fmt: skip
     p.add_argument("--channels", type=positive_int, nargs="+", default=m.channels,
                    help="U-Net widths from full resolution to the bottleneck (each level halves it)")  # fmt: skip
     p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
@@ -61,6 +63,7 @@ def _main(args, command: str) -> int:
         val_fraction=args.val_fraction,
         augment=args.augment,
         max_transitions=args.max_transitions,
+        dataset_rows=args.rows,
         max_steps=args.max_steps,
         extra={"data": args.data, "command": command},
     )

@@ -238,17 +238,28 @@ class TransitionDataset:
             return self[name]
         raise AttributeError(name)
 
-    def split_by_episode(self, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """Row indices ``(train, val)``; whole episodes go to one side, chosen at random."""
+    def split_by_episode(
+        self, val_fraction: float, seed: int = 0, rows: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Row indices ``(train, val)``; whole episodes go to one side, chosen at random.
+
+        ``rows``: split only the file's first ``rows`` rows (whole episodes), as the split of
+        a file that ended there — a model trained before the file was extended keeps its split.
+        """
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        episodes = np.unique(self.episode)
+        episode = self.episode
+        if rows is not None:
+            if not 0 < rows <= self.n or (rows < self.n and episode[rows] == episode[rows - 1]):
+                raise ValueError(f"rows={rows} must end an episode within the {self.n} rows")
+            episode = episode[:rows]
+        episodes = np.unique(episode)
         rng = np.random.default_rng(seed)
         n_val = int(round(val_fraction * len(episodes)))
         if val_fraction > 0 and len(episodes) > 1:
             n_val = min(max(n_val, 1), len(episodes) - 1)
         val_eps = rng.choice(episodes, size=n_val, replace=False)
-        is_val = np.isin(self.episode, val_eps)
+        is_val = np.isin(episode, val_eps)
         return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
     def pushes(self, indices: np.ndarray | None = None) -> list[np.ndarray]:

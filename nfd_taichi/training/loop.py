@@ -42,6 +42,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     augment: bool = False
     max_transitions: int | None = None
+    dataset_rows: int | None = None  # split and train on the file's first rows only
     max_steps: int | None = None  # stop after this many gradient steps (fixed budgets)
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -219,7 +220,7 @@ def train_nfd(
 
     torch.manual_seed(config.seed)  # the model's initial weights
     ds = TransitionDataset(data_path)
-    train_idx, val_idx = ds.split_by_episode(config.val_fraction, config.seed)
+    train_idx, val_idx = ds.split_by_episode(config.val_fraction, config.seed, config.dataset_rows)
     train_idx = subset_by_episode(ds, train_idx, config.max_transitions, config.seed)
     pusher = ds.pusher
     model = build_model("nfd", ds.grid, pusher, model_config)
