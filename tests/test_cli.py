@@ -11,7 +11,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ("plan", "evaluate", "train", "generate", "correlation", "benchmark")
+COMMANDS = ("plan", "evaluate", "train", "generate", "correlation", "benchmark", "calibrate")
 
 
 def _parsers(parser: argparse.ArgumentParser):
@@ -43,10 +43,12 @@ def test_every_option_has_help_and_shows_its_default(name):
         ("evaluate.py", ["summarize"]),
         ("evaluate.py", ["sweep"]),
         ("evaluate.py", ["prediction"]),
+        ("evaluate.py", ["perception"]),
         ("train.py", []),
         ("generate_data.py", []),
         ("correlation.py", []),
         ("benchmark.py", []),
+        ("calibrate.py", []),
     ],
 )
 def test_help_exits_0(script, args):
@@ -106,6 +108,7 @@ def test_entry_points_are_declared_for_every_command():
         ("nfd-generate", "generate"),
         ("nfd-correlation", "correlation"),
         ("nfd-benchmark", "benchmark"),
+        ("nfd-calibrate", "calibrate"),
     ]:
         assert f'{cmd} = "nfd_taichi.cli.{module}:main"' in text
         assert callable(importlib.import_module(f"nfd_taichi.cli.{module}").main)

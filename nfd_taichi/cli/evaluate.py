@@ -5,6 +5,7 @@ headed by its command, commit, date, machine and seeds).
     nfd-evaluate summarize out/gather out/obstacle --report docs/results/rollout
     nfd-evaluate sweep --samples 32,128,256 --trials 4 --split dev --out out/sweep
     nfd-evaluate prediction --data data/train.h5 --out docs/results/prediction
+    nfd-evaluate perception --split test --scenes 200 --out docs/results/perception
 
 Rollouts and sweeps resume: a rerun skips the trials already in OUT.
 """
@@ -20,7 +21,7 @@ from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, RolloutConfig
 from ..evaluation.seeds import SPLITS
 from ..models import MODELS
 from ..planning import PLANNERS, PlannerConfig
-from ..sim.env import DEFAULT_SIZES, EnvConfig
+from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
     HelpFormatter,
     add_planner_arguments,
@@ -70,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="blade length, m (the model renders the same blade)")  # fmt: skip
     g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")
     g.add_argument("--friction", type=float, default=e.friction, help="lateral friction")
+    g.add_argument("--observation", choices=OBSERVATIONS, default=e.observation,
+                   help="the planner's field: the segmentation render, or the one perceived "
+                   "in the RGB-D camera's image (costs and success stay true)")  # fmt: skip
     g.add_argument("--preset", choices=sorted(PRESETS),
                    help="run each scene of a preset instead: " + "; ".join(
                        f"{k}: {', '.join(v)}" for k, v in PRESETS.items()))  # fmt: skip
@@ -131,12 +135,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out episodes")
     p.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
     add_threads_argument(p, None)
+
+    c = sub.add_parser(
+        "perception",
+        help="the RGB-D camera's perceived field against the segmentation field",
+        description="Settled random piles of a seed split seen by the simulated RGB-D camera: "
+        "mean squared error, IoU and mass error of the perceived density field against the "
+        "segmentation field, as calibrated and with each camera fault on its own "
+        "(pose error, pixel noise, blur, lighting).",
+        formatter_class=HelpFormatter,
+    )
+    c.add_argument("--split", choices=sorted(SPLITS), default="test",
+                   help="scene seeds: dev for tuning, test for reported tables")  # fmt: skip
+    c.add_argument("--scenes", type=positive_int, default=200,
+                   help="scenes 0..SCENES-1 of the split (odd ones with an obstacle)")  # fmt: skip
+    c.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
     return parser
 
 
 def _dispatch(args, command: str) -> int:
     handlers = {"rollout": _rollout, "summarize": _summarize, "sweep": _sweep,
-                "prediction": _prediction}  # fmt: skip
+                "prediction": _prediction, "perception": _perception}  # fmt: skip
     return handlers[args.mode](args, command)
 
 
@@ -258,6 +277,20 @@ def _prediction(args, command: str) -> int:
     body = prediction_table(result["results"], args.sizes, args.models)
     write_report(stem, "Prediction accuracy: NFD vs DVF", body, result, prov)
     print(body)
+    return 0
+
+
+def _perception(args, command: str) -> int:
+    from ..evaluation.perception import evaluate_perception, write_perception_report
+
+    def show(k: int, errors: dict) -> None:
+        e = errors["rgbd/none"]
+        print(f"scene {k}: MSE {e['mse']:.2e} IoU(>0.5) {e['iou_half']:.3f} mass error "
+              f"{e['mass_error']:+.3f}", flush=True)  # fmt: skip
+
+    result = evaluate_perception(args.split, args.scenes, on_scene=show)
+    write_perception_report(args.out, result, args.split, command)
+    print(Path(args.out).with_suffix(".md").read_text())
     return 0
 
 

@@ -2,11 +2,19 @@
 
     nfd-plan                                      # one gather episode, the shipped model
     nfd-plan --task split --planner curve --obstacles --episodes 3
+    nfd-plan --observation camera                 # plan on the simulated camera's field
+    nfd-plan --observation image --image photo.png --calibration calib.json --goal 0.6 0.1
 
 Prints per push the normalized cost, success and planning time; writes OUT/episode_K.png
 (field, goal, executed pushes), OUT/episode_K.gif, OUT/config.json (the resolved settings)
 and OUT/episodes.json (every push: planner, timings, metrics, waypoints, goal zones in
-metres, final object poses).
+metres, final object poses). Costs and success are those of the true scene whatever the
+planner observes.
+
+With --observation image there is no simulator: one push is planned on the field of the
+photo (calibrated by nfd-calibrate) and written to OUT/plan.json for a robot controller
+(waypoints [t, x, y, yaw] in the table frame, seconds and metres; nfd_taichi.execution),
+with OUT/plan.png (the perceived field, goals and the push).
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from ..evaluation.seeds import SPLITS, scene_seed
+from ..perception import MIN_HEIGHT, OBJECT_HSV
 from ..planning import PlannerConfig
 from ..scene import GOAL_HALF_SIZE, TASKS
 from .common import (
@@ -72,19 +81,68 @@ def build_parser():
     p.add_argument("--goal-size", type=float, default=2 * GOAL_HALF_SIZE, help="goal zone side, m")
     p.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     p.add_argument("--out", default="plan_out", help="output folder")
+    p.add_argument(
+        "--observation",
+        choices=("segmentation", "camera", "image"),
+        default="segmentation",
+        help="the planner's field: the simulator's segmentation render, its RGB-D camera's "
+        "perceived field, or a photo (--image, --calibration: one push, no simulator)",
+    )
+    g = p.add_argument_group("from a photo (--observation image)")
+    g.add_argument("--image", help="RGB image of the workspace (PNG, JPEG, ...)")
+    g.add_argument("--calibration", help="that camera's calibration JSON (nfd-calibrate)")
+    g.add_argument(
+        "--depth",
+        help="depth image of the same view: .npy in metres or 16-bit PNG in millimetres "
+        "(needs a calibration with intrinsics and table plane)",
+    )
+    g.add_argument(
+        "--color",
+        type=int,
+        nargs=6,
+        default=[*OBJECT_HSV[0], *OBJECT_HSV[1]],
+        metavar=("H", "S", "V", "H", "S", "V"),
+        help="the objects' colour: lower and upper HSV bounds in OpenCV units (H 0-179, "
+        "S and V 0-255; a lower H above the upper wraps round red)",
+    )
+    g.add_argument(
+        "--min-height",
+        type=float,
+        default=MIN_HEIGHT,
+        help="with --depth: object points lie at least this high above the table, m",
+    )
+    g.add_argument(
+        "--plane-height",
+        type=float,
+        default=0.0,
+        help="warp the plane this high above the table (the objects' tops), m; needs "
+        "intrinsics and table plane in the calibration",
+    )
     add_threads_argument(p, cpu_count())
     return p
+
+
+def _check_observation_options(args) -> None:
+    image = args.observation == "image"
+    given = [f"--{k}" for k in ("image", "calibration", "depth") if getattr(args, k)]
+    if not image and given:
+        raise ValueError(f"{', '.join(given)} need --observation image")
+    if image and not (args.image and args.calibration):
+        raise ValueError("--observation image needs --image and --calibration")
+    if image and args.obstacles:
+        raise ValueError("--obstacles places a simulated cylinder; a photo has its own scene")
+    if image and args.task != "spread" and not args.goal:
+        raise ValueError(f"--observation image: give the {args.task} goal zone(s) with --goal X Y")
 
 
 def _main(args, command: str) -> int:
     import numpy as np
 
     from ..atomic_io import atomic_write_json
-    from ..evaluation.episode import env_for_model, run_episode
-    from ..evaluation.media import save_episode_figure, save_episode_gif
     from ..planning import Task, config_for_model
     from ..scene import check_goal
 
+    _check_observation_options(args)
     set_threads(args.threads)
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
     model = planning_model(args.checkpoint)
@@ -100,7 +158,15 @@ def _main(args, command: str) -> int:
             check_goal({"center": tuple(c), "half_size": (h, h)}, model.grid) for c in args.goal
         ]
         Task(args.task, model.grid, goals)  # the right number of zones for the task
-    env = env_for_model(model, objects=args.objects, num_objects=num_objects)
+    if args.observation == "image":
+        return _plan_from_image(args, command, model, cfg, goals or [])
+
+    from ..evaluation.episode import env_for_model, run_episode
+    from ..evaluation.media import save_episode_figure, save_episode_gif
+
+    env = env_for_model(
+        model, objects=args.objects, num_objects=num_objects, observation=args.observation
+    )
 
     out = Path(args.out)
     atomic_write_json(
@@ -152,6 +218,62 @@ def _main(args, command: str) -> int:
         },
     )
     print(f"wrote {out / 'episodes.json'}")
+    return 0
+
+
+def _plan_from_image(args, command: str, model, cfg, goals: list[dict]) -> int:
+    """One push planned on the field of a photo, written for a robot controller."""
+    import torch
+
+    from ..atomic_io import atomic_write_json
+    from ..evaluation.media import save_plan_figure
+    from ..execution import push_file
+    from ..perception import Calibration, density_from_image, read_depth, read_rgb
+    from ..planning import Task, plan_push
+
+    calib = Calibration.load(args.calibration)
+    calib.check_grid(model.grid)
+    rgb = read_rgb(args.image)
+    depth = read_depth(args.depth) if args.depth else None
+    field = density_from_image(
+        rgb,
+        calib,
+        model.grid,
+        depth=depth,
+        color=(tuple(args.color[:3]), tuple(args.color[3:])),
+        min_height=args.min_height,
+        plane_height=args.plane_height,
+    )
+    task = Task(args.task, model.grid, goals)
+    plan = plan_push(model, field, task, cfg, seed=args.seed)
+    cost0 = float(task.eval_cost(torch.from_numpy(field).double()))
+    doc = push_file(
+        plan.waypoints.numpy(),
+        model.grid,
+        pusher_length=model.pusher_length,
+        pusher_thickness=model.pusher_thickness,
+        command=command,
+        image=str(args.image),
+        calibration=str(args.calibration),
+        depth=None if args.depth is None else str(args.depth),
+        task=args.task,
+        goals=[{"center": list(g["center"]), "half_size": list(g["half_size"])} for g in goals],
+        planner=asdict(cfg),
+        field_mass_pixels=float(field.sum()),
+        eval_cost=cost0,
+        predicted_plan_cost=plan.predicted_cost,
+        feasible=plan.feasible,
+        planning_time=plan.planning_time,
+    )
+    out = Path(args.out)
+    atomic_write_json(out / "plan.json", doc)
+    save_plan_figure(field, plan.waypoints.numpy(), goals, model.grid, out / "plan.png")
+    print(
+        f"planned one {args.planner} push on {args.image}: evaluation cost {cost0:.2f}, "
+        f"predicted plan cost {plan.predicted_cost:.2f}, {len(doc['waypoints'])} waypoints "
+        f"over {doc['duration']:.2f} s, planning {plan.planning_time:.2f} s"
+    )
+    print(f"wrote {out / 'plan.json'} and {out / 'plan.png'}")
     return 0
 
 

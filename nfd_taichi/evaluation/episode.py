@@ -49,7 +49,8 @@ def run_episode(
     scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, goals)
     obs, info = env.reset(seed=seed, options=scene)
     task = Task.from_info(kind, info, env.grid, weights)
-    cost0 = float(task.eval_cost(torch.from_numpy(obs).double()))
+    # costs and frames from the true field: the observation may be a perceived one
+    cost0 = float(task.eval_cost(torch.from_numpy(info["true_field"]).double()))
     record = {
         "seed": int(seed),
         "task": kind,
@@ -71,14 +72,14 @@ def run_episode(
         },
         "pushes": [],
     }
-    frames = [obs] if keep_frames else None
+    frames = [info["true_field"]] if keep_frames else None
     frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
     for k in range(pushes):
         plan = plan_push(model, obs, task, cfg, seed=seed * 1000 + k)
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
         if not np.isfinite(info["object_poses"]).all():  # its field and success mean nothing
             raise ValueError(f"scene seed {seed}, push {k}: the physics blew up (NaN poses)")
-        cost = float(task.eval_cost(torch.from_numpy(obs).double()))
+        cost = float(task.eval_cost(torch.from_numpy(info["true_field"]).double()))
         record["pushes"].append(
             {
                 "push": k,
@@ -97,7 +98,7 @@ def run_episode(
         if keep_frames:
             frames.extend(list(info["fields"][1:]))
             frame_poses.extend(np.asarray(info["reached"])[1:].tolist())
-            frames.append(obs)
+            frames.append(info["true_field"])
             frame_poses.append(None)
     record["final_object_poses"] = info["object_poses"].tolist()
     if keep_frames:

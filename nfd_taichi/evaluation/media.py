@@ -70,6 +70,37 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
     plt.close(fig)
 
 
+def save_plan_figure(
+    field: np.ndarray, waypoints: np.ndarray, goals: list[dict], grid: Grid, path
+) -> None:
+    """One planned push over the field it was planned on, with the goal zones."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    fig, ax = plt.subplots(figsize=(4.8, 4.6))
+    ax.imshow(np.asarray(field).T, origin="lower", extent=grid.extent, cmap="Greys", vmin=0,
+              vmax=1)  # fmt: skip
+    for g in goals:
+        (cx, cy), (hx, hy) = g["center"], g["half_size"]
+        ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec="tab:green",
+                               lw=2))  # fmt: skip
+    w = np.asarray(waypoints)
+    ax.plot(w[:, 0], w[:, 1], "-", color="tab:blue", lw=1.5)
+    ax.plot(w[0, 0], w[0, 1], "o", color="tab:blue", ms=4)
+    ax.set_xlim(grid.x_min, grid.x_max)
+    ax.set_ylim(grid.y_min, grid.y_max)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("perceived field and the planned push")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"), ".png")
+    plt.close(fig)
+
+
 def episode_frames_rgb(record: dict, grid: Grid, scale: int = 4) -> list[np.ndarray]:
     """uint8 RGB frames (world x to the right, y up): field in grey, goals green, obstacles
     red, the pusher (where the frame has one) blue."""

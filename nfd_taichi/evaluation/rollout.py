@@ -24,8 +24,10 @@ from .episode import env_for_model, run_episode
 from .report import write_rollout_report
 from .store import append_record, read_records
 
-# the EnvConfig fields a rollout may change: objects, pusher and physics
-SCENE_OPTIONS = ("objects", "num_objects", "object_size", "pusher_length", "mass", "friction")
+# the EnvConfig fields a rollout may change: objects, pusher, physics and what is observed
+SCENE_OPTIONS = (
+    "objects", "num_objects", "object_size", "pusher_length", "mass", "friction", "observation"
+)  # fmt: skip
 # zero-shot scenes of the paper's Table 5 and beyond it: name -> EnvConfig overrides
 PRESETS = {
     "generalization": {
@@ -67,7 +69,7 @@ class RolloutConfig:
     pushes: int = 10
     weights: Weights = field(default_factory=Weights)
     planner: dict = field(default_factory=dict)
-    scene: dict = field(default_factory=dict)  # EnvConfig overrides (objects, pusher, physics)
+    scene: dict = field(default_factory=dict)  # EnvConfig overrides (SCENE_OPTIONS)
 
     def __post_init__(self) -> None:
         bad = [s for s in self.settings if s not in SETTINGS]

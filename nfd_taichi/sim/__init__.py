@@ -1,5 +1,6 @@
 """PyBullet ground truth: the pile's bodies (``bodies``), the top-down density-field camera
-(``camera``) and the push environment (``env``). The model side never imports this."""
+(``camera``), the perspective RGB-D camera (``rgbd_camera``) and the push environment
+(``env``). The model side never imports this."""
 
 from .env import EnvConfig, PileEnv
 

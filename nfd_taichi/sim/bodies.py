@@ -20,6 +20,9 @@ PUSHER_CLEARANCE = 0.001  # blade bottom above the table
 PUSHER_MASS = 1.0
 PUSHER_MAX_FORCE = 50.0
 DISK_HEIGHT = 0.01
+# colours for the RGB-D camera (sim/rgbd_camera.py); the segmentation camera sees body ids only
+OBJECT_RGBA = (0.9, 0.35, 0.05, 1.0)  # orange: nfd_taichi.perception.OBJECT_HSV
+TABLE_RGBA = (0.6, 0.6, 0.6, 1.0)  # grey: no hue to mistake for the objects'
 
 
 @dataclass
@@ -54,6 +57,7 @@ def add_table(client: BulletClient, friction: float) -> int:
     col = client.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, hz])
     table = client.createMultiBody(0, col, -1, basePosition=[0.5, 0.0, -hz])
     client.changeDynamics(table, -1, lateralFriction=friction)
+    client.changeVisualShape(table, -1, rgbaColor=list(TABLE_RGBA))
     return table
 
 
@@ -69,7 +73,7 @@ def object_shapes(client: BulletClient, kind: str, size: float) -> tuple[int, in
         h = [size / 2] * 3
         return (
             client.createCollisionShape(pb.GEOM_BOX, halfExtents=h),
-            client.createVisualShape(pb.GEOM_BOX, halfExtents=h),
+            client.createVisualShape(pb.GEOM_BOX, halfExtents=h, rgbaColor=OBJECT_RGBA),
         )
     if kind == "octahedra":
         verts = octahedron_vertices(size)
@@ -79,18 +83,29 @@ def object_shapes(client: BulletClient, kind: str, size: float) -> tuple[int, in
             pb.GEOM_MESH,
             vertices=verts,
             indices=[0, 2, 4, 2, 1, 4, 1, 3, 4, 3, 0, 4, 2, 0, 5, 1, 2, 5, 3, 1, 5, 0, 3, 5],
+            rgbaColor=OBJECT_RGBA,
         )
         return col, vis
     if kind == "disk":
         return (
             client.createCollisionShape(pb.GEOM_CYLINDER, radius=size / 2, height=DISK_HEIGHT),
-            client.createVisualShape(pb.GEOM_CYLINDER, radius=size / 2, length=DISK_HEIGHT),
+            client.createVisualShape(
+                pb.GEOM_CYLINDER, radius=size / 2, length=DISK_HEIGHT, rgbaColor=OBJECT_RGBA
+            ),
         )
     raise ValueError(f"unknown object kind {kind!r}; expected 'cubes', 'octahedra' or 'disk'")
 
 
 def object_half_height(kind: str, size: float) -> float:
     return DISK_HEIGHT / 2 if kind == "disk" else size / 2
+
+
+def object_top_height(kind: str, size: float) -> float:
+    """Height of an object's top above the table when it rests flat: a cube's edge, the
+    disk's thickness, an octahedron's face-to-face distance (size / √3)."""
+    if kind == "octahedra":
+        return size / np.sqrt(3.0)
+    return DISK_HEIGHT if kind == "disk" else size
 
 
 def add_objects(

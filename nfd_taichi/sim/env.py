@@ -20,9 +20,11 @@ from .. import scene as scene_spec
 from ..grid import Grid
 from . import bodies as scene
 from .camera import TopDownCamera
+from .rgbd_camera import RGBDCamera, object_perception
 
 CONSTRAINT_ERP = 0.25  # pybullet's fraction of a constraint's error corrected per step
 DEFAULT_SIZES = {"cubes": 0.01, "octahedra": 0.006, "disk": 0.08}
+OBSERVATIONS = ("segmentation", "camera")
 
 
 @dataclass
@@ -52,6 +54,9 @@ class EnvConfig:
     settle_speed: float = 0.005  # settled once no object moves faster (m/s)
     supersample: int = 4
     block_tolerance: float = 0.003  # pusher this far (m) behind its target = blocked
+    # "segmentation": the top-down render (ground truth); "camera": the field perceived in
+    # the RGB-D camera's image (sim/rgbd_camera.py); costs and success stay true either way
+    observation: str = "segmentation"
 
     def __post_init__(self) -> None:
         if self.objects not in DEFAULT_SIZES:
@@ -60,6 +65,8 @@ class EnvConfig:
             )
         if self.object_size is None:
             self.object_size = DEFAULT_SIZES[self.objects]
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         for name in ("object_size", "mass", "pusher_length", "pusher_thickness", "push_speed"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -94,12 +101,14 @@ def segment_steps(a: np.ndarray, b: np.ndarray, speed: float, half_length: float
 
 
 class PileEnv:
-    """Pile of objects on a table pushed by a flat blade; observation = density field."""
+    """Pile of objects on a table pushed by a flat blade; observation = density field (the
+    segmentation render, or the RGB-D camera's perceived field)."""
 
     def __init__(self, config: EnvConfig | None = None) -> None:
         self.config = config or EnvConfig()
         self.grid = self.config.grid
         self.camera = TopDownCamera(self.grid, self.config.supersample)
+        self.rgbd = RGBDCamera(self.grid) if self.config.observation == "camera" else None
         self.client = scene.connect()
         self.bodies: scene.SceneBodies | None = None
         self.rng = np.random.default_rng()
@@ -165,11 +174,12 @@ class PileEnv:
             self._settle()
         self.num_pushes = 0
         self._masks()
-        obs = self.observe()
+        truth = self.true_field()
+        obs = truth if self.rgbd is None else self._perceive()
         self._goal_distance = self._goal_distance_pixels() if self.goals else None
-        self._cost0 = self._cost(obs)
+        self._cost0 = self._cost(truth)
         self._last_cost = self._cost0
-        info = self._info(obs)
+        info = self._info(truth)
         return obs, info
 
     def _drop_positions(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -208,7 +218,18 @@ class PileEnv:
     # ---- observation ----------------------------------------------------------------------
 
     def observe(self) -> np.ndarray:
-        """Density field ``[H, W]`` float32 of the objects seen from above."""
+        """The observation ``[H, W]`` float32: ``true_field()``, or with ``observation=
+        "camera"`` the density field perceived in the RGB-D camera's image."""
+        return self.true_field() if self.rgbd is None else self._perceive()
+
+    def _perceive(self) -> np.ndarray:
+        cfg = self.config
+        top = scene.object_top_height(cfg.objects, cfg.object_size)
+        return self.rgbd.perceive(self.client, **object_perception(top))
+
+    def true_field(self) -> np.ndarray:
+        """Density field ``[H, W]`` float32 of the objects seen from above (the segmentation
+        render: ground truth)."""
         c = self.client
         xy = [c.getBasePositionAndOrientation(b)[0][:2] for b in self.bodies.objects]
         # half the space diagonal bounds every supported shape's reach from its centre
@@ -250,10 +271,11 @@ class PileEnv:
             return float("nan")
         return metrics.field_cost(obs, self._goal_distance)
 
-    def _info(self, obs: np.ndarray) -> dict:
+    def _info(self, truth: np.ndarray) -> dict:
         poses = self.object_poses()
-        cost = self._cost(obs)
+        cost = self._cost(truth)
         return {
+            "true_field": truth,
             "object_poses": poses,
             "object_states": self.object_states(),
             "goal_mask": self.goal_mask,
@@ -338,7 +360,7 @@ class PileEnv:
         c.resetBasePositionAndOrientation(b.pusher, [start[0], start[1], z_high], orn)
         c.resetBaseVelocity(b.pusher, [0, 0, 0], [0, 0, 0])
         self._vertical(start, z_high, z_low)
-        fields = [self.observe()]
+        fields = [self.true_field()]  # ground truth at every waypoint, whatever is observed
         reached = [self.pusher_pose()]
         object_poses = [self.object_poses()]
         blocked = False
@@ -360,7 +382,7 @@ class PileEnv:
                     # hold where it stopped so it does not keep ramming the obstacle
                     here = self.pusher_pose()
                     self._drive(np.array([here[0], here[1], z_low]), here[2])
-                fields.append(self.observe())
+                fields.append(self.true_field())
             else:
                 fields.append(fields[-1])
             reached.append(self.pusher_pose())
@@ -371,8 +393,9 @@ class PileEnv:
         c.resetBasePositionAndOrientation(b.pusher, park.tolist(), [0, 0, 0, 1])
         c.changeConstraint(b.pusher_constraint, park.tolist(), maxForce=scene.PUSHER_MAX_FORCE)
         self.num_pushes += 1
-        obs = self.observe()
-        info = self._info(obs)
+        truth = self.true_field()
+        obs = truth if self.rgbd is None else self._perceive()
+        info = self._info(truth)
         prev = self._last_cost
         info.update(
             blocked=blocked,
