@@ -6,7 +6,8 @@
     nfd-plan --observation image --image photo.png --calibration calib.json --goal 0.6 0.1
 
 Prints per push the normalized cost, success and planning time; writes OUT/episode_K.png
-(field, goal, executed pushes), OUT/episode_K.gif, OUT/config.json (the resolved settings)
+(field, goal, executed pushes), OUT/episode_K.gif, OUT/config.json (the resolved settings),
+with --observation camera OUT/camera_K.png (the camera's last view) and its calibration,
 and OUT/episodes.json (every push: planner, timings, metrics, waypoints, goal zones in
 metres, final object poses). Costs and success are those of the true scene whatever the
 planner observes.
@@ -203,6 +204,13 @@ def _main(args, command: str) -> int:
             save_episode_figure(rec, model.grid, png)
             save_episode_gif(rec, model.grid, gif)
             print(f"wrote {png} and {gif}", flush=True)
+            if env.rgbd is not None:  # the camera's last view: a photo for the image path
+                from ..perception import write_rgb
+
+                photo = out / f"camera_{e}.png"
+                write_rgb(photo, env.rgbd.render(env.client)[0])
+                env.rgbd.calibration().save(out / "camera_calibration.json")
+                print(f"wrote {photo} and {out / 'camera_calibration.json'}", flush=True)
             episodes.append({k: v for k, v in rec.items() if k not in ("frames", "frame_poses")})
     finally:
         env.close()
