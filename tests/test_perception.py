@@ -538,6 +538,11 @@ def test_plan_with_the_camera_observation(tmp_path):
     assert config["env"]["observation"] == "camera"
     (episode,) = json.loads((out / "episodes.json").read_text())["episodes"]
     assert len(episode["pushes"]) == 1 and 0 <= episode["pushes"][0]["success"] <= 1
+    # the camera's last view and its calibration: the input of the photo-to-push path
+    from nfd_taichi.perception import Calibration, read_rgb
+
+    assert read_rgb(out / "camera_0.png").shape == (480, 640, 3)
+    Calibration.load(out / "camera_calibration.json").check_grid(Grid())
 
 
 # ---- timing and records ---------------------------------------------------------------------
