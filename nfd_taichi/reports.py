@@ -23,33 +23,22 @@ from .atomic_io import atomic_write_json, atomic_write_text
 _ROOT = Path(__file__).resolve().parents[1]
 
 
+CODE = ("nfd_taichi", "kernels", "scripts", "pyproject.toml")  # what "+dirty" looks at
+
+
+def _git(root: Path, *args: str) -> str:
+    return subprocess.run(
+        ["git", "-C", str(root), *args], capture_output=True, text=True, check=True
+    ).stdout.strip()
+
+
 def git_commit(root: Path = _ROOT) -> str:
-    """The checkout's commit, with ``+dirty`` for uncommitted changes outside ``docs/``;
-    ``unknown`` outside git."""
+    """The checkout's commit, with ``+dirty`` for uncommitted changes to the code (the
+    package, kernels, scripts, pyproject; reports and prose do not count); ``unknown``
+    outside git."""
     try:
-        head = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            # reports and figures under docs/ are outputs, not code
-            [
-                "git",
-                "-C",
-                str(root),
-                "status",
-                "--porcelain",
-                "--untracked-files=no",
-                "--",
-                ".",
-                ":(exclude)docs",
-            ],  # fmt: skip
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
+        head = _git(root, "rev-parse", "--short=12", "HEAD")
+        dirty = _git(root, "status", "--porcelain", "--untracked-files=no", "--", *CODE)
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
