@@ -75,3 +75,13 @@ def test_scene_options_reach_the_env_and_the_model_render():
         RolloutConfig(scene={"gravity": 1.0})
     with pytest.raises(ValueError, match="objects"):
         RolloutConfig(scene={"objects": "spheres"})
+
+
+def test_success_counts_centres_for_every_object_kind():
+    from nfd_taichi import Grid, metrics
+
+    goal = [{"center": (0.5, 0.0), "half_size": (0.06, 0.06)}]
+    # a disk of radius 4 cm centred 5 cm from the goal's centre pokes 3 cm out: it counts
+    assert metrics.success("gather", [[0.55, 0.0]], goal, Grid()) == 1.0
+    # one just outside does not, however much of it overlaps the zone
+    assert metrics.success("gather", [[0.5605, 0.0]], goal, Grid()) == 0.0
