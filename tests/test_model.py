@@ -10,6 +10,14 @@ from nfd_taichi.models.nfd import ModelConfig, NFDModel
 SMALL = Grid(size=0.1, n=8, center=(0.5, 0.0))
 
 
+def classic(channels=(6, 12, 24), head: str = "gated") -> ModelConfig:
+    """The classic U-Net: every level at its full resolution, concatenated skips."""
+    return ModelConfig(channels, head, stem=1, skip="concat")
+
+
+CLASSIC = classic()
+
+
 def _poses(batch: int, steps: int, grid: Grid, seed: int = 0) -> torch.Tensor:
     """Straight pushes of ``steps`` segments inside ``grid``, ``[B, steps + 1, 3]``."""
     g = torch.Generator().manual_seed(seed)
@@ -29,7 +37,7 @@ def _fields(batch: int, grid: Grid, seed: int = 0) -> torch.Tensor:
 @pytest.mark.parametrize("head", ["gated", "absolute"])
 def test_shapes_range_and_batching(head):
     torch.manual_seed(0)
-    model = NFDModel(config=ModelConfig(head=head)).eval()
+    model = NFDModel(config=classic(head=head)).eval()
     grid = model.grid
     s = _fields(5, grid)
     poses = _poses(5, 3, grid)
@@ -47,7 +55,7 @@ def test_shapes_range_and_batching(head):
 
 def test_fully_convolutional_any_size():
     torch.manual_seed(0)
-    model = NFDModel().eval()
+    model = NFDModel(config=CLASSIC).eval()
     for h, w in [(16, 16), (30, 42), (64, 64)]:
         x = torch.rand(2, h, w)
         assert model(x, x, x).shape == (2, h, w)
@@ -55,7 +63,7 @@ def test_fully_convolutional_any_size():
 
 def test_step_and_rollout_match_forward_on_the_reference_rendering():
     torch.manual_seed(1)
-    model = NFDModel().eval()
+    model = NFDModel(config=CLASSIC).eval()
     grid = model.grid
     s, poses = _fields(3, grid), _poses(3, 2, grid)
     r = render_pusher_dense(poses, grid, model.pusher_length, model.pusher_thickness)
@@ -68,7 +76,7 @@ def test_step_and_rollout_match_forward_on_the_reference_rendering():
 
 def test_drift_is_the_rollout_with_empty_pusher_fields():
     torch.manual_seed(2)
-    model = NFDModel().eval()
+    model = NFDModel(config=CLASSIC).eval()
     s = _fields(2, model.grid)
     zero = torch.zeros_like(s)
     with torch.no_grad():
@@ -86,7 +94,7 @@ def test_drift_is_the_rollout_with_empty_pusher_fields():
 def test_translation_equivariance(shift):
     """Shift field and poses by whole pixels (multiples of the net's total stride 4)."""
     torch.manual_seed(2)
-    model = NFDModel().eval()
+    model = NFDModel(config=CLASSIC).eval()
     big = Grid(size=0.8, n=128, center=(0.5, 0.0))  # same 6.25 mm pixels; room for the RF
     assert big.resolution == model.grid.resolution
     s = torch.zeros(1, 128, 128)
@@ -112,7 +120,7 @@ def test_translation_equivariance(shift):
 
 def test_gradients_reach_poses_through_rollout():
     torch.manual_seed(3)
-    model = NFDModel().eval()
+    model = NFDModel(config=CLASSIC).eval()
     grid = model.grid
     s = torch.zeros(2, *grid.shape)
     s[:, 28:36, 28:36] = 1.0
@@ -126,7 +134,7 @@ def test_gradients_reach_poses_through_rollout():
 
 def test_rollout_gradcheck_float64():
     torch.manual_seed(4)
-    model = NFDModel(SMALL, ModelConfig(channels=(2, 3, 4))).double().eval()
+    model = NFDModel(SMALL, classic((2, 3, 4))).double().eval()
     s = _fields(1, SMALL).double()
     poses = _poses(1, 2, SMALL).double().requires_grad_()
     s0 = s.clone().requires_grad_()
@@ -136,7 +144,7 @@ def test_rollout_gradcheck_float64():
 
 
 def test_parameters_and_flops_per_prediction():
-    model = NFDModel()
+    model = NFDModel(config=CLASSIC)
     assert 1.2e4 < model.num_parameters() < 2.0e4  # the paper's net has 1.53e4
     # FlopCounterMode counts 2 FLOPs per multiply-add of every convolution
     n = model.grid.n
@@ -151,7 +159,7 @@ def test_parameters_and_flops_per_prediction():
 
 def test_save_load_round_trip(tmp_path):
     torch.manual_seed(5)
-    model = NFDModel(config=ModelConfig(channels=(4, 8, 8), head="absolute"), pusher_length=0.06)
+    model = NFDModel(config=classic((4, 8, 8), head="absolute"), pusher_length=0.06)
     model.training_info = {"val_mse": 1e-3}
     path = tmp_path / "m.pt"
     model.save(path)
@@ -165,7 +173,7 @@ def test_save_load_round_trip(tmp_path):
 
 
 def test_bad_checkpoints_raise_value_error(tmp_path):
-    model = NFDModel()
+    model = NFDModel(config=CLASSIC)
     path = tmp_path / "m.pt"
     model.save(path)
     with pytest.raises(ValueError, match="trained for"):
@@ -187,7 +195,7 @@ def test_bad_checkpoints_raise_value_error(tmp_path):
 
 
 def test_bad_inputs_raise_value_error():
-    model = NFDModel()
+    model = NFDModel(config=CLASSIC)
     s = torch.zeros(2, 64, 64)
     with pytest.raises(ValueError, match="grid shape"):
         model.rollout(torch.zeros(2, 32, 32), torch.zeros(2, 3, 3))
@@ -210,7 +218,7 @@ def test_pretrained_checkpoint_loads_for_the_default_grid():
 @pytest.mark.parametrize("head", ["gated", "absolute"])
 def test_heads_stay_in_range_for_large_logits(head):
     torch.manual_seed(6)
-    model = NFDModel(config=ModelConfig(head=head)).eval()
+    model = NFDModel(config=classic(head=head)).eval()
     s = _fields(4, model.grid)
     r = model.render(_poses(4, 1, model.grid))
     logits = []
@@ -234,7 +242,7 @@ def test_heads_stay_in_range_for_large_logits(head):
 @pytest.mark.parametrize("h, w", [(30, 42), (33, 29), (62, 64)])
 def test_odd_sides_equal_the_zero_padded_input_cropped(head, h, w):
     torch.manual_seed(7)
-    model = NFDModel(config=ModelConfig(head=head)).eval()
+    model = NFDModel(config=classic(head=head)).eval()
     with torch.no_grad():
         model.out.bias.zero_()  # an open gate: the output depends on the net, not only on s
     g = torch.Generator().manual_seed(h * w)
@@ -270,7 +278,7 @@ def test_load_model_rejects_corrupt_and_foreign_checkpoints(tmp_path):
 
     torch.manual_seed(8)
     path = tmp_path / "m.pt"
-    NFDModel().save(path)
+    NFDModel(config=CLASSIC).save(path)
     assert isinstance(load_model(path), NFDModel)
     corrupt = tmp_path / "corrupt.pt"
     _flip_bytes_in_largest_record(path, corrupt)  # a weight's bytes, not the zip structure
@@ -316,7 +324,7 @@ def test_pretrained_model_beats_nothing_moves_on_held_out_pushes():
 @pytest.mark.parametrize("channels", [(4, 8, 16, 32), (5, 7)])
 def test_other_depths_pad_to_their_pooling_multiple_and_round_trip(tmp_path, channels):
     torch.manual_seed(3)
-    model = NFDModel(config=ModelConfig(channels)).eval()
+    model = NFDModel(config=classic(channels)).eval()
     with torch.no_grad():
         model.out.bias.zero_()
     multiple = 2 ** (len(channels) - 1)

@@ -8,7 +8,14 @@ from scipy.ndimage import distance_transform_edt
 from nfd_taichi.fields.costs import goal_distance_pixels
 from nfd_taichi.grid import Grid
 from nfd_taichi.models import NFDModel, load_model
-from nfd_taichi.planning import PlannerConfig, Task, Weights, config_for_model, plan_push
+from nfd_taichi.planning import (
+    PlannerConfig,
+    Task,
+    Weights,
+    config_for_model,
+    plan_push,
+    predicted_cost,
+)
 from nfd_taichi.planning.config import curve_basis
 from nfd_taichi.planning.sampling import FEASIBLE_OVERLAP, initial_controls
 from nfd_taichi.planning.trajectory import path_length
@@ -216,11 +223,9 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     steps = plan.waypoints.shape[0] - 1
     group = cfg if steps == cfg.num_points - 1 else cfg.short_group()
     assert steps == group.num_points - 1
-    # the returned cost is the model's prediction for the returned waypoints, less its drift
-    with torch.no_grad():
-        fields = model.rollout(s[None], plan.waypoints[None]) - model.drift(s[None], steps)
-        again = task.plan_cost(fields, model.render(plan.waypoints[None]), s)
-    assert abs(float(again) - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
+    # the returned cost is the model's prediction for the returned waypoints
+    again = predicted_cost(model, s, plan.waypoints, task, cfg)
+    assert abs(again - plan.predicted_cost) < 1e-3 * abs(plan.predicted_cost) + 1e-3
     w = plan.waypoints
     assert GRID.contains(w[:, :2], margin=cfg.edge_margin - 1e-6).all()
     assert group.min_length - 1e-4 <= float(path_length(w[:, :2])) <= group.max_length + 1e-4
@@ -292,6 +297,40 @@ def test_same_seed_same_plan(model):
     c = plan_push(model, s, task, cfg, seed=3)
     assert torch.equal(a.waypoints, b.waypoints)
     assert not torch.equal(a.waypoints, c.waypoints)
+
+
+@pytest.mark.parametrize("crop", [None, 32])
+def test_batched_and_unbatched_planning_give_the_same_plan(model, crop):
+    """Scoring in chunks of one sample or all at once changes nothing but the speed."""
+    s = blob()
+    task = Task("gather", GRID, [GOAL], GRID.disk_mask((0.52, 0.0), 0.015))
+    plans = [
+        plan_push(
+            model,
+            s,
+            task,
+            PlannerConfig(
+                planner="opt", samples=8, refine=8, iters=2, seed=4, crop=crop, chunk=chunk
+            ),
+        )  # fmt: skip
+        for chunk in (1, 64)
+    ]
+    torch.testing.assert_close(plans[0].waypoints, plans[1].waypoints, atol=1e-5, rtol=0)
+    assert plans[0].predicted_cost == pytest.approx(plans[1].predicted_cost, rel=1e-4, abs=1e-4)
+
+
+def test_cropped_planning_lowers_the_cost_and_scores_by_cropped_rollouts(model):
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    cfg = PlannerConfig(planner="opt", samples=16, refine=4, iters=3, seed=2, crop=32)
+    plan = plan_push(model, s, task, cfg)
+    assert plan.predicted_cost < plan.initial_cost
+    cropped = predicted_cost(model, s, plan.waypoints, task, cfg)
+    assert cropped == pytest.approx(plan.predicted_cost, rel=1e-4, abs=1e-4)
+    whole = predicted_cost(model, s, plan.waypoints, task, PlannerConfig(crop=None))
+    assert cropped != pytest.approx(whole, rel=1e-4)  # the crop is what was scored
+    with pytest.raises(ValueError, match="crop"):
+        PlannerConfig(crop=0)
 
 
 def test_rs_prefers_pushes_clear_of_obstacle(model):

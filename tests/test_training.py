@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -360,3 +361,59 @@ def test_sequential_mse_matches_a_plain_loop(tiny_data):
     assert got["pushes"] == len(ds.pushes(va)) and got["fields"] == len(va)
     ident = identity_baseline(ds, va, load_transitions(ds, va))
     assert ident["seq_mse"] > 0 and ident["single_mse"] > 0
+
+
+def test_unroll_starts_stay_inside_one_push_and_the_loss_feeds_predictions_back(tiny_data):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.training.loop import unroll_starts, unrolled_loss
+
+    ds = TransitionDataset(tiny_data)
+    data = load_transitions(ds, np.arange(len(ds)))
+    starts = unroll_starts(data, 3)
+    assert 0 < len(starts) < len(data)
+    for i in starts.tolist():
+        assert len({(data.episode[i + j], data.push[i + j]) for j in range(3)}) == 1
+        assert [data.step[i + j] - data.step[i] for j in range(3)] == [0, 1, 2]
+        # the pose chain continues: each step starts where the last one ended
+        torch.testing.assert_close(data.x_t[i + 1], data.x_t1[i])
+    # a start whose third row is another push's first is left out
+    ends = [i for i in range(len(data) - 2) if data.push[i + 2] != data.push[i]]
+    assert ends and not set(ends) & set(starts.tolist())
+    assert torch.equal(unroll_starts(data, 1), torch.arange(len(data)))
+    torch.manual_seed(0)
+    model = NFDModel(ds.grid, ModelConfig((4, 8), stem=2, skip="add")).eval()
+    pick = starts[:5]
+    with torch.no_grad():
+        got = float(unrolled_loss(model, data, pick, 3))
+        s, want = data.s_t[pick], 0.0
+        for j in range(3):
+            s = model.step(s, data.x_t[pick + j], data.x_t1[pick + j])
+            want += float(((s - data.s_t1[pick + j]) ** 2).mean()) / 3
+    assert got == pytest.approx(want, rel=1e-6)
+
+
+def test_unrolled_fine_tuning_from_init_lowers_the_unrolled_error(tiny_data, tmp_path):
+    base = TrainConfig(epochs=4, batch_size=4, lr=3e-3, seed=0, val_fraction=0.25)
+    config = ModelConfig((4, 8), stem=2, skip="add")
+    _, first = train_nfd(tiny_data, base, config, tmp_path / "a", progress=False)
+    tuned_cfg = TrainConfig(epochs=3, batch_size=4, lr=1e-3, seed=0, val_fraction=0.25,
+                            unroll=3, init=str(tmp_path / "a" / "best.pt"),
+                            lr_schedule="cosine")  # fmt: skip
+    model, tuned = train_nfd(tiny_data, tuned_cfg, config, tmp_path / "b", progress=False)
+    hist = tuned["history"]
+    assert all("val_unrolled_mse" in h for h in hist)
+    best = NFDModel.load(tmp_path / "b" / "best.pt")
+    assert best.training_info["val_unrolled_mse"] == pytest.approx(tuned["best_val_mse"])
+    assert best.training_info["config"]["unroll"] == 3
+    # the start is the first run's best model: its unrolled error is where tuning begins
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.training.loop import unrolled_mse
+
+    ds = TransitionDataset(tiny_data)
+    val = load_transitions(ds, ds.split_by_episode(0.25, 0)[1])
+    before = unrolled_mse(NFDModel.load(tmp_path / "a" / "best.pt"), val, 3)
+    assert tuned["best_val_mse"] <= before + 1e-9
+    with pytest.raises(ValueError, match="another architecture"):
+        train_nfd(tiny_data, replace(tuned_cfg, epochs=1), ModelConfig((4, 8)), progress=False)
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(unroll=2, augment=True)

@@ -40,16 +40,20 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
 def _main(args, command: str) -> int:
     from ..reports import markdown_table, provenance, write_report
 
-    results = {}
+    results, bodies = {}, {}
     for name in args.only or SECTIONS:
         module = importlib.import_module(f"nfd_taichi.benchmarks.{name}")
         print(f"== {name} ==", flush=True)
         results[name] = module.run(quick=args.quick)
-    if args.out:
-        body = "".join(
-            f"## {name}\n\n{markdown_table(['measure', 'value'], _flatten(res))}\n"
-            for name, res in results.items()
+        # a section may render its own table; else one row a measure
+        render = getattr(module, "report_body", None)
+        bodies[name] = (
+            render(results[name])
+            if render is not None
+            else markdown_table(["measure", "value"], _flatten(results[name]))
         )
+    if args.out:
+        body = "".join(f"## {name}\n\n{text}\n" for name, text in bodies.items())
         write_report(
             args.out,
             "Benchmarks",

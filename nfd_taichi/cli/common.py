@@ -40,6 +40,13 @@ def optional_float(text: str) -> float | None:
     return None if text.strip().lower() == "none" else float(text)
 
 
+def optional_int(text: str) -> int | None:
+    """An argparse type: a positive integer, or ``none``."""
+    if text.strip().lower() == "none":
+        return None
+    return positive_int(text)
+
+
 def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
     """An argparse type for ``a,b,c`` lists whose items must be in ``choices``."""
 
@@ -53,7 +60,16 @@ def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
     return parse
 
 
-PLANNER_OPTIONS = ("samples", "refine", "iters", "short_points", "num_points", "edge_margin")
+PLANNER_OPTIONS = (
+    "samples",
+    "refine",
+    "iters",
+    "short_points",
+    "num_points",
+    "edge_margin",
+    "crop",
+    "crop_margin",
+)
 
 
 def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,8 +79,8 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--samples",
         type=positive_int,
-        default=None,
-        help="random pushes drawn (default: 256 for rs, 128 for opt/curve)",
+        default=d.samples,
+        help="random pushes drawn",
     )
     g.add_argument(
         "--refine", type=positive_int, default=d.refine, help="best draws refined by Adam"
@@ -89,6 +105,18 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         type=optional_float,
         default=d.edge_margin,
         help="waypoint clearance from the workspace sides, m (none: half the blade length)",
+    )
+    g.add_argument(
+        "--crop",
+        type=optional_int,
+        default=d.crop,
+        help="roll each step out on a CROP×CROP pixel window around the blade (none: whole field)",
+    )
+    g.add_argument(
+        "--crop-margin",
+        type=non_negative_int,
+        default=d.crop_margin,
+        help="pixels of each window's inner sides not written back",
     )
 
 

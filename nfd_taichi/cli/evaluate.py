@@ -36,6 +36,20 @@ from .common import (
 )
 
 
+def crop_pair(text: str) -> tuple[int, int]:
+    """An argparse type: ``SIZE:MARGIN`` of a cropped rollout (pixels)."""
+    size, sep, margin = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        out = (positive_int(size), int(margin))
+    except (ValueError, argparse.ArgumentTypeError) as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SIZE:MARGIN like 32:4") from e
+    if out[1] < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: the margin must be non-negative")
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = make_parser(__doc__)
     sub = parser.add_subparsers(dest="mode", required=True, metavar="MODE")
@@ -124,7 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=HelpFormatter,
     )
     p.add_argument("--data", required=True, help="HDF5 transition dataset")
-    p.add_argument("--checkpoint", help="evaluate this checkpoint only (no training)")
+    p.add_argument("--checkpoint", nargs="+",
+                   help="evaluate these checkpoints (no training), one row each")  # fmt: skip
+    p.add_argument("--all-rows", action="store_true",
+                   help="with --checkpoint: every row of DATA (a file no model trained on)")  # fmt: skip
+    p.add_argument("--crops", type=crop_pair, nargs="*", default=[],
+                   help="with --checkpoint: also the sequential MSE of rollouts cropped SIZE:MARGIN")  # fmt: skip
     p.add_argument("--sizes", type=positive_int, nargs="+", default=[2000, 6000, 20000],
                    help="training-set sizes (transitions, whole episodes)")  # fmt: skip
     p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="models")
@@ -255,7 +274,7 @@ def _prediction(args, command: str) -> int:
 
     from ..data.dataset import TransitionDataset
     from ..evaluation.prediction import evaluate_checkpoint, prediction_sweep
-    from ..evaluation.render import prediction_table
+    from ..evaluation.render import checkpoint_table, prediction_table
     from ..models import load_model
     from ..reports import provenance, write_report
     from ..training.loop import TrainConfig
@@ -265,11 +284,17 @@ def _prediction(args, command: str) -> int:
     stem = Path(args.out)
     prov = provenance(command, {"description": f"held-out episodes of {args.data}"})
     if args.checkpoint:
-        res = evaluate_checkpoint(load_model(args.checkpoint, ds.grid), ds, args.val_fraction,
-                                  args.seed)  # fmt: skip
-        body = prediction_table({"nfd@all": res, "identity": res["identity"]}, ["all"], ["nfd"])
-        write_report(stem, f"Prediction accuracy of {args.checkpoint}", body, res, prov)
-        print(json.dumps(res, indent=1))
+        if args.all_rows:
+            prov["seeds"]["description"] = f"every row of {args.data}"
+        results = {}
+        for path in args.checkpoint:
+            results[path] = evaluate_checkpoint(load_model(path, ds.grid), ds, args.val_fraction,
+                                                args.seed, args.all_rows, args.crops)  # fmt: skip
+            print(json.dumps({path: results[path]}, indent=1), flush=True)
+        body = checkpoint_table(results, args.crops)
+        names = ", ".join(args.checkpoint)
+        write_report(stem, f"Prediction accuracy of {names}", body, results, prov)
+        print(body)
         return 0
     train = TrainConfig(epochs=10**6, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                         max_steps=args.steps, val_fraction=args.val_fraction)  # fmt: skip

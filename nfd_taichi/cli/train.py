@@ -15,8 +15,8 @@ import json
 import sys
 from dataclasses import asdict
 
-from ..models.nfd import HEADS, ModelConfig
-from ..training.loop import TrainConfig
+from ..models.nfd import HEADS, SKIPS, ModelConfig
+from ..training.loop import LR_SCHEDULES, TrainConfig
 from .common import add_threads_argument, entry_point, make_parser, positive_int, set_threads
 
 
@@ -28,6 +28,8 @@ def build_parser():
     p.add_argument("--epochs", type=positive_int, default=t.epochs, help="epochs")
     p.add_argument("--batch-size", type=positive_int, default=t.batch_size, help="batch size")
     p.add_argument("--lr", type=float, default=t.lr, help="Adam learning rate")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=t.lr_schedule,
+                   help="constant, or cosine decay to 0 over all epochs")  # fmt: skip
     p.add_argument("--seed", type=int, default=t.seed, help="split, order and init seed")
     p.add_argument("--val-fraction", type=float, default=t.val_fraction, help="validation episodes")
     p.add_argument("--augment", action="store_true", help="D4 symmetry augmentation")
@@ -40,6 +42,13 @@ def build_parser():
     p.add_argument("--channels", type=positive_int, nargs="+", default=m.channels,
                    help="U-Net widths from full resolution to the bottleneck (each level halves it)")  # fmt: skip
     p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
+    p.add_argument("--stem", type=positive_int, default=m.stem,
+                   help="run the U-Net at 1/STEM resolution (space-to-depth in, depth-to-space out)")  # fmt: skip
+    p.add_argument("--skip", choices=SKIPS, default=m.skip,
+                   help="skip connections: concat + double conv (U-Net), or add + one conv")  # fmt: skip
+    p.add_argument("--unroll", type=positive_int, default=t.unroll,
+                   help="train on rollouts of this many consecutive steps of a push (1: single steps)")  # fmt: skip
+    p.add_argument("--init", help="start from this checkpoint's weights (same architecture)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--export", help="copy the best checkpoint here when done")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -59,6 +68,9 @@ def _main(args, command: str) -> int:
         epochs=args.epochs,
         batch_size=args.batch_size,
         lr=args.lr,
+        lr_schedule=args.lr_schedule,
+        unroll=args.unroll,
+        init=args.init,
         seed=args.seed,
         val_fraction=args.val_fraction,
         augment=args.augment,
@@ -67,7 +79,7 @@ def _main(args, command: str) -> int:
         max_steps=args.max_steps,
         extra={"data": args.data, "command": command},
     )
-    model_config = ModelConfig(tuple(args.channels), args.head)
+    model_config = ModelConfig(tuple(args.channels), args.head, args.stem, args.skip)
     atomic_write_json(
         Path(args.out) / "config.json",
         {"command": command, "train": asdict(config), "model": asdict(model_config)},

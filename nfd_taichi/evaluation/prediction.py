@@ -29,13 +29,18 @@ from ..training.loop import TrainConfig, train_model
 
 
 @torch.no_grad()
-def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> dict[str, float]:
+def sequential_mse(
+    model, dataset, rows: np.ndarray, max_batch: int = 128, crop: tuple[int, int] | None = None
+) -> dict[str, float]:
     """Roll out every push among ``rows`` from its first field; MSE over all predicted fields.
 
-    Returns ``{"seq_mse", "final_mse", "pushes", "fields"}`` (``final_mse``: last field of
-    each push only). For models with ``drift`` (NFD) also: ``seq_mse_drift_corrected`` (the
-    no-pusher rollout subtracted, as the planner does), ``drift_l1`` (mean Σ|drift| at the
-    last step) and ``change_l1`` (mean Σ|s_T − s_0| of the simulated pushes), in pixels of mass.
+    Returns ``{"seq_mse", "seq_mse_se", "final_mse", "pushes", "fields"}`` (``seq_mse_se``:
+    the standard error over pushes; ``final_mse``: last field of each push only). With
+    ``crop = (size, margin)`` the rollouts are cropped as the planner rolls out
+    (``NFDModel.rollout``). For full rollouts of models with ``drift`` (NFD) also:
+    ``seq_mse_drift_corrected`` (the no-pusher rollout subtracted, as the planner does without
+    crops), ``drift_l1`` (mean Σ|drift| at the last step) and ``change_l1`` (mean
+    Σ|s_T − s_0| of the simulated pushes), in pixels of mass.
     """
     model.eval()
     pushes = dataset.pushes(rows)
@@ -45,17 +50,19 @@ def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> di
     for p in pushes:
         by_len.setdefault(len(p), []).append(p)
     s_t, s_t1, x_t, x_t1 = dataset.s_t, dataset.s_t1, dataset.x_t, dataset.x_t1
-    total, count, final, n_push = 0.0, 0, 0.0, 0
-    has_drift = hasattr(model, "drift")
+    total, count, final, n_push, per_push = 0.0, 0, 0.0, 0, []
+    has_drift = hasattr(model, "drift") and crop is None
+    options = {} if crop is None else {"crop": crop[0], "crop_margin": crop[1]}
     corrected, drift_l1, change_l1 = 0.0, 0.0, 0.0
     for _, group in sorted(by_len.items()):
         for a in range(0, len(group), max_batch):
             idx = np.stack(group[a : a + max_batch])  # [B, T] rows in step order
             s0 = torch.from_numpy(s_t[idx[:, 0]].astype(np.float32))
             poses = np.concatenate([x_t[idx[:, :1]], x_t1[idx]], 1)  # [B, T+1, 3]
-            pred = model.rollout(s0, torch.from_numpy(poses.astype(np.float32)))
+            pred = model.rollout(s0, torch.from_numpy(poses.astype(np.float32)), **options)
             target = torch.from_numpy(s_t1[idx].astype(np.float32))
             err = (pred - target) ** 2
+            per_push += err.mean((1, 2, 3)).tolist()
             total += float(err.sum())
             count += err.numel()
             final += float(err[:, -1].mean((-1, -2)).sum())
@@ -67,6 +74,9 @@ def sequential_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> di
                 change_l1 += float((target[:, -1] - s0).abs().sum())
     out = {
         "seq_mse": total / count,
+        "seq_mse_se": float(np.std(per_push, ddof=1) / np.sqrt(len(per_push)))
+        if len(per_push) > 1
+        else float("nan"),
         "final_mse": final / n_push,
         "pushes": n_push,
         "fields": count // (s0.shape[-1] * s0.shape[-2]),
@@ -125,15 +135,30 @@ def check_model_fits_data(model, dataset) -> None:
         )
 
 
-def evaluate_checkpoint(model, dataset, val_fraction: float = 0.1, seed: int = 0) -> dict:
+def evaluate_checkpoint(
+    model,
+    dataset,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    all_rows: bool = False,
+    crops: list[tuple[int, int]] = (),
+) -> dict:
     """Single-step and sequential MSE of a trained ``model`` and of "nothing moves" on the
-    held-out episodes (``held_out_rows``); a model made for another grid or pusher than the
-    data's raises ``ValueError``."""
+    held-out episodes (``held_out_rows``; every row with ``all_rows``, for a file the model
+    never saw), and the sequential MSE of each cropped rollout ``(size, margin)`` in
+    ``crops`` (under ``"crop{size}m{margin}"``); a model made for another grid or pusher than
+    the data's raises ``ValueError``."""
     check_model_fits_data(model, dataset)
-    rows = held_out_rows(dataset, model, val_fraction, seed)
+    if all_rows:
+        rows = np.arange(len(dataset))
+    else:
+        rows = held_out_rows(dataset, model, val_fraction, seed)
     val = load_transitions(dataset, rows)
     res = evaluate_model(model, dataset, rows, val)
+    for size, margin in crops:
+        res[f"crop{size}m{margin}"] = sequential_mse(model, dataset, rows, crop=(size, margin))
     res["identity"] = identity_baseline(dataset, rows, val)
+    res["label"] = getattr(model, "label", type(model).__name__)
     if hasattr(model, "flops_per_prediction"):
         res["params"] = int(model.num_parameters())
         res["flops_per_prediction"] = int(model.flops_per_prediction())

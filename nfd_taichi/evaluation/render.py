@@ -10,9 +10,9 @@ MODEL_LABELS = {"nfd": "NFD", "dvf": "DVF", "dvf_improved": "DVF-improved"}
 
 
 def _group_cells(r: dict) -> list:
-    """The cells that name a row: split, setting, scene, planner, budget, trials."""
-    return [r["split"], r["setting"], r.get("scene") or "training", r["planner"], r["budget"],
-            r["trials"]]  # fmt: skip
+    """The cells that name a row: split, setting, scene, model, planner, budget, trials."""
+    return [r["split"], r["setting"], r.get("scene") or "training", r.get("model") or "–",
+            r["planner"], r["budget"], r["trials"]]  # fmt: skip
 
 
 def _pm(mean: float, se: float, digits: int = 3) -> str:
@@ -25,6 +25,7 @@ def rollout_table(rows: list[dict]) -> str:
         "split",
         "setting",
         "scene",
+        "model",
         "planner",
         "budget (samples/refined/iters)",
         "trials",
@@ -65,6 +66,7 @@ def paired_table(rows: list[dict]) -> str:
         "split",
         "setting",
         "scene",
+        "model",
         "planner",
         "budget",
         "trials",
@@ -121,6 +123,27 @@ def sweep_table(records: list[dict]) -> str:
                 f"{np.median([r['planning_time'] for r in rs]):.2f}",
             ]
         )
+    return markdown_table(headers, body)
+
+
+def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
+    """One row per checkpoint of ``evaluate_checkpoint`` results: size, work, single and
+    sequential MSE (± s.e. over pushes), full and cropped rollouts; "nothing moves" last."""
+    headers = ["checkpoint", "model", "params", "MFLOP / prediction (whole field)",
+               "single MSE", "seq MSE ± s.e."] + [f"seq MSE, crop {c}:{m}" for c, m in crops]  # fmt: skip
+
+    def seq(r: dict) -> str:
+        return f"{r['seq_mse']:.2e} ± {r['seq_mse_se']:.1e}"
+
+    body = []
+    for path, r in results.items():
+        body.append([f"`{path}`", r.get("label", "–"), r.get("params", "–"),
+                     f"{r['flops_per_prediction'] / 1e6:.1f}" if "flops_per_prediction" in r else "–",
+                     f"{r['single_mse']:.2e}", seq(r)]
+                    + [seq(r[f"crop{c}m{m}"]) for c, m in crops])  # fmt: skip
+    ident = next(iter(results.values()))["identity"]
+    body.append(["nothing moves (s_t+1 = s_t)", "–", 0, "0", f"{ident['single_mse']:.2e}",
+                 f"{ident['seq_mse']:.2e}"] + ["–"] * len(crops))  # fmt: skip
     return markdown_table(headers, body)
 
 

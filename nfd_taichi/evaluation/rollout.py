@@ -153,6 +153,8 @@ def run_key(
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
     budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}p{cfg.num_points}"
+    if cfg.crop is not None:
+        budget += f"c{cfg.crop}m{cfg.crop_margin}"
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
     return f"{split}/{setting}{where}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
@@ -170,6 +172,8 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
     label += f", {cfg.num_points - 1} steps"
     if cfg.edge_margin is not None:
         label += f", edge {cfg.edge_margin:g} m"
+    if cfg.crop is not None:
+        label += f", crop {cfg.crop} px (margin {cfg.crop_margin})"
     for k, v in weight_changes(weights or Weights()).items():
         label += f", {k} {v}"
     return label
@@ -226,6 +230,7 @@ def run_rollouts(
                         split=config.split,
                         setting=setting,
                         planner_name=planner,
+                        model=getattr(model, "label", type(model).__name__),
                         budget=budget_label(planner, cfg, config.weights),
                         trial=trial,
                         scene_options=dict(config.scene),

@@ -47,12 +47,12 @@ def record_leftovers(record: dict) -> dict[str, int]:
     return metrics.leftover_counts(xy, record["goals"], grid)
 
 
-GROUP_FIELDS = ("split", "setting", "scene", "planner", "budget")  # what makes a row
+GROUP_FIELDS = ("split", "setting", "scene", "model", "planner", "budget")  # what makes a row
 
 
 def _group(r: dict) -> tuple:
-    return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
-            r["budget"])  # fmt: skip
+    return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r.get("model", ""),
+            r["planner_name"], r["budget"])  # fmt: skip
 
 
 def summarize(records: list[dict]) -> list[dict]:
@@ -63,7 +63,7 @@ def summarize(records: list[dict]) -> list[dict]:
         groups.setdefault(_group(r), []).append(r)
     rows = []
     for group, rs in sorted(groups.items()):
-        _, setting, scene, planner, _ = group
+        _, setting, scene, _, planner, _ = group
         last = [r["pushes"][-1] for r in rs]
         times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
         paper_cost, paper_success = paper_numbers(setting, planner, scene)

@@ -13,7 +13,8 @@ import torch
 
 from ..atomic_io import atomic_write
 
-DEFAULT_CHECKPOINT = Path(__file__).parents[1] / "checkpoints" / "nfd_default.pt"
+CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nfd_default.pt"
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

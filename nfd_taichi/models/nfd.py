@@ -8,8 +8,14 @@ the step), output ``s_{t+1}``. Two output heads are available (``head``):
   ``c = σ(z_c)``; a convex combination of values in [0, 1], so the output stays in the field's
   range exactly, and "leave this pixel unchanged" is the easy ``g → 0``.
 
-With ``L`` widths the net has ``L - 1`` 2× max-pool levels, so it is exactly translation
-equivariant for shifts by multiples of ``2^(L-1)`` pixels (away from the zero-padded border);
+With ``L`` widths the net has ``L - 1`` 2× max-pool levels. A ``stem`` of ``k`` runs the
+whole U-Net at ``1/k`` resolution (space-to-depth in, depth-to-space out: the ``k × k`` block
+of each input pixel becomes channels), which cuts the work at full resolution, where a plain
+U-Net spends most of it. ``skip="concat"`` joins encoder and decoder features by
+concatenation and a double convolution (the classic U-Net); ``skip="add"`` projects the
+coarser features by a 1×1 convolution before upsampling, adds them and applies one
+convolution (a fraction of the work). The net is exactly translation equivariant for shifts
+by multiples of ``alignment = stem · 2^(L-1)`` pixels (away from the zero-padded border);
 inputs whose sides are not a multiple of it are padded and cropped back.
 """
 
@@ -30,6 +36,7 @@ from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint, save_atomic
 CHECKPOINT_FORMAT = "nfd_taichi.NFDModel"
 CHECKPOINT_VERSION = 1
 HEADS = ("absolute", "gated")
+SKIPS = ("concat", "add")
 
 
 @dataclass(frozen=True)
@@ -37,15 +44,35 @@ class ModelConfig:
     """Width of each U-Net level, from full resolution to the bottleneck (each level halves
     the resolution), and the output head."""
 
-    channels: tuple[int, ...] = (6, 12, 24)
+    channels: tuple[int, ...] = (8, 16)
     head: str = "gated"
+    stem: int = 2
+    skip: str = "add"
 
     def __post_init__(self) -> None:
         if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
             raise ValueError(f"channels must be two or more positive integers, got {self.channels}")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if int(self.stem) != self.stem or self.stem < 1:
+            raise ValueError(f"stem must be a positive integer, got {self.stem}")
+        if self.skip not in SKIPS:
+            raise ValueError(f"skip must be one of {SKIPS}, got {self.skip!r}")
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        object.__setattr__(self, "stem", int(self.stem))
+
+    def to_dict(self) -> dict:
+        return {
+            "channels": list(self.channels),
+            "head": self.head,
+            "stem": self.stem,
+            "skip": self.skip,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        """The config of a checkpoint (``stem``/``skip`` absent: the classic U-Net)."""
+        return cls(tuple(d["channels"]), d["head"], d.get("stem", 1), d.get("skip", "concat"))
 
 
 def _double_conv(c_in: int, c_out: int) -> nn.Sequential:
@@ -55,6 +82,10 @@ def _double_conv(c_in: int, c_out: int) -> nn.Sequential:
         nn.Conv2d(c_out, c_out, 3, padding=1),
         nn.ReLU(inplace=True),
     )
+
+
+def _conv(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(inplace=True))
 
 
 class NFDModel(nn.Module):
@@ -83,19 +114,23 @@ class NFDModel(nn.Module):
         self.pusher_thickness = float(pusher_thickness)
         self.softness = default_softness(self.grid) if softness is None else float(softness)
         self.training_info: dict[str, Any] = {}
-        c = self.config.channels
+        c, k2 = self.config.channels, self.config.stem**2
         self.levels = len(c) - 1  # pooling levels
         # named enc0.., mid, ..dec0 and created in this order (the weights' names and the
         # seeded initialisation do not depend on the depth's code path)
         for k in range(self.levels):
-            setattr(self, f"enc{k}", _double_conv(3 if k == 0 else c[k - 1], c[k]))
+            setattr(self, f"enc{k}", _double_conv(3 * k2 if k == 0 else c[k - 1], c[k]))
         self.mid = _double_conv(c[-2], c[-1])
         for k in reversed(range(self.levels)):
-            setattr(self, f"dec{k}", _double_conv(c[k + 1] + c[k], c[k]))
-        self.out = nn.Conv2d(c[0], 2 if self.config.head == "gated" else 1, 1)
+            if self.config.skip == "concat":
+                setattr(self, f"dec{k}", _double_conv(c[k + 1] + c[k], c[k]))
+            else:
+                setattr(self, f"up{k}", nn.Conv2d(c[k + 1], c[k], 1))
+                setattr(self, f"dec{k}", _conv(c[k], c[k]))
+        self.out = nn.Conv2d(c[0], (2 if self.config.head == "gated" else 1) * k2, 1)
         if self.config.head == "gated":
             with torch.no_grad():  # start near the identity: most pixels do not change
-                self.out.bias[0] = -4.0
+                self.out.bias[:k2] = -4.0
         # channels-last convolutions run ~2x faster on CPU at these widths (measured, 1 thread)
         self.to(memory_format=torch.channels_last)
 
@@ -109,23 +144,61 @@ class NFDModel(nn.Module):
             )
         h, w = s.shape[-2:]
         x = torch.stack([s, r_t, r_t1], dim=1).contiguous(memory_format=torch.channels_last)
-        multiple = 2**self.levels
+        multiple, stem = self.alignment, self.config.stem
         ph, pw = (-h) % multiple, (-w) % multiple
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph))
+        if stem > 1:
+            x = F.pixel_unshuffle(x, stem)
         skips = []
         for k in range(self.levels):
             x = getattr(self, f"enc{k}")(x if k == 0 else F.max_pool2d(x, 2))
             skips.append(x)
         d = self.mid(F.max_pool2d(x, 2))
         for k in reversed(range(self.levels)):
-            up = F.interpolate(d, scale_factor=2.0, mode="nearest")
-            d = getattr(self, f"dec{k}")(torch.cat([up, skips[k]], 1))
-        z = self.out(d)[..., :h, :w]
+            if self.config.skip == "concat":
+                up = F.interpolate(d, scale_factor=2.0, mode="nearest")
+                d = getattr(self, f"dec{k}")(torch.cat([up, skips[k]], 1))
+            else:
+                up = F.interpolate(getattr(self, f"up{k}")(d), scale_factor=2.0, mode="nearest")
+                d = getattr(self, f"dec{k}")(skips[k] + up)
+        z = self.out(d)
+        if stem > 1:
+            z = F.pixel_shuffle(z, stem)
+        z = z[..., :h, :w]
         if self.config.head == "absolute":
             return torch.sigmoid(z[:, 0])
         gate, value = torch.sigmoid(z[:, 0]), torch.sigmoid(z[:, 1])
         return (1 - gate) * s + gate * value
+
+    @property
+    def label(self) -> str:
+        """The architecture in a few characters, for tables: ``NFD 8/16 stem2 add``."""
+        c = self.config
+        text = "NFD " + "/".join(map(str, c.channels))
+        if c.stem > 1:
+            text += f" stem{c.stem}"
+        if c.skip != "concat":
+            text += f" {c.skip}"
+        return text + ("" if c.head == "gated" else f" {c.head}")
+
+    @property
+    def alignment(self) -> int:
+        """Shifts (pixels) by which the net is exactly translation equivariant."""
+        return self.config.stem * 2**self.levels
+
+    def receptive_radius(self) -> int:
+        """A bound (pixels) on how far from an output pixel the inputs that affect it lie:
+        each 3×3 convolution at scale ``k`` adds ``k``, each pooling, upsampling and the stem
+        add one block of their scale."""
+        stem, radius = self.config.stem, self.config.stem - 1
+        convs_up = 2 if self.config.skip == "concat" else 1
+        for k in range(self.levels):
+            radius += 2 * stem * 2**k + stem * 2**k  # two convolutions, then the pooling
+        radius += 2 * stem * 2**self.levels  # the bottleneck
+        for k in reversed(range(self.levels)):
+            radius += stem * 2**k + convs_up * stem * 2**k  # upsampling, then convolutions
+        return radius
 
     # -- poses -> fields -----------------------------------------------------------------
     def render(self, poses: torch.Tensor) -> torch.Tensor:
@@ -150,10 +223,25 @@ class NFDModel(nn.Module):
         r = self.render(torch.stack([poses_t, poses_t1], 1).to(s.dtype))
         return self(s, r[:, 0], r[:, 1])
 
-    def rollout(self, s0: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    def rollout(
+        self,
+        s0: torch.Tensor,
+        poses: torch.Tensor,
+        crop: int | None = None,
+        crop_margin: int = 0,
+        pusher: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Every predicted field ``[B, T, H, W]`` along ``poses [B, T+1, 3]`` from ``s0 [B, H, W]``.
 
         Predictions are fed back; the result is differentiable w.r.t. ``poses`` and ``s0``.
+        ``pusher``: ``render(poses)`` if the caller has it already (planners score it too).
+
+        With ``crop``, each step runs the net on a ``crop × crop`` window around the pusher
+        (centred between its two poses, snapped to ``alignment``, kept inside the field) and
+        writes back the window less ``crop_margin`` pixels on every side that is not the
+        field's border; the rest of the field stays as it was (a push changes the field near
+        the blade only). Where the written region lies ``receptive_radius()`` inside the
+        window this equals the full-field step up to float rounding.
         """
         self._check_state(s0, "s0")
         if poses.dim() != 3 or poses.shape[0] != s0.shape[0] or poses.shape[2] != 3:
@@ -162,11 +250,61 @@ class NFDModel(nn.Module):
             )
         if poses.shape[1] < 2:
             raise ValueError(f"poses needs at least 2 waypoints (T >= 1), got {poses.shape[1]}")
-        r = self.render(poses.to(s0.dtype))  # all waypoints in one call: [B, T+1, H, W]
-        s, out = s0, []
+        r = self.render(poses.to(s0.dtype)) if pusher is None else pusher  # [B, T+1, H, W]
+        if r.shape != (*poses.shape[:2], *s0.shape[-2:]):
+            raise ValueError(f"pusher must be [B, T+1, H, W] = render(poses), got {tuple(r.shape)}")
+        if crop is not None:
+            self._check_crop(crop, crop_margin)
+            if crop < min(self.grid.shape):
+                return self._cropped_rollout(s0, poses, r, int(crop), int(crop_margin))
+        # unbind once: indexing r[:, t] per step would make every step's backward write a
+        # zero tensor of all T+1 frames
+        frames, s, out = r.unbind(1), s0, []
         for t in range(poses.shape[1] - 1):
-            s = self(s, r[:, t], r[:, t + 1])
+            s = self(s, frames[t], frames[t + 1])
             out.append(s)
+        return torch.stack(out, 1)
+
+    def _check_crop(self, crop: int, margin: int) -> None:
+        a = self.alignment
+        if int(crop) != crop or crop < a or crop % a:
+            raise ValueError(
+                f"crop must be a positive multiple of the net's alignment {a}, got {crop}"
+            )
+        if int(margin) != margin or not 0 <= margin < crop / 2:
+            raise ValueError(f"crop_margin must be an integer in [0, crop/2), got {margin}")
+
+    def crop_windows(self, poses: torch.Tensor, crop: int) -> torch.Tensor:
+        """Window origins ``[B, T, 2]`` (pixel ``(i, j)``, long) of a cropped rollout."""
+        a, n = self.alignment, self.grid.n
+        centre = self.grid.world_to_pixel((poses[:, :-1, :2] + poses[:, 1:, :2]).detach() / 2)
+        origin = torch.round((centre - crop / 2) / a) * a
+        return origin.clamp(0, (n - crop) // a * a).long()
+
+    def _cropped_rollout(self, s0, poses, r, crop: int, margin: int) -> torch.Tensor:
+        b, (h, w), n = s0.shape[0], self.grid.shape, self.grid.n
+        origin = self.crop_windows(poses, crop)  # [B, T, 2]
+        span = torch.arange(crop, device=s0.device)
+        rows = origin[..., 0, None] + span  # [B, T, crop]
+        cols = origin[..., 1, None] + span
+        index = (rows[..., :, None] * w + cols[..., None, :]).flatten(2)  # [B, T, crop²]
+
+        def inner(o):  # the part of the window written back: margin off the inner sides
+            lo = torch.where(o > 0, margin, 0)[..., None]
+            hi = torch.where(o + crop < n, crop - margin, crop)[..., None]
+            return (span >= lo) & (span < hi)
+
+        keep = inner(origin[..., 0])[..., :, None] & inner(origin[..., 1])[..., None, :]
+        keep = keep.flatten(2).to(s0.dtype).unbind(1)
+        frames, index = r.flatten(2).unbind(1), index.unbind(1)  # (see rollout)
+        s, out = s0.flatten(1), []
+        for t, idx in enumerate(index):
+            window = s.gather(1, idx).view(b, crop, crop)
+            r_t = frames[t].gather(1, idx).view(b, crop, crop)
+            r_t1 = frames[t + 1].gather(1, idx).view(b, crop, crop)
+            change = (self(window, r_t, r_t1) - window).flatten(1) * keep[t]
+            s = s.scatter_add(1, idx, change)
+            out.append(s.view(b, h, w))
         return torch.stack(out, 1)
 
     def drift(self, s0: torch.Tensor, steps: int) -> torch.Tensor:
@@ -208,7 +346,7 @@ class NFDModel(nn.Module):
         return {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
-            "config": {"channels": list(self.config.channels), "head": self.config.head},
+            "config": self.config.to_dict(),
             "grid": self.grid.to_dict(),
             "pusher": {
                 "length": self.pusher_length,
@@ -237,7 +375,7 @@ class NFDModel(nn.Module):
             )
         try:
             ck_grid = Grid.from_dict(ckpt["grid"])
-            config = ModelConfig(tuple(ckpt["config"]["channels"]), ckpt["config"]["head"])
+            config = ModelConfig.from_dict(ckpt["config"])
             pusher = ckpt["pusher"]
             state = ckpt["state_dict"]
         except (KeyError, TypeError) as e:

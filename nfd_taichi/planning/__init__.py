@@ -7,7 +7,16 @@ here runs pybullet or parses a command line.
 """
 
 from .config import PLANNERS, PlannerConfig, config_for_model
-from .search import Plan, plan_push
+from .search import Plan, plan_push, predicted_cost
 from .task import Task, Weights
 
-__all__ = ["PLANNERS", "Plan", "PlannerConfig", "Task", "Weights", "config_for_model", "plan_push"]
+__all__ = [
+    "PLANNERS",
+    "Plan",
+    "PlannerConfig",
+    "Task",
+    "Weights",
+    "config_for_model",
+    "plan_push",
+    "predicted_cost",
+]

@@ -14,17 +14,18 @@ PLANNERS = ("rs", "opt", "curve")
 class PlannerConfig:
     """Planner choice and budget. Lengths in metres; ``lr`` is Adam's step in metres.
 
-    Defaults (the decisions and their measured effect: ``docs/design.md``): rs scores 256
-    draws, forward only; opt/curve score 128 and refine the best 16 for 6 Adam steps. 17
-    waypoints (16 steps) over 12-24 cm keep the waypoint spacing at 0.75-1.5 cm, inside the
-    training pushes' range. A second group of short pushes (``short_points``) competes by the
-    same cost with half the budget.
+    Defaults (the decisions and their measured effect: ``docs/design.md``): the paper's
+    budget — 256 draws (forward only for rs), every one refined for 10 Adam steps by opt and
+    curve — with every step rolled out on a 32-pixel window around the blade. 17 waypoints
+    (16 steps) over 12-24 cm keep the waypoint spacing at 0.75-1.5 cm, inside the training
+    pushes' range. A second group of short pushes (``short_points``) competes by the same
+    cost with half the budget.
     """
 
     planner: str = "opt"
-    samples: int | None = None  # None: 256 for rs (forward only, as the paper), 128 otherwise
-    refine: int = 16
-    iters: int = 6
+    samples: int = 256
+    refine: int = 256
+    iters: int = 10
     lr: float = 0.01
     num_points: int = 17
     min_length: float = 0.12
@@ -36,6 +37,12 @@ class PlannerConfig:
     # changes the field a little even where nothing is touched, which would otherwise
     # outweigh the effect of pushing a few stragglers
     drift_correction: bool = True
+    # roll each step out on a crop × crop window around the blade (pixels; None: the whole
+    # field), writing back all but crop_margin pixels at its inner sides
+    # (``NFDModel.rollout``); outside the windows the field stays as observed, so the
+    # model's drift there is gone and drift_correction applies to full-field rollouts only
+    crop: int | None = 32
+    crop_margin: int = 4
     # waypoints of the short-push group (0: off): samples // 2 draws, refine // 2 refined,
     # the same spacing; nudges for objects just outside a goal
     short_points: int = 6
@@ -47,8 +54,6 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ValueError(f"unknown planner {self.planner!r}: expected one of {PLANNERS}")
-        if self.samples is None:
-            object.__setattr__(self, "samples", 256 if self.planner == "rs" else 128)
         for name in ("samples", "refine", "num_points", "degree", "chunk"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
@@ -65,6 +70,14 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.short_points must be 0 (off) or in [2, num_points), got "
                 f"{self.short_points} with num_points={self.num_points}"
+            )
+        if self.crop is not None and (int(self.crop) != self.crop or self.crop < 1):
+            raise ValueError(
+                f"PlannerConfig.crop must be None or a positive integer, got {self.crop}"
+            )
+        if int(self.crop_margin) != self.crop_margin or self.crop_margin < 0:
+            raise ValueError(
+                f"PlannerConfig.crop_margin must be a non-negative integer, got {self.crop_margin}"
             )
         if self.edge_margin is not None and not (0 <= self.edge_margin < 0.5):
             raise ValueError(

@@ -53,6 +53,7 @@ def _evaluate(
     task: Task,
     movable: torch.Tensor,
     drift: torch.Tensor | None = None,
+    cfg: PlannerConfig | None = None,
 ):
     """Plan cost ``[B]`` of poses ``[B, T+1, 3]`` and its selection key ``[B]`` (float64).
 
@@ -65,26 +66,34 @@ def _evaluate(
     goals): in reality they change nothing, so a lower predicted cost can only be the
     model's error (an early checkpoint created mass inside the goal under an empty push).
     """
-    fields = model.rollout(s0.expand(poses.shape[0], *s0.shape[-2:]), poses)
+    start = s0.expand(poses.shape[0], *s0.shape[-2:])
+    pusher = model.render(poses)  # rendered once, for the rollout and the cost
+    crop = (
+        {}
+        if cfg is None or cfg.crop is None
+        else {"crop": cfg.crop, "crop_margin": cfg.crop_margin}
+    )
+    fields = model.rollout(start, poses, pusher=pusher, **crop)
     if drift is not None:
         fields = fields - drift
-    pusher = model.render(poses)
     cost = task.plan_cost(fields, pusher, s0)
-    violation = task.pusher_overlap(pusher) + (pusher[:, 0] * s0).sum((-2, -1))
-    contact = (pusher[:, 1:] * movable).sum((-3, -2, -1))
+    with torch.no_grad():  # ⟨r(x), s⟩ as matrix-vector products: no [B, T, H, W] temporaries
+        frames = pusher.detach().flatten(2)
+        violation = task.pusher_overlap(pusher.detach()) + frames[:, 0] @ s0.flatten()
+        contact = (frames[:, 1:] @ movable.flatten()).sum(1)
     key = (
         cost.detach().double()
-        + 1e12 * (violation.detach() > FEASIBLE_OVERLAP).double()
-        + 1e9 * (contact.detach() < FEASIBLE_OVERLAP).double()
+        + 1e12 * (violation > FEASIBLE_OVERLAP).double()
+        + 1e9 * (contact < FEASIBLE_OVERLAP).double()
     )
     return cost, key
 
 
-def _evaluate_chunked(model, s0, poses, task, movable, drift, chunk):
+def _evaluate_chunked(model, s0, poses, task, movable, drift, cfg):
     with torch.no_grad():
         parts = [
-            _evaluate(model, s0, poses[i : i + chunk], task, movable, drift)
-            for i in range(0, len(poses), chunk)
+            _evaluate(model, s0, poses[i : i + cfg.chunk], task, movable, drift, cfg)
+            for i in range(0, len(poses), cfg.chunk)
         ]
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
@@ -106,9 +115,7 @@ def _search(
     ctrl = initial_controls(s0, task, cfg, model, margin, g)
     if drift is not None:
         drift = drift[:, : cfg.num_points - 1]
-    cost, key = _evaluate_chunked(
-        model, s0[None], basis.poses(ctrl), task, movable, drift, cfg.chunk
-    )
+    cost, key = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, movable, drift, cfg)
     initial_cost = float(cost[torch.argmin(key)])
     best_key, best_ctrl, best_cost = key.min(), ctrl[torch.argmin(key)], initial_cost
     history = []
@@ -117,21 +124,63 @@ def _search(
         x = ctrl[keep].clone().requires_grad_(True)
         opt = torch.optim.Adam([x], lr=cfg.lr)
         for it in range(cfg.iters + 1):
-            c, k = _evaluate(model, s0[None], basis.poses(x), task, movable, drift)
+            last = it == cfg.iters  # the last evaluation only scores the final step
+            c, k, grad = [], [], []
+            # chunks of cfg.chunk samples keep every temporary small; samples are independent,
+            # so each chunk's gradient is its samples' own, and grad() w.r.t. x only leaves
+            # the model's parameters untouched
+            for part in x.split(cfg.chunk):
+                with torch.set_grad_enabled(not last):
+                    part_c, part_k = _evaluate(
+                        model, s0[None], basis.poses(part), task, movable, drift, cfg
+                    )
+                if not last:
+                    grad.append(torch.autograd.grad(part_c.sum(), part)[0])
+                c.append(part_c.detach())
+                k.append(part_k)
+            c, k = torch.cat(c), torch.cat(k)
             i = torch.argmin(k)
             if k[i] < best_key:
-                best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i].detach())
+                best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i])
             if it > 0:
                 history.append(best_cost)
-            if it == cfg.iters:  # the last evaluation only scores the final step
+            if last:
                 break
-            # samples are independent, so the sum's gradient is each sample's own; grad() w.r.t.
-            # x only leaves the model's parameters untouched
-            (x.grad,) = torch.autograd.grad(c.sum(), x)
+            x.grad = torch.cat(grad)
             opt.step()
             with torch.no_grad():
                 x.copy_(project(x, task, cfg, basis, margin))
     return float(best_key), best_ctrl.detach(), best_cost, initial_cost, history
+
+
+def _start_field(field_, task: Task, model) -> torch.Tensor:
+    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
+    task.grid.check_field(s0, "field")
+    if s0.dim() != 2:
+        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
+    if model.grid != task.grid:
+        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
+    return s0
+
+
+def _drift(model, s0: torch.Tensor, cfg: PlannerConfig, steps: int) -> torch.Tensor | None:
+    """The no-pusher rollout subtracted from full-field rollouts (cropped ones keep the
+    field outside their windows as observed, so there is no drift there to remove)."""
+    if not cfg.drift_correction or cfg.crop is not None:
+        return None
+    with torch.no_grad():
+        return model.drift(s0[None], steps)
+
+
+def predicted_cost(model, field_, waypoints: torch.Tensor, task: Task, cfg: PlannerConfig) -> float:
+    """The plan cost the planner assigns to ``waypoints [T+1, 3]`` from the observed field
+    ``[H, W]``: the same rollout (cropped or drift-corrected as ``cfg`` says) and objective."""
+    s0 = _start_field(field_, task, model)
+    poses = torch.as_tensor(waypoints, dtype=torch.float32)[None]
+    drift = _drift(model, s0, cfg, poses.shape[1] - 1)
+    with torch.no_grad():
+        cost, _ = _evaluate(model, s0[None], poses, task, s0, drift, cfg)
+    return float(cost[0])
 
 
 def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
@@ -140,19 +189,11 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     With ``cfg.short_points`` a group of short pushes is searched too and the better push of
     the two groups (by the same selection key) is returned."""
     t0 = time.perf_counter()
-    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
-    task.grid.check_field(s0, "field")
-    if s0.dim() != 2:
-        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
-    if model.grid != task.grid:
-        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
+    s0 = _start_field(field_, task, model)
     g = torch.Generator().manual_seed(
         int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
     )
-    drift = None
-    if cfg.drift_correction:
-        with torch.no_grad():
-            drift = model.drift(s0[None], cfg.num_points - 1)
+    drift = _drift(model, s0, cfg, cfg.num_points - 1)
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)  # mass still outside the goals
     groups = [cfg] + ([cfg.short_group()] if cfg.short_points else [])
     results = [(_search(model, s0, task, c, movable, drift, g), c) for c in groups]

@@ -29,6 +29,8 @@ from ..models.nfd import ModelConfig
 from .augment import augment_batch
 from .data import Transitions, load_transitions, subset_by_episode
 
+LR_SCHEDULES = ("constant", "cosine")
+
 
 @dataclass
 class TrainConfig:
@@ -44,10 +46,17 @@ class TrainConfig:
     max_transitions: int | None = None
     dataset_rows: int | None = None  # split and train on the file's first rows only
     max_steps: int | None = None  # stop after this many gradient steps (fixed budgets)
+    # "cosine": the learning rate decays from ``lr`` to 0 over all epochs (half a cosine)
+    lr_schedule: str = "constant"
+    # train on rollouts of this many consecutive steps of a push, each prediction fed back
+    # (1: single transitions); the loss and the validation score are the mean MSE over them
+    unroll: int = 1
+    # start from these weights (a checkpoint of the same architecture) instead of random ones
+    init: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
+        for name in ("epochs", "batch_size", "unroll"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if not self.lr > 0:
@@ -56,6 +65,47 @@ class TrainConfig:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be positive, got {self.max_steps}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.unroll > 1 and self.augment:
+            raise ValueError("augment works on single transitions: use it with unroll=1")
+
+
+def unroll_starts(data: Transitions, steps: int) -> torch.Tensor:
+    """Rows ``i`` of ``data`` whose next ``steps - 1`` rows continue the same push step by step."""
+    n = len(data) - steps + 1
+    if n <= 0:
+        return torch.zeros(0, dtype=torch.long)
+    ok = np.ones(n, dtype=bool)
+    for j in range(1, steps):
+        ok &= (data.episode[j : n + j] == data.episode[:n]) & (
+            data.push[j : n + j] == data.push[:n]
+        )
+        ok &= data.step[j : n + j] == data.step[:n] + j
+    return torch.from_numpy(np.flatnonzero(ok))
+
+
+def unrolled_loss(model: nn.Module, data: Transitions, starts: torch.Tensor, steps: int):
+    """Mean squared error of ``steps``-step rollouts from ``data.s_t[starts]``, fed back."""
+    s, loss = data.s_t[starts], 0.0
+    for j in range(steps):
+        rows = starts + j
+        s = model.step(s, data.x_t[rows], data.x_t1[rows])
+        loss = loss + ((s - data.s_t1[rows]) ** 2).mean()
+    return loss / steps
+
+
+@torch.no_grad()
+def unrolled_mse(model: nn.Module, data: Transitions, steps: int, batch_size: int = 256) -> float:
+    """``unrolled_loss`` over every start of ``data`` (mean over starts)."""
+    model.eval()
+    starts = unroll_starts(data, steps)
+    if len(starts) == 0:
+        raise ValueError(f"no run of {steps} consecutive steps of one push in the data")
+    total = 0.0
+    for part in starts.split(batch_size):
+        total += float(unrolled_loss(model, data, part, steps)) * len(part)
+    return total / len(starts)
 
 
 @torch.no_grad()
@@ -107,7 +157,8 @@ def train_model(
         if out is None or not (out / "last.pt").exists():
             raise ValueError(f"--resume: no last.pt in {out}")
         state = read_checkpoint(out / "last.pt")
-        free = ("epochs", "extra")  # more epochs is fine; notes (the command line) may differ
+        # more epochs is fine (not under a schedule that spans them); notes may differ
+        free = ("extra",) if config.lr_schedule != "constant" else ("epochs", "extra")
         theirs = {k: v for k, v in state.get("config", {}).items() if k not in free}
         mine = {k: v for k, v in _config_record(config).items() if k not in free}
         if theirs != mine:
@@ -126,7 +177,10 @@ def train_model(
         opt.load_state_dict(state["optimizer"])
         start_epoch, global_step = int(state["epoch"]), int(state["global_step"])
         best_val, history = float(state["best_val"]), list(state["history"])
-    n = len(train)
+    starts = unroll_starts(train, config.unroll) if config.unroll > 1 else None
+    n = len(train) if starts is None else len(starts)
+    if n == 0:
+        raise ValueError(f"no run of {config.unroll} consecutive steps of one push to train on")
     steps_per_epoch = math.ceil(n / config.batch_size)
     for epoch in range(start_epoch, config.epochs):
         if config.max_steps is not None and global_step >= config.max_steps:
@@ -141,10 +195,17 @@ def train_model(
         bar = tqdm(range(todo), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress)
         for b in bar:
             idx = order[b * config.batch_size : (b + 1) * config.batch_size]
-            s, s1, x, x1 = train.s_t[idx], train.s_t1[idx], train.x_t[idx], train.x_t1[idx]
-            if config.augment:
-                s, s1, x, x1 = augment_batch(s, s1, x, x1, grid, gen)
-            loss = ((model.step(s, x, x1) - s1) ** 2).mean()
+            if starts is not None:
+                loss = unrolled_loss(model, train, starts[idx], config.unroll)
+            else:
+                s, s1, x, x1 = train.s_t[idx], train.s_t1[idx], train.x_t[idx], train.x_t1[idx]
+                if config.augment:
+                    s, s1, x, x1 = augment_batch(s, s1, x, x1, grid, gen)
+                loss = ((model.step(s, x, x1) - s1) ** 2).mean()
+            if config.lr_schedule == "cosine":
+                fraction = global_step / (config.epochs * steps_per_epoch)
+                for group in opt.param_groups:
+                    group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * fraction))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -162,14 +223,19 @@ def train_model(
         }
         if val is not None:
             record["val_mse"] = single_step_mse(model, val)
+            if config.unroll > 1:
+                record["val_unrolled_mse"] = unrolled_mse(model, val, config.unroll)
         history.append(record)
-        improved = val is not None and record["val_mse"] < best_val
+        score = record.get("val_unrolled_mse", record.get("val_mse"))  # what training minimises
+        improved = val is not None and score < best_val
         if improved:
-            best_val = record["val_mse"]
+            best_val = score
         if out is not None:
             if improved and hasattr(model, "save"):
                 model.training_info.update(
-                    config=_config_record(config), epoch=epoch + 1, val_mse=best_val
+                    config=_config_record(config),
+                    epoch=epoch + 1,
+                    **{k: record[k] for k in ("val_mse", "val_unrolled_mse") if k in record},
                 )
                 model.save(out / "best.pt")
             save_atomic(
@@ -240,5 +306,12 @@ def train_nfd(
             f"params {model.num_parameters()}",
             flush=True,
         )
+    if config.init is not None:
+        from ..models import load_model
+
+        start = load_model(config.init, ds.grid)
+        if getattr(start, "config", None) != model.config:
+            raise ValueError(f"--init {config.init}: another architecture ({start.config})")
+        model.load_state_dict(start.state_dict())
     result = train_model(model, train, val, config, out_dir, resume, progress)
     return model, result

@@ -1,0 +1,177 @@
+"""The space-to-depth stem, additive skips, the receptive-field bound and cropped rollouts."""
+
+import math
+
+import pytest
+import torch
+
+from nfd_taichi import Grid
+from nfd_taichi.models.nfd import ModelConfig, NFDModel
+
+STEM = ModelConfig((8, 16), stem=2, skip="add")
+CLASSIC = ModelConfig((6, 12, 24), stem=1, skip="concat")
+CONFIGS = [
+    STEM,
+    ModelConfig((4, 8, 16), stem=2, skip="add"),
+    ModelConfig((4, 6, 8), stem=1, skip="concat"),
+    CLASSIC,
+]
+
+
+def _random_model(config: ModelConfig, grid: Grid | None = None, seed: int = 0) -> NFDModel:
+    """An untrained model whose every pixel responds (large random weights, open gates)."""
+    torch.manual_seed(seed)
+    model = NFDModel(grid, config).double().eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.5)
+    return model
+
+
+def _pile(batch: int, grid: Grid, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(batch, *grid.shape, generator=g, dtype=torch.float64) < 0.3).double()
+
+
+def _pushes(grid: Grid, centres, steps: int = 3, length: float = 0.03) -> torch.Tensor:
+    """Straight pushes from each centre ``(x, y, yaw)``, ``[B, steps + 1, 3]`` (float64)."""
+    out = []
+    for x, y, yaw in centres:
+        t = torch.linspace(0, length, steps + 1, dtype=torch.float64)
+        out.append(torch.stack([x + t * math.cos(yaw), y + t * math.sin(yaw),
+                                torch.full_like(t, yaw)], -1))  # fmt: skip
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.channels}-stem{c.stem}-{c.skip}")
+def test_shapes_range_any_size_and_padding(config):
+    model = NFDModel(config=config).eval()
+    assert model.alignment == config.stem * 2 ** (len(config.channels) - 1)
+    g = torch.Generator().manual_seed(1)
+    for h, w in [(64, 64), (30, 42), (33, 29)]:
+        s, r0, r1 = (torch.rand(2, h, w, generator=g) for _ in range(3))
+        with torch.no_grad():
+            out = model(s, r0, r1)
+            ph, pw = (-h) % model.alignment, (-w) % model.alignment
+            ref = model(*[torch.nn.functional.pad(x, (0, pw, 0, ph)) for x in (s, r0, r1)])
+        assert out.shape == (2, h, w) and 0 <= float(out.min()) and float(out.max()) <= 1
+        torch.testing.assert_close(out, ref[:, :h, :w], atol=1e-6, rtol=0)
+
+
+def test_stem_gated_head_starts_near_the_identity():
+    """Every sub-pixel's gate starts nearly closed, not only the first one's."""
+    torch.manual_seed(0)
+    model = NFDModel(config=STEM).eval()
+    s = _pile(2, model.grid).float()
+    r = model.render(_pushes(model.grid, [(0.5, 0.0, 0.0), (0.45, 0.05, 1.0)], 1).float())
+    with torch.no_grad():
+        out = model(s, r[:, 0], r[:, 1])
+    assert float((out - s).abs().max()) < 0.1
+
+
+@pytest.mark.parametrize("config", CONFIGS[:3], ids=lambda c: f"{c.channels}-stem{c.stem}")
+def test_receptive_radius_bounds_the_influence_of_an_input_pixel(config):
+    grid = Grid(size=0.6, n=96, center=(0.5, 0.0))
+    torch.manual_seed(1)
+    model = NFDModel(grid, config).double().eval()
+    with torch.no_grad():
+        model.out.bias.zero_()  # open gates: the output depends on the net everywhere
+    radius = model.receptive_radius()
+    g = torch.Generator().manual_seed(2)
+    x = torch.rand(1, 3, *grid.shape, generator=g, dtype=torch.float64).requires_grad_()
+    out = model(x[:, 0], x[:, 1], x[:, 2])
+    i = j = 48
+    (grad,) = torch.autograd.grad(out[0, i, j], x)
+    reach = grad.abs().sum((0, 1)) > 0
+    rows, cols = torch.nonzero(reach, as_tuple=True)
+    assert int((rows - i).abs().max()) <= radius and int((cols - j).abs().max()) <= radius
+    # and the bound is not loose by more than a few blocks
+    assert int((rows - i).abs().max()) >= radius - 2 * model.alignment
+
+
+@pytest.mark.parametrize("config", CONFIGS[:3], ids=lambda c: f"{c.channels}-stem{c.stem}")
+def test_crop_rollout_equals_full_rollout_where_the_crop_covers_the_receptive_field(config):
+    grid = Grid(size=0.8, n=128, center=(0.5, 0.0))  # 6.25 mm pixels, room for interior windows
+    model = _random_model(config, grid, seed=3)
+    margin = model.receptive_radius()
+    crop = math.ceil((2 * margin + 16) / model.alignment) * model.alignment
+    s0 = _pile(3, grid, seed=4)
+    # one push in the middle, one at a corner (the window meets the field's border), one between
+    poses = _pushes(grid, [(0.5, 0.0, 0.3), (0.14, -0.36, 2.0), (0.7, 0.15, -1.2)], steps=1)
+    with torch.no_grad():
+        full = model.rollout(s0, poses)[:, 0]
+        part = model.rollout(s0, poses, crop=crop, crop_margin=margin)[:, 0]
+    origin = model.crop_windows(poses, crop)[:, 0]
+    n = grid.n
+    for b in range(3):
+        i0, j0 = origin[b].tolist()
+        lo_i, hi_i = (i0 + margin if i0 > 0 else 0), (i0 + crop - margin if i0 + crop < n else n)
+        lo_j, hi_j = (j0 + margin if j0 > 0 else 0), (j0 + crop - margin if j0 + crop < n else n)
+        written = torch.zeros(n, n, dtype=torch.bool)
+        written[lo_i:hi_i, lo_j:hi_j] = True
+        assert written.sum() >= 16 * 16
+        torch.testing.assert_close(part[b][written], full[b][written], atol=1e-12, rtol=0)
+        assert torch.equal(part[b][~written], s0[b][~written])  # the rest stays as it was
+        assert float((full[b] - s0[b])[written].abs().max()) > 1e-2  # and the net does act there
+    assert origin[1].tolist() == [0, 0]
+
+
+def test_crop_rollout_follows_the_blade_over_several_steps_and_is_differentiable():
+    grid = Grid(size=0.4, n=64, center=(0.5, 0.0))
+    model = _random_model(STEM, grid, seed=5)
+    s0 = _pile(2, grid, seed=6).requires_grad_()
+    poses = _pushes(grid, [(0.42, -0.1, 0.5), (0.55, 0.1, -2.5)], steps=6, length=0.12)
+    poses = poses.clone().requires_grad_()
+    out = model.rollout(s0, poses, crop=24, crop_margin=4)
+    assert out.shape == (2, 6, 64, 64)
+    windows = model.crop_windows(poses, 24)
+    assert (windows[:, 0] != windows[:, -1]).any(-1).all()  # the window moved with the blade
+    (out[:, -1] * grid.pixel_centers(torch.float64)[0]).sum().backward()
+    assert torch.isfinite(poses.grad).all() and poses.grad[:, :, :2].abs().sum() > 0
+    assert torch.isfinite(s0.grad).all()
+
+
+def test_crop_rollout_gradcheck_float64():
+    grid = Grid(size=0.2, n=32, center=(0.5, 0.0))
+    torch.manual_seed(7)
+    model = NFDModel(grid, ModelConfig((2, 3), stem=2, skip="add")).double().eval()
+    s0 = _pile(1, grid, seed=8).requires_grad_()
+    poses = _pushes(grid, [(0.48, -0.01, 0.4)], steps=2, length=0.012).requires_grad_()
+    assert torch.autograd.gradcheck(
+        lambda p, x: model.rollout(x, p, crop=16, crop_margin=2), (poses, s0), atol=1e-6,
+        fast_mode=True,
+    )  # fmt: skip
+
+
+def test_crop_as_large_as_the_field_is_the_full_rollout_and_bad_crops_are_refused():
+    model = _random_model(STEM)
+    s0 = _pile(1, model.grid)
+    poses = _pushes(model.grid, [(0.5, 0.0, 0.0)], steps=2)
+    torch.testing.assert_close(model.rollout(s0, poses, crop=64), model.rollout(s0, poses))
+    with pytest.raises(ValueError, match="multiple of the net's alignment 4"):
+        model.rollout(s0, poses, crop=30)
+    with pytest.raises(ValueError, match="crop_margin"):
+        model.rollout(s0, poses, crop=32, crop_margin=16)
+
+
+def test_variant_round_trips_and_old_checkpoints_read_as_the_classic_unet(tmp_path):
+    torch.manual_seed(9)
+    model = NFDModel(config=STEM)
+    model.save(tmp_path / "m.pt")
+    back = NFDModel.load(tmp_path / "m.pt")
+    assert back.config == STEM and back.label == "NFD 8/16 stem2 add"
+    ckpt = NFDModel(config=CLASSIC).checkpoint_dict()
+    del ckpt["config"]["stem"], ckpt["config"]["skip"]  # written before these options existed
+    assert NFDModel.from_checkpoint(ckpt).config == CLASSIC
+    with pytest.raises(ValueError, match="stem"):
+        ModelConfig(stem=0)
+    with pytest.raises(ValueError, match="skip"):
+        ModelConfig(skip="sum")
+
+
+def test_stem_cuts_the_work_a_prediction():
+    """FlopCounterMode counts 2 per multiply-add; the stem runs every convolution at 1/2."""
+    classic = NFDModel(config=ModelConfig((8, 16), stem=1, skip="add")).flops_per_prediction()
+    stem = NFDModel(config=STEM).flops_per_prediction()
+    assert 3.0 < classic / stem < 4.5
+    assert stem <= 7.36e6  # the paper's budget a prediction
