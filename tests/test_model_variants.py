@@ -110,7 +110,7 @@ def test_crop_rollout_equals_full_rollout_where_the_crop_covers_the_receptive_fi
         written = torch.zeros(n, n, dtype=torch.bool)
         written[lo_i:hi_i, lo_j:hi_j] = True
         assert written.sum() >= 16 * 16
-        torch.testing.assert_close(part[b][written], full[b][written], atol=1e-12, rtol=0)
+        torch.testing.assert_close(part[b][written], full[b][written], atol=1e-10, rtol=0)
         assert torch.equal(part[b][~written], s0[b][~written])  # the rest stays as it was
         assert float((full[b] - s0[b])[written].abs().max()) > 1e-2  # and the net does act there
     assert origin[1].tolist() == [0, 0]
@@ -175,3 +175,46 @@ def test_stem_cuts_the_work_a_prediction():
     stem = NFDModel(config=STEM).flops_per_prediction()
     assert 3.0 < classic / stem < 4.5
     assert stem <= 7.36e6  # the paper's budget a prediction
+
+
+def _textbook_forward(model: NFDModel, s, r_t, r_t1):
+    """The same net written with F.pixel_unshuffle / F.pixel_shuffle and explicit gating;
+    the model orders the stem's channels sub-pixel first, pixel_unshuffle input first."""
+    import torch.nn.functional as F
+
+    k, c = model.config.stem, model.config
+    x = torch.stack([s, r_t, r_t1], 1)
+    ph, pw = (-s.shape[-2]) % model.alignment, (-s.shape[-1]) % model.alignment
+    x = F.pixel_unshuffle(F.pad(x, (0, pw, 0, ph)), k)  # channel c·k² + p, p = i·k + j
+    x = x[:, [ch * k * k + p for p in range(k * k) for ch in range(3)]]  # → p·3 + c
+    skips = []
+    for level in range(model.levels):
+        x = getattr(model, f"enc{level}")(x if level == 0 else F.max_pool2d(x, 2))
+        skips.append(x)
+    d = model.mid(F.max_pool2d(x, 2))
+    for level in reversed(range(model.levels)):
+        if c.skip == "concat":
+            up = F.interpolate(d, scale_factor=2.0, mode="nearest")
+            d = getattr(model, f"dec{level}")(torch.cat([up, skips[level]], 1))
+        else:
+            up = F.interpolate(getattr(model, f"up{level}")(d), scale_factor=2.0, mode="nearest")
+            d = getattr(model, f"dec{level}")(skips[level] + up)
+    z = model.out(d)  # channel p·heads + head
+    heads = z.shape[1] // (k * k)
+    z = z[:, [p * heads + hd for hd in range(heads) for p in range(k * k)]]  # → head·k² + p
+    z = F.pixel_shuffle(z, k)[..., : s.shape[-2], : s.shape[-1]]
+    if c.head == "absolute":
+        return torch.sigmoid(z[:, 0])
+    gate, value = torch.sigmoid(z[:, 0]), torch.sigmoid(z[:, 1])
+    return (1 - gate) * s + gate * value
+
+
+@pytest.mark.parametrize("config", CONFIGS + [ModelConfig((4, 8), "absolute", stem=4, skip="add")],
+                         ids=lambda c: f"{c.channels}-stem{c.stem}-{c.skip}-{c.head}")  # fmt: skip
+def test_forward_equals_the_textbook_pixel_shuffle_net(config):
+    model = _random_model(config, seed=10)
+    g = torch.Generator().manual_seed(3)
+    for h, w in [(64, 64), (30, 42)]:
+        s, r0, r1 = (torch.rand(2, h, w, generator=g, dtype=torch.float64) for _ in range(3))
+        with torch.no_grad():
+            torch.testing.assert_close(model(s, r0, r1), _textbook_forward(model, s, r0, r1))

@@ -130,7 +130,7 @@ class NFDModel(nn.Module):
         self.out = nn.Conv2d(c[0], (2 if self.config.head == "gated" else 1) * k2, 1)
         if self.config.head == "gated":
             with torch.no_grad():  # start near the identity: most pixels do not change
-                self.out.bias[:k2] = -4.0
+                self.out.bias[0::2] = -4.0  # every sub-pixel's gate
         # channels-last convolutions run ~2x faster on CPU at these widths (measured, 1 thread)
         self.to(memory_format=torch.channels_last)
 
@@ -143,33 +143,40 @@ class NFDModel(nn.Module):
                 f"{tuple(s.shape)}, {tuple(r_t.shape)}, {tuple(r_t1.shape)}"
             )
         h, w = s.shape[-2:]
-        x = torch.stack([s, r_t, r_t1], dim=1).contiguous(memory_format=torch.channels_last)
-        multiple, stem = self.alignment, self.config.stem
-        ph, pw = (-h) % multiple, (-w) % multiple
+        k = self.config.stem
+        ph, pw = (-h) % self.alignment, (-w) % self.alignment
         if ph or pw:
-            x = F.pad(x, (0, pw, 0, ph))
-        if stem > 1:
-            x = F.pixel_unshuffle(x, stem)
+            s, r_t, r_t1 = (F.pad(f, (0, pw, 0, ph)) for f in (s, r_t, r_t1))
+        b, hp, wp = s.shape
+
+        def blocks(f):  # [B, H, W] viewed as [B, H/k, W/k, k, k]: each pixel's k × k block
+            return f.view(b, hp // k, k, wp // k, k).transpose(2, 3)
+
+        # space-to-depth in one copy, into channels-last memory: channel (i·k + j)·3 + c
+        # for sub-pixel (i, j) of input c
+        x = torch.stack([blocks(s), blocks(r_t), blocks(r_t1)], -1)
+        x = x.view(b, hp // k, wp // k, 3 * k * k).permute(0, 3, 1, 2)
         skips = []
-        for k in range(self.levels):
-            x = getattr(self, f"enc{k}")(x if k == 0 else F.max_pool2d(x, 2))
+        for level in range(self.levels):
+            x = getattr(self, f"enc{level}")(x if level == 0 else F.max_pool2d(x, 2))
             skips.append(x)
         d = self.mid(F.max_pool2d(x, 2))
-        for k in reversed(range(self.levels)):
+        for level in reversed(range(self.levels)):
             if self.config.skip == "concat":
                 up = F.interpolate(d, scale_factor=2.0, mode="nearest")
-                d = getattr(self, f"dec{k}")(torch.cat([up, skips[k]], 1))
+                d = getattr(self, f"dec{level}")(torch.cat([up, skips[level]], 1))
             else:
-                up = F.interpolate(getattr(self, f"up{k}")(d), scale_factor=2.0, mode="nearest")
-                d = getattr(self, f"dec{k}")(skips[k] + up)
-        z = self.out(d)
-        if stem > 1:
-            z = F.pixel_shuffle(z, stem)
-        z = z[..., :h, :w]
+                up = F.interpolate(getattr(self, f"up{level}")(d), scale_factor=2.0, mode="nearest")
+                d = getattr(self, f"dec{level}")(skips[level] + up)
+        # outputs per sub-pixel: channel (i·k + j)·heads + head; the head is applied on the
+        # blocks and depth-to-space is the one copy back to [B, H, W]
+        z = torch.sigmoid(self.out(d)).permute(0, 2, 3, 1)
+        z = z.reshape(b, hp // k, wp // k, k, k, -1)
         if self.config.head == "absolute":
-            return torch.sigmoid(z[:, 0])
-        gate, value = torch.sigmoid(z[:, 0]), torch.sigmoid(z[:, 1])
-        return (1 - gate) * s + gate * value
+            out = z[..., 0]
+        else:
+            out = torch.lerp(blocks(s), z[..., 1], z[..., 0])  # (1 − g)·s + g·c
+        return out.transpose(2, 3).reshape(b, hp, wp)[:, :h, :w]
 
     @property
     def label(self) -> str:
@@ -234,7 +241,8 @@ class NFDModel(nn.Module):
         """Every predicted field ``[B, T, H, W]`` along ``poses [B, T+1, 3]`` from ``s0 [B, H, W]``.
 
         Predictions are fed back; the result is differentiable w.r.t. ``poses`` and ``s0``.
-        ``pusher``: ``render(poses)`` if the caller has it already (planners score it too).
+        ``pusher``: ``render(poses)`` if the caller has it already (planners score it too);
+        cropped rollouts render the blade into each window themselves.
 
         With ``crop``, each step runs the net on a ``crop × crop`` window around the pusher
         (centred between its two poses, snapped to ``alignment``, kept inside the field) and
@@ -250,13 +258,13 @@ class NFDModel(nn.Module):
             )
         if poses.shape[1] < 2:
             raise ValueError(f"poses needs at least 2 waypoints (T >= 1), got {poses.shape[1]}")
-        r = self.render(poses.to(s0.dtype)) if pusher is None else pusher  # [B, T+1, H, W]
-        if r.shape != (*poses.shape[:2], *s0.shape[-2:]):
-            raise ValueError(f"pusher must be [B, T+1, H, W] = render(poses), got {tuple(r.shape)}")
         if crop is not None:
             self._check_crop(crop, crop_margin)
             if crop < min(self.grid.shape):
-                return self._cropped_rollout(s0, poses, r, int(crop), int(crop_margin))
+                return self._cropped_rollout(s0, poses, int(crop), int(crop_margin))
+        r = self.render(poses.to(s0.dtype)) if pusher is None else pusher  # [B, T+1, H, W]
+        if r.shape != (*poses.shape[:2], *s0.shape[-2:]):
+            raise ValueError(f"pusher must be [B, T+1, H, W] = render(poses), got {tuple(r.shape)}")
         # unbind once: indexing r[:, t] per step would make every step's backward write a
         # zero tensor of all T+1 frames
         frames, s, out = r.unbind(1), s0, []
@@ -281,7 +289,7 @@ class NFDModel(nn.Module):
         origin = torch.round((centre - crop / 2) / a) * a
         return origin.clamp(0, (n - crop) // a * a).long()
 
-    def _cropped_rollout(self, s0, poses, r, crop: int, margin: int) -> torch.Tensor:
+    def _cropped_rollout(self, s0, poses, crop: int, margin: int) -> torch.Tensor:
         b, (h, w), n = s0.shape[0], self.grid.shape, self.grid.n
         origin = self.crop_windows(poses, crop)  # [B, T, 2]
         span = torch.arange(crop, device=s0.device)
@@ -296,12 +304,23 @@ class NFDModel(nn.Module):
 
         keep = inner(origin[..., 0])[..., :, None] & inner(origin[..., 1])[..., None, :]
         keep = keep.flatten(2).to(s0.dtype).unbind(1)
-        frames, index = r.flatten(2).unbind(1), index.unbind(1)  # (see rollout)
+        # the blade before and after each step rendered straight into that step's window:
+        # the pose moved by the window's offset, on a crop-sized grid at the field's corner
+        # (the same pixel centres as the full rendering, cropped)
+        size = crop * self.grid.resolution
+        corner = Grid(
+            size=size, n=crop, center=(self.grid.x_min + size / 2, self.grid.y_min + size / 2)
+        )
+        shift = torch.zeros(*origin.shape[:2], 3, dtype=poses.dtype, device=poses.device)
+        shift[..., :2] = origin.to(poses.dtype) * self.grid.resolution
+        pair = torch.stack([poses[:, :-1] - shift, poses[:, 1:] - shift], 2).to(s0.dtype)
+        blade = render_pusher(
+            pair, corner, self.pusher_length, self.pusher_thickness, self.softness
+        ).unbind(1)  # T × [B, 2, crop, crop]
         s, out = s0.flatten(1), []
-        for t, idx in enumerate(index):
+        for t, idx in enumerate(index.unbind(1)):
             window = s.gather(1, idx).view(b, crop, crop)
-            r_t = frames[t].gather(1, idx).view(b, crop, crop)
-            r_t1 = frames[t + 1].gather(1, idx).view(b, crop, crop)
+            r_t, r_t1 = blade[t].unbind(1)
             change = (self(window, r_t, r_t1) - window).flatten(1) * keep[t]
             s = s.scatter_add(1, idx, change)
             out.append(s.view(b, h, w))

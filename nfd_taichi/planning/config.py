@@ -31,7 +31,7 @@ class PlannerConfig:
     min_length: float = 0.12
     max_length: float = 0.24
     degree: int = 3
-    chunk: int = 64
+    chunk: int = 256
     seed: int = 0
     # subtract the model's no-pusher drift (``NFDModel.drift``) from every rollout: the model
     # changes the field a little even where nothing is touched, which would otherwise

@@ -67,13 +67,15 @@ def _evaluate(
     model's error (an early checkpoint created mass inside the goal under an empty push).
     """
     start = s0.expand(poses.shape[0], *s0.shape[-2:])
-    pusher = model.render(poses)  # rendered once, for the rollout and the cost
-    crop = (
-        {}
-        if cfg is None or cfg.crop is None
-        else {"crop": cfg.crop, "crop_margin": cfg.crop_margin}
-    )
-    fields = model.rollout(start, poses, pusher=pusher, **crop)
+    if cfg is not None and cfg.crop is not None:
+        # the rollout renders the blade into its windows; the whole-field rendering serves
+        # the cost's blade terms, which only carry a gradient with obstacles (α4)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and task.has_obstacles):
+            pusher = model.render(poses)
+        fields = model.rollout(start, poses, crop=cfg.crop, crop_margin=cfg.crop_margin)
+    else:
+        pusher = model.render(poses)  # rendered once, for the rollout and the cost
+        fields = model.rollout(start, poses, pusher=pusher)
     if drift is not None:
         fields = fields - drift
     cost = task.plan_cost(fields, pusher, s0)
