@@ -193,14 +193,14 @@ def test_sampled_jacobian_rows_equal_the_known_kernel():
 
 
 def test_untrained_mlp_is_flat_and_untrained_fcn_decays():
-    from nfd_taichi.models.nfd import NFDModel
+    from nfd_taichi.models.nfd import ModelConfig, NFDModel
 
     grid = Grid(size=0.2, n=32)
     edges = distance_bin_edges(grid, 16)
 
-    def fcn(seed):
+    def fcn(seed):  # the classic U-Net, every level at its full resolution
         torch.manual_seed(seed)
-        return NFDModel(grid=grid)
+        return NFDModel(grid=grid, config=ModelConfig((6, 12, 24), stem=1, skip="concat"))
 
     def mlp(seed):
         torch.manual_seed(seed)

@@ -165,7 +165,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert evaluate.main(argv) == 0
     records = read_records(out / "trials.jsonl")
     assert sorted(r["key"] for r in records) == sorted(
-        f"dev/{s}[num_objects=6]/rs/s4r1i0p17+short6+edge0.008/trial{t}"
+        f"dev/{s}[num_objects=6]/rs/s4r1i0p17c32m4+short6+edge0.008/trial{t}"
         for s in ("gather", "spread")
         for t in (0, 1)
     )
@@ -179,7 +179,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert report["provenance"]["seeds"]["splits"][0]["scene_seeds"] == [1000, 1001]
     md = (out / "report.md").read_text()
     assert (
-        "| dev | gather | num_objects=6 | rs |" in md
+        f"| dev | gather | num_objects=6 | {load_model(checkpoint).label} | rs |" in md
         and "- command: `python scripts/evaluate.py rollout" in md
     )
     with pytest.raises(SystemExit) as e:  # argparse: an unknown setting

@@ -344,8 +344,9 @@ def test_rs_prefers_pushes_clear_of_obstacle(model):
 
 
 def test_planner_config_defaults_fit_the_budget_and_spacing():
-    assert PlannerConfig(planner="rs").samples == 256
-    assert PlannerConfig(planner="curve").samples == 128
+    cfg = PlannerConfig(planner="curve")  # the paper's budget: 256 draws, all refined 10 steps
+    assert (cfg.samples, cfg.refine, cfg.iters) == (256, 256, 10)
+    assert cfg.crop == 32 and not cfg.crop % load_model().alignment
     lo, hi = PlannerConfig().spacing_range
     assert 0.0075 - 1e-9 <= lo and hi <= 0.015 + 1e-9  # inside the training pushes' spacing
     m = NFDModel()

@@ -414,6 +414,8 @@ def test_unrolled_fine_tuning_from_init_lowers_the_unrolled_error(tiny_data, tmp
     before = unrolled_mse(NFDModel.load(tmp_path / "a" / "best.pt"), val, 3)
     assert tuned["best_val_mse"] <= before + 1e-9
     with pytest.raises(ValueError, match="another architecture"):
-        train_nfd(tiny_data, replace(tuned_cfg, epochs=1), ModelConfig((4, 8)), progress=False)
+        train_nfd(
+            tiny_data, replace(tuned_cfg, epochs=1), ModelConfig((4, 8), stem=1), progress=False
+        )
     with pytest.raises(ValueError, match="augment"):
         TrainConfig(unroll=2, augment=True)
