@@ -31,22 +31,32 @@ from ..planning import PlannerConfig, Task, config_for_model, plan_push
 from ..scene import sample_scene
 
 REFERENCE_CHECKPOINT = CHECKPOINT_DIR / "nfd_6_12_24.pt"
-# name -> (checkpoint (None: the shipped one), PlannerConfig overrides)
+# name -> (checkpoint (None: the shipped one), PlannerConfig overrides): the classic U-Net
+# over the whole field with drift correction, the shipped planner, and each lever alone
 IMPLEMENTATIONS = {
     "reference": (REFERENCE_CHECKPOINT, {"crop": None}),
     "default": (None, {}),
-}
-LEVERS = {  # each lever on its own, at the paper's budget
     "crop only": (REFERENCE_CHECKPOINT, {}),
     "net only": (None, {"crop": None}),
 }
 # the paper's budget (256 samples, every one refined for 10 Adam steps) and the reduced one
-# the planner shipped with before it ran at the paper's; both with the short-push group
+# the planner ran before it ran the paper's; both with the short-push group
 BUDGETS = {
     "paper": {"samples": 256, "refine": 256, "iters": 10},
     "reduced": {"samples": 128, "refine": 16, "iters": 6},
 }
-QUICK_BUDGETS = {"reduced": {"samples": 8, "refine": 2, "iters": 1}}
+# (implementation, budget, planner) timed, in this order
+ROWS = [
+    ("reference", "reduced", "opt"),
+    ("default", "reduced", "opt"),
+    ("reference", "paper", "opt"),
+    ("default", "paper", "opt"),
+    ("default", "paper", "curve"),
+    ("crop only", "paper", "opt"),
+    ("net only", "paper", "opt"),
+]
+QUICK_ROWS = [("reference", "quick", "opt"), ("default", "quick", "opt")]
+QUICK_BUDGET = {"samples": 8, "refine": 2, "iters": 1}
 
 
 def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
@@ -127,78 +137,63 @@ def prediction_mflop(model, cfg: PlannerConfig) -> dict:
 
 
 def run(quick: bool = False) -> dict:
-    budgets = QUICK_BUDGETS if quick else BUDGETS
-    planners = ("opt",) if quick else ("opt", "curve")
-    models = {name: _frozen(ckpt) for name, (ckpt, _) in {**IMPLEMENTATIONS, **LEVERS}.items()}
-    cases = scenes(models["default"], 2 if quick else 6)
+    rows = QUICK_ROWS if quick else ROWS
+    budgets = {"quick": QUICK_BUDGET} if quick else BUDGETS
+    models = {name: _frozen(IMPLEMENTATIONS[name][0]) for name in dict.fromkeys(r[0] for r in rows)}
+    cases = scenes(models["default"], 2 if quick else 4)
     peak = matmul_gflops(256 if quick else 1024, 3 if quick else 5)
     results: dict = {"threads": torch.get_num_threads(), "scenes": len(cases),
-                     "matmul_peak_gflops": peak, "implementations": {}, "levers": {}}  # fmt: skip
+                     "matmul_peak_gflops": peak, "rows": []}  # fmt: skip
     print(f"matmul peak {peak:.1f} GFLOP/s, {len(cases)} scenes, {results['threads']} threads")
 
     def config(name: str, budget: dict, planner: str) -> PlannerConfig:
-        overrides = {**IMPLEMENTATIONS, **LEVERS}[name][1]
-        return config_for_model(models[name], planner=planner, **{**budget, **overrides})
+        return config_for_model(
+            models[name], planner=planner, **{**budget, **IMPLEMENTATIONS[name][1]}
+        )
 
-    for name in models:  # warm-up: compile the kernels, size the allocator
-        plan_push(models[name], *cases[0], config(name, QUICK_BUDGETS["reduced"], "opt"), seed=0)
-    for name in IMPLEMENTATIONS:
-        model = models[name]
-        base = config(name, {}, "opt")
-        entry = {"label": model.label, "options": IMPLEMENTATIONS[name][1],
-                 "mflop_per_prediction": prediction_mflop(model, base)}  # fmt: skip
-        for budget, options in budgets.items():
-            for planner in planners:
-                cfg = config(name, options, planner)
-                flops = push_flops(model, *cases[0], cfg) if planner == "opt" else None
-                row = _row(model, cases, cfg, peak, flops)
-                entry[f"{budget}/{planner}"] = {"budget": options, **row}
-                print(f"{name} ({model.label}) {budget} {planner}: median {row['median_s']:.2f} s "
-                      f"(p90 {row['p90_s']:.2f} s)", flush=True)  # fmt: skip
-        results["implementations"][name] = entry
-    if not quick:
-        for name in LEVERS:
-            cfg = config(name, BUDGETS["paper"], "opt")
-            row = _row(models[name], cases, cfg, peak, push_flops(models[name], *cases[0], cfg))
-            results["levers"][name] = {"label": models[name].label, "options": LEVERS[name][1],
-                                       "mflop_per_prediction": prediction_mflop(models[name], cfg),
-                                       "paper/opt": row}  # fmt: skip
-            print(f"{name}: median {row['median_s']:.2f} s", flush=True)
-    ref, new = results["implementations"]["reference"], results["implementations"]["default"]
-    results["speedup"] = {
-        key: ref[key]["median_s"] / new[key]["median_s"] for key in ref if "/" in key
-    }
+    for name, model in models.items():  # warm-up: compile the kernels, size the allocator
+        plan_push(model, *cases[0], config(name, QUICK_BUDGET, "opt"), seed=0)
+    for name, budget, planner in rows:
+        model, cfg = models[name], config(name, budgets[budget], planner)
+        flops = push_flops(model, *cases[0], cfg) if planner == "opt" else None
+        row = {"implementation": name, "label": model.label, "budget": budget,
+               "planner": planner, "options": {**budgets[budget], **IMPLEMENTATIONS[name][1]},
+               "mflop_per_prediction": prediction_mflop(model, cfg),
+               **_row(model, cases, cfg, peak, flops)}  # fmt: skip
+        results["rows"].append(row)
+        print(f"{name} ({model.label}) {budget} {planner}: median {row['median_s']:.2f} s "
+              f"(p90 {row['p90_s']:.2f} s)", flush=True)  # fmt: skip
+    reference = {(r["budget"], r["planner"]): r["median_s"] for r in results["rows"]
+                 if r["implementation"] == "reference"}  # fmt: skip
+    for r in results["rows"]:
+        base = reference.get((r["budget"], r["planner"]))
+        r["speedup_vs_reference"] = None if base is None else base / r["median_s"]
     return results
 
 
 def report_body(results: dict) -> str:
-    """The report body: time a push per implementation, budget and planner, and the levers."""
+    """The report body: time a push per implementation, budget and planner."""
     from ..reports import markdown_table
 
-    def work(entry: dict) -> str:
-        m = entry["mflop_per_prediction"]
+    def work(m: dict) -> str:
         return f"{m['whole_field']:.1f}" + (
             f" ({m['window']:.2f} a window)" if "window" in m else ""
         )
 
-    rows = []
-    for name, entry in results["implementations"].items():
-        for key, row in entry.items():
-            if "/" not in key:
-                continue
-            budget, planner = key.split("/")
-            gflop = f"{row['gflop_per_push']:.0f}" if "gflop_per_push" in row else "–"
-            peak = f"{row['fraction_of_peak']:.1%}" if "fraction_of_peak" in row else "–"
-            rows.append([name, entry["label"], work(entry), budget, planner,
-                         f"{row['median_s']:.2f}", f"{row['p90_s']:.2f}", gflop, peak,
-                         f"{results['speedup'][key]:.1f}×" if name == "default" else "1×"])  # fmt: skip
-    for name, entry in results.get("levers", {}).items():
-        row = entry["paper/opt"]
-        ref = results["implementations"]["reference"]["paper/opt"]["median_s"]
-        rows.append([name, entry["label"], work(entry), "paper", "opt", f"{row['median_s']:.2f}",
-                     f"{row['p90_s']:.2f}", f"{row['gflop_per_push']:.0f}",
-                     f"{row['fraction_of_peak']:.1%}", f"{ref / row['median_s']:.1f}×"])  # fmt: skip
+    def pct(r: dict, key: str, text: str) -> str:
+        return text.format(r[key]) if r.get(key) is not None else "–"
+
+    body = [[r["implementation"], r["label"], work(r["mflop_per_prediction"]), r["budget"],
+             r["planner"], f"{r['median_s']:.2f}", f"{r['p90_s']:.2f}",
+             pct(r, "gflop_per_push", "{:.0f}"), pct(r, "fraction_of_peak", "{:.1%}"),
+             pct(r, "speedup_vs_reference", "{:.1f}×")] for r in results["rows"]]  # fmt: skip
     headers = ["implementation", "model", "MFLOP / prediction", "budget", "planner",
                "median s / push", "p90 s / push", "GFLOP / push", "of matmul peak",
                "speed-up vs reference"]  # fmt: skip
-    return markdown_table(headers, rows)
+    note = (f"\n{results['scenes']} dev-split gather scenes (every other one with an obstacle), "
+            f"{results['threads']} torch threads; matmul peak {results['matmul_peak_gflops']:.1f} "
+            "GFLOP/s. Budgets: " + "; ".join(f"{k} {v}" for k, v in BUDGETS.items())
+            + ", each plus the short-push group at half the samples. reference: the classic "
+            "U-Net over the whole field with drift correction; default: the shipped model and "
+            "planner; crop only / net only: each lever on its own.\n")  # fmt: skip
+    return markdown_table(headers, body) + note
