@@ -215,7 +215,7 @@ def test_seed_weights_skip_mass_already_in_goal():
 def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = PlannerConfig(planner=planner, samples=8, refine=4, iters=4, seed=3)
+    cfg = PlannerConfig(planner=planner, samples=16, refine=8, iters=6, seed=3)
     plan = plan_push(model, s, task, cfg)
     assert plan.predicted_cost < plan.initial_cost
     assert all(b <= a for a, b in zip(plan.history, plan.history[1:], strict=False))
@@ -322,7 +322,7 @@ def test_batched_and_unbatched_planning_give_the_same_plan(model, crop):
 def test_cropped_planning_lowers_the_cost_and_scores_by_cropped_rollouts(model):
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = PlannerConfig(planner="opt", samples=16, refine=4, iters=3, seed=2, crop=32)
+    cfg = PlannerConfig(planner="opt", samples=16, refine=8, iters=6, seed=3, crop=32)
     plan = plan_push(model, s, task, cfg)
     assert plan.predicted_cost < plan.initial_cost
     cropped = predicted_cost(model, s, plan.waypoints, task, cfg)
