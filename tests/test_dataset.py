@@ -198,7 +198,7 @@ def test_rows_past_last_episode_raise(small_run, tmp_path):
 
 
 def test_writer_rejects_bad_shapes(tmp_path):
-    meta = dataset_meta(EnvConfig(**SMALL), PushConfig(**PUSHES), seed=0, workers=1)
+    meta = dataset_meta(EnvConfig(**SMALL), PushConfig(**PUSHES), seed=0)
     w = TransitionWriter(str(tmp_path / "w.h5"), meta)
     arrays = {name: np.zeros((2, 64, 64)) for name in ARRAY_NAMES}
     with pytest.raises(ValueError, match="x_t"):
@@ -305,7 +305,7 @@ def _tiny_meta() -> dict:
     from nfd_taichi import Grid
 
     env = EnvConfig(grid=Grid(size=0.2, n=16), num_objects=2)
-    return dataset_meta(env, PushConfig(), seed=0, workers=1)
+    return dataset_meta(env, PushConfig(), seed=0)
 
 
 def _tiny_episode(rows: int, value: float) -> dict:

@@ -152,6 +152,28 @@ def planning_model(checkpoint: str | None):
     return model
 
 
+def add_backend_arguments(parser: argparse.ArgumentParser, tasks: str) -> None:
+    """``--workers``, ``--ray`` and ``--address``: where the ``tasks`` run."""
+    g = parser.add_argument_group("backend (where the tasks run; only this process writes)")
+    g.add_argument("--workers", type=positive_int,
+                   help=f"local processes running {tasks} (None: 1); with --ray, Ray tasks in "
+                   "flight (None: one a CPU of the cluster)")  # fmt: skip
+    g.add_argument("--ray", action="store_true",
+                   help=f"one Ray task a piece of {tasks} (needs the distributed extra)")  # fmt: skip
+    g.add_argument("--address", metavar="auto|HOST:PORT",
+                   help="with --ray: join this cluster (None: start a local Ray)")  # fmt: skip
+
+
+def backend_from_args(args: argparse.Namespace, threads: int | None = None):
+    """The ``nfd_taichi.distributed`` backend ``add_backend_arguments`` options ask for;
+    ``--address`` without ``--ray`` is a ``ValueError``."""
+    from ..distributed import make_backend
+
+    if args.address is not None and not args.ray:
+        raise ValueError("--address needs --ray")
+    return make_backend(args.ray, args.address, args.workers, threads)
+
+
 def cpu_count() -> int:
     return os.cpu_count() or 1
 
@@ -180,6 +202,8 @@ def entry_point(
 
 __all__ = [
     "PLANNERS",
+    "add_backend_arguments",
+    "backend_from_args",
     "add_planner_arguments",
     "add_threads_argument",
     "comma_list",

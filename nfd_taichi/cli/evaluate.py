@@ -2,6 +2,7 @@
 headed by its command, commit, date, machine and seeds).
 
     nfd-evaluate rollout --settings gather --planners opt --out out/gather     # closed loop
+    nfd-evaluate rollout --settings gather --planners opt --out out/gather --ray --address auto
     nfd-evaluate summarize out/gather out/obstacle --report docs/results/rollout
     nfd-evaluate sweep --samples 32,128,256 --trials 4 --split dev --out out/sweep
     nfd-evaluate prediction --data data/train.h5 --out docs/results/prediction
@@ -24,8 +25,10 @@ from ..planning import PLANNERS, PlannerConfig
 from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
     HelpFormatter,
+    add_backend_arguments,
     add_planner_arguments,
     add_threads_argument,
+    backend_from_args,
     comma_list,
     entry_point,
     make_parser,
@@ -97,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     r.add_argument("--out", required=True, help="folder of trials.jsonl, config.json, report")
     add_threads_argument(r, 1)
+    add_backend_arguments(r, "trials")
 
     s = sub.add_parser(
         "summarize",
@@ -202,12 +206,21 @@ def _rollout(args, command: str) -> int:
         )
         for sc in scenes
     ]  # every configuration is checked before anything runs
+    from tqdm import tqdm
+
+    # none asked for: every trial in this process, in one env; --threads is each task's
+    asked = args.ray or args.workers or args.address
+    backend = backend_from_args(args, args.threads) if asked else None
     set_threads(args.threads)
     model = planning_model(args.checkpoint)
-    for config in configs:
-        run_rollouts(
-            config, model, args.out, command, on_trial=lambda r: print(trial_line(r), flush=True)
-        )
+    try:
+        for config in configs:
+            run_rollouts(config, model, args.out, command,
+                         on_trial=lambda r: tqdm.write(trial_line(r)), backend=backend,
+                         progress=True)  # fmt: skip
+    finally:
+        if backend is not None:
+            backend.shutdown()
     print((Path(args.out) / "report.md").read_text())
     return 0
 

@@ -2,9 +2,11 @@
 
     nfd-generate --out data/train.h5 --transitions 24000 --seed 0 --workers 2
     nfd-generate --out data/train.h5 --transitions 24000 --seed 0 --workers 2 --resume
+    nfd-generate --out data/train.h5 --transitions 24000 --seed 0 --ray --address auto
 
-A killed run loses at most the episode in flight; --resume continues it. The same seed gives
-the same bytes for any worker count. The resolved settings are the file's ``meta`` attribute.
+A killed run loses at most the episode in flight; --resume continues it, on either backend.
+The same seed gives the same bytes for any backend and worker count. The resolved settings
+are the file's ``meta`` attribute.
 """
 
 from __future__ import annotations
@@ -14,7 +16,13 @@ import sys
 
 from ..data.generate import PushConfig
 from ..sim.env import DEFAULT_SIZES, EnvConfig
-from .common import entry_point, make_parser, positive_int
+from .common import (
+    add_backend_arguments,
+    backend_from_args,
+    entry_point,
+    make_parser,
+    positive_int,
+)
 
 
 def build_parser():
@@ -25,7 +33,6 @@ def build_parser():
         "--transitions", type=positive_int, required=True, help="at least this many rows"
     )
     p.add_argument("--seed", type=int, default=0, help="dataset seed (episode e: seed, e)")
-    p.add_argument("--workers", type=positive_int, default=1, help="simulation processes")
     p.add_argument("--resume", action="store_true", help="continue a killed or finished run")
     p.add_argument(
         "--objects", default=e.objects, choices=sorted(DEFAULT_SIZES), help="object kind"
@@ -38,6 +45,7 @@ def build_parser():
     p.add_argument("--spacing", type=float, default=p_.waypoint_spacing,
                    help="waypoint spacing along a push, m")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(p, "episodes")
     return p
 
 
@@ -51,16 +59,20 @@ def _main(args, command: str) -> int:
         pusher_length=args.pusher_length,
     )
     push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode)
-    stats = generate_dataset(
-        args.out,
-        args.transitions,
-        seed=args.seed,
-        workers=args.workers,
-        resume=args.resume,
-        env_cfg=env_cfg,
-        push_cfg=push_cfg,
-        progress=not args.no_progress,
-    )
+    backend = backend_from_args(args)
+    try:
+        stats = generate_dataset(
+            args.out,
+            args.transitions,
+            seed=args.seed,
+            resume=args.resume,
+            env_cfg=env_cfg,
+            push_cfg=push_cfg,
+            progress=not args.no_progress,
+            backend=backend,
+        )
+    finally:
+        backend.shutdown()
     print(json.dumps(stats, indent=1), flush=True)
     return 0
 

@@ -1,8 +1,9 @@
 """Random-push dataset generation: pushes that go through the pile, faults dropped.
 
-Every episode ``e`` (one scene reset) is seeded from ``(seed, e)`` alone and the parent
-process writes finished episodes in index order, so the file's bytes depend only on the
-seed and the settings, not on the worker count or on interruptions (``resume``).
+Every episode ``e`` (one scene reset) is one task seeded from ``(seed, e)`` alone, and the
+calling process alone writes finished episodes in index order, so the file's bytes depend
+only on the seed and the settings, not on the backend (``nfd_taichi.distributed``: this
+process, local processes or Ray), the worker count or interruptions (``resume``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..distributed import Backend, LocalBackend
 from ..sim.env import EnvConfig, PileEnv
 
 
@@ -202,11 +204,9 @@ def generate_episode(
     return result
 
 
-def _episode_task(args: tuple) -> EpisodeResult:
-    return generate_episode(*args)
-
-
-def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int, workers: int) -> dict:
+def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
+    """The file's ``meta``: the settings the data depend on, not how the run was spread
+    over processes (resume ignores a ``workers`` entry where a file has one)."""
     import pybullet
 
     return {
@@ -235,7 +235,6 @@ def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int, workers: i
         },
         "pushes": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(push_cfg).items()},
         "seed": int(seed),
-        "workers": int(workers),
     }
 
 
@@ -249,11 +248,13 @@ def generate_dataset(
     push_cfg: PushConfig | None = None,
     progress: bool = True,
     max_episodes: int | None = None,
+    backend: Backend | None = None,
 ) -> dict:
     """Write at least ``transitions`` rows (whole episodes) to ``out``; returns run stats.
 
     Writes into ``out + ".partial"`` and renames it to ``out`` when done; ``resume`` continues
-    a partial file (or extends a finished one)."""
+    a partial file (or extends a finished one), whichever backend wrote it. Episodes run on
+    ``backend`` (None: ``LocalBackend(workers)``)."""
     from tqdm import tqdm
 
     from .dataset import TransitionWriter
@@ -270,7 +271,8 @@ def generate_dataset(
     if resume and os.path.exists(out) and not os.path.exists(partial):
         os.replace(out, partial)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    meta = dataset_meta(env_cfg, push_cfg, seed, workers)
+    meta = dataset_meta(env_cfg, push_cfg, seed)
+    backend = backend if backend is not None else LocalBackend(workers)
     writer = TransitionWriter(partial, meta, resume=resume)
     faults: Counter = Counter()
     start_rows, first = writer.rows, writer.next_episode
@@ -278,18 +280,12 @@ def generate_dataset(
     bar = tqdm(total=transitions, initial=min(start_rows, transitions), disable=not progress,
                unit="tr", smoothing=0.05)  # fmt: skip
     rows, episode = start_rows, first
-    pool = None
+    results = None
     try:
         if rows < transitions:
             limit = max_episodes if max_episodes is not None else 10**9
             tasks = ((e, seed, env_cfg, push_cfg) for e in range(first, limit))
-            if workers > 1:
-                import multiprocessing as mp
-
-                pool = mp.get_context("spawn").Pool(workers)
-                results = pool.imap(_episode_task, tasks)
-            else:
-                results = map(_episode_task, tasks)
+            results = backend.imap(generate_episode, tasks)
             for res in results:
                 writer.append_episode(
                     res.episode, res.arrays, res.pushes_kept, sum(res.faults.values())
@@ -303,9 +299,8 @@ def generate_dataset(
                     break
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        if results is not None:
+            results.close()  # stops the workers; episodes past the last one written are dropped
     elapsed = time.time() - t0
     table = writer.done_table()
     # only counts go into the file, so the same seed gives the same bytes

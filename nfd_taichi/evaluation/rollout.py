@@ -4,7 +4,8 @@ trial, planners × settings, on a seed split.
 Every finished trial is appended to ``OUT/trials.jsonl`` and a rerun skips the trials already
 there (resumable). Trials run trial-major (trial 0 of every configuration, then trial 1, ...),
 so a run stopped early still covers every configuration. ``OUT/report.{md,json}`` is
-rewritten after every trial.
+rewritten after every trial. Each trial is one task of a ``nfd_taichi.distributed`` backend
+(default: one after another in this process); only this process writes ``OUT``.
 """
 
 from __future__ import annotations
@@ -179,13 +180,78 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
     return label
 
 
-def scene_model_and_env(model, scene: dict):
-    """The env of ``scene`` (``EnvConfig`` overrides) on the model's grid, and the model
-    rendering the blade that env pushes with (a shallow copy when the length changes)."""
+def scene_model(model, scene: dict):
+    """The model rendering the blade of ``scene`` (a shallow copy when the length changes),
+    and the other ``EnvConfig`` overrides of ``scene``."""
     if "pusher_length" in scene:  # a longer blade is a different input, not a different model
         model = copy.copy(model)
         model.pusher_length = float(scene["pusher_length"])
-    return model, env_for_model(model, **{k: v for k, v in scene.items() if k != "pusher_length"})
+    return model, {k: v for k, v in scene.items() if k != "pusher_length"}
+
+
+def scene_model_and_env(model, scene: dict):
+    """The env of ``scene`` (``EnvConfig`` overrides) on the model's grid, and the model
+    rendering the blade that env pushes with (``scene_model``)."""
+    model, rest = scene_model(model, scene)
+    return model, env_for_model(model, **rest)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One trial to run: its store key, trial number, setting and planner configuration."""
+
+    key: str
+    trial: int
+    setting: str
+    planner: str
+    cfg: PlannerConfig
+
+
+def pending_trials(config: RolloutConfig, model, done: set[str]) -> list[Trial]:
+    """The trials of ``config`` whose keys are not in ``done``, trial-major."""
+    model, _ = scene_model(model, config.scene)
+    out = []
+    for trial in range(config.first_trial, config.trials):
+        for setting in config.settings:
+            for planner in config.planners_for(setting):
+                cfg = config_for_model(model, planner=planner, **config.planner, seed=trial)
+                key = run_key(
+                    config.split, setting, planner, cfg, trial, config.weights, config.scene
+                )
+                if key not in done:
+                    out.append(Trial(key, trial, setting, planner, cfg))
+    return out
+
+
+def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -> dict:
+    """The record of trial ``t`` run with ``model`` (already ``scene_model``'s) in ``env``."""
+    kind, obstacle = SETTINGS[t.setting]
+    seed = seeds.scene_seed(config.split, t.trial)
+    rec = run_episode(
+        env, model, kind, t.cfg, seed, config.pushes, obstacle, weights=config.weights
+    )
+    rec.update(
+        key=t.key,
+        split=config.split,
+        setting=t.setting,
+        planner_name=t.planner,
+        model=getattr(model, "label", type(model).__name__),
+        budget=budget_label(t.planner, t.cfg, config.weights),
+        trial=t.trial,
+        scene_options=dict(config.scene),
+        scene_label=scene_label(config.scene),
+        commit=commit,
+    )
+    return rec
+
+
+def trial_task(config: RolloutConfig, model, t: Trial, commit: str | None) -> dict:
+    """``run_trial`` in an env of its own (a worker's task: its own pybullet client)."""
+    model, env = scene_model_and_env(model, config.scene)
+    try:
+        return run_trial(config, model, env, t, commit)
+    finally:
+        env.close()
 
 
 def run_rollouts(
@@ -194,9 +260,15 @@ def run_rollouts(
     out: str | Path,
     command: str,
     on_trial: Callable[[dict], None] | None = None,
+    backend=None,
+    progress: bool = False,
 ) -> list[dict]:
     """Run every missing trial of ``config`` with ``model`` into ``OUT/trials.jsonl``; returns
-    all records of the store. ``command`` heads the report."""
+    all records of the store. ``command`` heads the report. Trials run on ``backend`` (a
+    ``nfd_taichi.distributed`` backend; None: one after another in this process, in one
+    env); ``progress`` shows a bar over the missing trials."""
+    from tqdm import tqdm
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # one entry a scene, so the runs of a preset sharing OUT each keep their settings
@@ -207,41 +279,26 @@ def run_rollouts(
     atomic_write_json(out / "config.json", configs)
     store = out / "trials.jsonl"
     records = read_records(store)
-    done = {r["key"] for r in records}
+    todo = pending_trials(config, model, {r["key"] for r in records})
     commit = git_commit()
-    model, env = scene_model_and_env(model, config.scene)
+    env = None
+    if backend is None:
+        scene_m, env = scene_model_and_env(model, config.scene)
+        results = (run_trial(config, scene_m, env, t, commit) for t in todo)
+    else:
+        results = backend.imap(trial_task, ((t, commit) for t in todo), common=(config, model))
+    bar = tqdm(total=len(todo), disable=not progress, unit="trial")
     try:
-        for trial in range(config.first_trial, config.trials):
-            seed = seeds.scene_seed(config.split, trial)
-            for setting in config.settings:
-                kind, obstacle = SETTINGS[setting]
-                for planner in config.planners_for(setting):
-                    cfg = config_for_model(model, planner=planner, **config.planner, seed=trial)
-                    key = run_key(
-                        config.split, setting, planner, cfg, trial, config.weights, config.scene
-                    )
-                    if key in done:
-                        continue
-                    rec = run_episode(
-                        env, model, kind, cfg, seed, config.pushes, obstacle, weights=config.weights
-                    )
-                    rec.update(
-                        key=key,
-                        split=config.split,
-                        setting=setting,
-                        planner_name=planner,
-                        model=getattr(model, "label", type(model).__name__),
-                        budget=budget_label(planner, cfg, config.weights),
-                        trial=trial,
-                        scene_options=dict(config.scene),
-                        scene_label=scene_label(config.scene),
-                        commit=commit,
-                    )
-                    append_record(store, rec)
-                    records.append(rec)
-                    write_rollout_report(out / "report", records, command)
-                    if on_trial is not None:
-                        on_trial(rec)
+        for rec in results:
+            append_record(store, rec)
+            records.append(rec)
+            write_rollout_report(out / "report", records, command)
+            bar.update(1)
+            if on_trial is not None:
+                on_trial(rec)
     finally:
-        env.close()
+        bar.close()
+        results.close()
+        if env is not None:
+            env.close()
     return records
