@@ -27,6 +27,7 @@ _LAZY = {
     "cell_masses": "fields.costs",
     "sample_scene": "scene",
     "PileEnv": "sim.env",
+    "PileGymEnv": "sim.gym_env",
     "density_from_image": "perception.density",
     "Calibration": "perception.calibration",
     "calibrate_from_corners": "perception.calibration",
@@ -46,6 +47,14 @@ _LAZY = {
     "model_correlation": "analysis.curves",
     "fit_correlation_length": "analysis.fit",
 }
+
+
+try:  # the Gymnasium ids (nfd_taichi/PileGather-v0, ...); gymnasium is a dependency
+    from .gym_registration import register_envs as _register_envs
+
+    _register_envs()
+except ImportError:  # pragma: no cover - an install without gymnasium keeps the rest
+    pass
 
 
 def __getattr__(name: str):
