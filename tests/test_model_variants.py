@@ -143,6 +143,35 @@ def test_crop_rollout_gradcheck_float64():
     )  # fmt: skip
 
 
+def test_windowed_rollout_terms_equal_the_whole_field_ones():
+    """The planner's terms from the windows — the last field, ⟨w, s_t⟩ from the changes,
+    ⟨w, r(x_i)⟩ from the blade in the windows — equal those of the frames and of the
+    whole-field rendering, and carry the same gradient."""
+    grid = Grid(size=0.4, n=64, center=(0.5, 0.0))
+    model = _random_model(STEM, grid, seed=11)
+    s0 = _pile(3, grid, seed=12)
+    poses = _pushes(grid, [(0.42, -0.1, 0.5), (0.55, 0.1, -2.5), (0.34, -0.17, 0.0)], steps=5,
+                    length=0.1).requires_grad_()  # fmt: skip
+    weight = torch.rand(
+        grid.shape, generator=torch.Generator().manual_seed(13), dtype=torch.float64
+    )
+    roll = model.rollout_windows(s0, poses, crop=24, crop_margin=4)
+    frames = model.rollout(s0, poses, crop=24, crop_margin=4)
+    torch.testing.assert_close(roll.frames(s0), frames, atol=1e-12, rtol=0)
+    torch.testing.assert_close(roll.final, frames[:, -1], atol=1e-12, rtol=0)
+    dense_state = frames.flatten(2) @ weight.flatten()
+    torch.testing.assert_close(roll.state_dots(s0, weight), dense_state, atol=1e-9, rtol=0)
+    dense_blade = model.render(poses).flatten(2) @ weight.flatten()
+    torch.testing.assert_close(roll.pusher_dots(weight), dense_blade, atol=1e-9, rtol=0)
+    assert float(dense_blade.min()) > 0.1  # the blade does cover weighted pixels
+    (g_win,) = torch.autograd.grad(
+        (roll.state_dots(s0, weight) + roll.pusher_dots(weight)[:, 1:]).sum(), poses
+    )
+    (g_full,) = torch.autograd.grad((dense_state + dense_blade[:, 1:]).sum(), poses)
+    torch.testing.assert_close(g_win, g_full, atol=1e-8, rtol=1e-6)
+    assert float(g_full[:, :, :2].abs().sum()) > 0
+
+
 def test_crop_as_large_as_the_field_is_the_full_rollout_and_bad_crops_are_refused():
     model = _random_model(STEM)
     s0 = _pile(1, model.grid)

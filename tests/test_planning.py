@@ -329,6 +329,15 @@ def test_cropped_planning_lowers_the_cost_and_scores_by_cropped_rollouts(model):
     assert cropped == pytest.approx(plan.predicted_cost, rel=1e-4, abs=1e-4)
     whole = predicted_cost(model, s, plan.waypoints, task, PlannerConfig(crop=None))
     assert cropped != pytest.approx(whole, rel=1e-4)  # the crop is what was scored
+    # with an obstacle, the windowed terms are Eq. 2 of the cropped frames and the blade
+    obstacle = GRID.disk_mask((0.53, 0.03), 0.03)
+    hard = Task("gather", GRID, [GOAL], obstacle)
+    poses = plan.waypoints[None]
+    frames = model.rollout(torch.as_tensor(s)[None], poses, crop=32, crop_margin=cfg.crop_margin)
+    expected = hard.plan_cost(frames, model.render(poses), torch.as_tensor(s))
+    assert float(expected) > float(hard.plan_cost(frames, None, torch.as_tensor(s)))
+    windowed = predicted_cost(model, s, plan.waypoints, hard, cfg)
+    assert windowed == pytest.approx(float(expected), rel=1e-5, abs=1e-5)
     with pytest.raises(ValueError, match="crop"):
         PlannerConfig(crop=0)
 

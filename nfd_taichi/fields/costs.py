@@ -202,4 +202,5 @@ def obstacle_cost(field: torch.Tensor, obstacle_mask) -> torch.Tensor:
             f"obstacle_mask shape {tuple(obstacle_mask.shape)} must equal the trailing shape "
             f"of the field {tuple(field.shape)}"
         )
-    return (obstacle_mask.to(field.dtype) * field).sum((-2, -1))
+    # a matrix-vector product: no field-sized temporary
+    return field.flatten(-2) @ obstacle_mask.to(field.dtype).flatten()

@@ -88,6 +88,45 @@ def _conv(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(inplace=True))
 
 
+@dataclass
+class WindowedRollout:
+    """A cropped rollout as its windows (``NFDModel.rollout_windows``), for ``B`` pushes of
+    ``T`` steps on ``crop × crop`` windows.
+
+    ``final [B, H, W]`` is the last field; step ``t`` added ``change[:, t]`` (zero in the
+    margin it does not write back) at the flat pixels ``index[:, t]`` of window ``t``, and
+    ``blade[:, t]`` is the pusher before and after step ``t`` rendered in that window. The
+    blade fits in its window (the crop is many blade lengths), so the pusher's overlap with
+    a map equals the whole-field rendering's."""
+
+    final: torch.Tensor  # [B, H, W]
+    index: torch.Tensor  # [B, T, crop²] long
+    change: torch.Tensor  # [B, T, crop²]
+    blade: torch.Tensor  # [B, T, 2, crop, crop]
+
+    def frames(self, s0: torch.Tensor) -> torch.Tensor:
+        """Every field ``[B, T, H, W]``, as ``NFDModel.rollout`` returns them."""
+        s, out = s0.flatten(1), []
+        for idx, change in zip(self.index.unbind(1), self.change.unbind(1), strict=True):
+            s = s.scatter_add(1, idx, change)
+            out.append(s.view_as(s0))
+        return torch.stack(out, 1)
+
+    def state_dots(self, s0: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """``⟨weight, s_t⟩`` for ``t = 1..T``, ``[B, T]``, from ``s0 [B, H, W]`` and the
+        changes alone (``s_t`` is ``s_{t-1}`` plus step ``t``'s change)."""
+        w = weight.flatten().to(self.change.dtype)
+        return (s0.flatten(1) @ w)[:, None] + ((w[self.index] * self.change).sum(2)).cumsum(1)
+
+    def pusher_dots(self, weight: torch.Tensor) -> torch.Tensor:
+        """``⟨weight, r(x_i)⟩`` for the waypoints ``i = 0..T``, ``[B, T+1]``: waypoint ``t``
+        from window ``t``, the last from the last window."""
+        w = weight.flatten().to(self.blade.dtype)
+        before = (w[self.index] * self.blade[:, :, 0].flatten(2)).sum(2)
+        last = (w[self.index[:, -1]] * self.blade[:, -1, 1].flatten(1)).sum(1)
+        return torch.cat([before, last[:, None]], 1)
+
+
 class NFDModel(nn.Module):
     """Shallow U-Net field dynamics ``f(s_t, r(x_t), r(x_{t+1})) -> s_{t+1}``.
 
@@ -261,7 +300,7 @@ class NFDModel(nn.Module):
         if crop is not None:
             self._check_crop(crop, crop_margin)
             if crop < min(self.grid.shape):
-                return self._cropped_rollout(s0, poses, int(crop), int(crop_margin))
+                return self.rollout_windows(s0, poses, crop, crop_margin).frames(s0)
         r = self.render(poses.to(s0.dtype)) if pusher is None else pusher  # [B, T+1, H, W]
         if r.shape != (*poses.shape[:2], *s0.shape[-2:]):
             raise ValueError(f"pusher must be [B, T+1, H, W] = render(poses), got {tuple(r.shape)}")
@@ -289,13 +328,20 @@ class NFDModel(nn.Module):
         origin = torch.round((centre - crop / 2) / a) * a
         return origin.clamp(0, (n - crop) // a * a).long()
 
-    def _cropped_rollout(self, s0, poses, crop: int, margin: int) -> torch.Tensor:
+    def rollout_windows(
+        self, s0: torch.Tensor, poses: torch.Tensor, crop: int, crop_margin: int = 0
+    ) -> WindowedRollout:
+        """The cropped rollout of ``rollout(s0, poses, crop, crop_margin)`` kept in its
+        windows: the last field, and what each step wrote where, so that planners score the
+        frames and the blade without a whole-field tensor a step (see ``WindowedRollout``)."""
+        self._check_state(s0, "s0")
+        self._check_crop(crop, crop_margin)
+        crop, margin = int(crop), int(crop_margin)
         b, (h, w), n = s0.shape[0], self.grid.shape, self.grid.n
+        if crop > min(h, w):
+            raise ValueError(f"crop {crop} is larger than the field {h}×{w}")
         origin = self.crop_windows(poses, crop)  # [B, T, 2]
         span = torch.arange(crop, device=s0.device)
-        rows = origin[..., 0, None] + span  # [B, T, crop]
-        cols = origin[..., 1, None] + span
-        index = (rows[..., :, None] * w + cols[..., None, :]).flatten(2)  # [B, T, crop²]
 
         def inner(o):  # the part of the window written back: margin off the inner sides
             lo = torch.where(o > 0, margin, 0)[..., None]
@@ -316,15 +362,25 @@ class NFDModel(nn.Module):
         pair = torch.stack([poses[:, :-1] - shift, poses[:, 1:] - shift], 2).to(s0.dtype)
         blade = render_pusher(
             pair, corner, self.pusher_length, self.pusher_thickness, self.softness
-        ).unbind(1)  # T × [B, 2, crop, crop]
-        s, out = s0.flatten(1), []
-        for t, idx in enumerate(index.unbind(1)):
-            window = s.gather(1, idx).view(b, crop, crop)
-            r_t, r_t1 = blade[t].unbind(1)
-            change = (self(window, r_t, r_t1) - window).flatten(1) * keep[t]
-            s = s.scatter_add(1, idx, change)
-            out.append(s.view(b, h, w))
-        return torch.stack(out, 1)
+        )
+        # the state is updated in place through flat indices: indexing saves only the index,
+        # so no step copies the whole [B, H·W] field forward
+        base = (torch.arange(b, device=s0.device) * (h * w))[:, None]
+        s, index, change = s0.reshape(-1).clone(), [], []
+        for t, (o, r) in enumerate(zip(origin.unbind(1), blade.unbind(1), strict=True)):
+            rows, cols = o[:, 0, None] + span, o[:, 1, None] + span  # [B, crop]
+            idx = (base + (rows[:, :, None] * w + cols[:, None, :]).flatten(1)).flatten()
+            window = s[idx].view(b, crop, crop)
+            step = (self(window, r[:, 0], r[:, 1]) - window).flatten(1) * keep[t]
+            s.index_add_(0, idx, step.flatten())
+            index.append(idx.view(b, -1) - base)
+            change.append(step)
+        return WindowedRollout(
+            final=s.view(b, h, w),
+            index=torch.stack(index, 1),
+            change=torch.stack(change, 1),
+            blade=blade,
+        )
 
     def drift(self, s0: torch.Tensor, steps: int) -> torch.Tensor:
         """The change ``[B, steps, H, W]`` the model predicts with no pusher in the field:

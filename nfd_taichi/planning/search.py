@@ -57,8 +57,8 @@ def _evaluate(
 ):
     """Plan cost ``[B]`` of poses ``[B, T+1, 3]`` and its selection key ``[B]`` (float64).
 
-    ``drift [1, T, H, W]`` (the model's change without a pusher) is subtracted from the
-    predicted fields before scoring.
+    ``drift [1, T, H, W]`` (the model's change without a pusher) is subtracted from
+    whole-field rollouts before scoring.
 
     The key puts last the pushes that break a constraint — the blade over an obstacle at any
     waypoint, or lowered in onto mass (training pushes always start on bare table) — and
@@ -67,22 +67,29 @@ def _evaluate(
     model's error (an early checkpoint created mass inside the goal under an empty push).
     """
     start = s0.expand(poses.shape[0], *s0.shape[-2:])
+    o = None if task.obstacle_mask is None else task.obstacle_mask.to(s0.dtype)
     if cfg is not None and cfg.crop is not None:
-        # the rollout renders the blade into its windows; the whole-field rendering serves
-        # the cost's blade terms, which only carry a gradient with obstacles (α4)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and task.has_obstacles):
-            pusher = model.render(poses)
-        fields = model.rollout(start, poses, crop=cfg.crop, crop_margin=cfg.crop_margin)
+        # every term from the windows: ⟨·, s_t⟩ from the changes, ⟨·, r(x_i)⟩ from the blade
+        # rendered in them; no whole-field frame or rendering
+        # (cropped rollouts carry no drift: the field outside the windows stays as observed)
+        roll = model.rollout_windows(start, poses, cfg.crop, cfg.crop_margin)
+        state = None if o is None else roll.state_dots(start, o).sum(1)
+        blade = None if o is None else roll.pusher_dots(o).sum(1)
+        cost = task.plan_cost_of(roll.final, state, blade, s0)
+        with torch.no_grad():
+            overlap = 0.0 if blade is None else blade.detach()
+            violation = overlap + roll.pusher_dots(s0)[:, 0]
+            contact = roll.pusher_dots(movable)[:, 1:].sum(1)
     else:
         pusher = model.render(poses)  # rendered once, for the rollout and the cost
         fields = model.rollout(start, poses, pusher=pusher)
-    if drift is not None:
-        fields = fields - drift
-    cost = task.plan_cost(fields, pusher, s0)
-    with torch.no_grad():  # ⟨r(x), s⟩ as matrix-vector products: no [B, T, H, W] temporaries
-        frames = pusher.detach().flatten(2)
-        violation = task.pusher_overlap(pusher.detach()) + frames[:, 0] @ s0.flatten()
-        contact = (frames[:, 1:] @ movable.flatten()).sum(1)
+        if drift is not None:
+            fields = fields - drift
+        cost = task.plan_cost(fields, pusher, s0)
+        with torch.no_grad():  # ⟨r(x), s⟩ as matrix-vector products
+            frames = pusher.detach().flatten(2)
+            violation = task.pusher_overlap(pusher.detach()) + frames[:, 0] @ s0.flatten()
+            contact = (frames[:, 1:] @ movable.flatten()).sum(1)
     key = (
         cost.detach().double()
         + 1e12 * (violation > FEASIBLE_OVERLAP).double()

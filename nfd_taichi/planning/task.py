@@ -150,17 +150,33 @@ class Task:
         With ``s0`` (the observed start field) and ``weights.conserve_mass``, the task term
         scores ``s_T`` scaled down to ``Σs0`` where the model created mass, and adds
         ``lost_mass_price(s0) · (Σs0 − Σs_T)`` where it lost mass."""
-        s_T = fields[:, -1]
+        state = pusher = None
+        if self.obstacle_mask is not None:
+            o = self.obstacle_mask.to(fields.dtype)
+            state = costs.obstacle_cost(fields, o).sum(1)
+            if pusher_fields is not None:
+                pusher = costs.obstacle_cost(pusher_fields, o).sum(1)
+        return self.plan_cost_of(fields[:, -1], state, pusher, s0)
+
+    def plan_cost_of(
+        self,
+        s_T: torch.Tensor,
+        state_overlap: torch.Tensor | None,
+        pusher_overlap: torch.Tensor | None,
+        s0: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Eq. 2 from its parts: the last fields ``[B, H, W]``, ``Σ_i ⟨O, s_i⟩`` and
+        ``Σ_i ⟨O, r(x_i)⟩`` ``[B]`` (None: no obstacle term), as ``plan_cost`` (which
+        computes the parts from whole fields) and planners on cropped rollouts compute them."""
         lost_cost = 0.0
         if s0 is not None and self.weights.conserve_mass:
             s_T, lost = self.mass_balanced(s_T, s0)
             lost_cost = self.lost_mass_price(s0) * lost
         cost = self.terminal_cost(s_T) + lost_cost
-        if self.obstacle_mask is not None:
-            o = self.obstacle_mask.to(fields.dtype)
-            cost = cost + self.weights.alpha3 * costs.obstacle_cost(fields, o).sum(1)
-            if pusher_fields is not None:
-                cost = cost + self.weights.alpha4 * costs.obstacle_cost(pusher_fields, o).sum(1)
+        if state_overlap is not None:
+            cost = cost + self.weights.alpha3 * state_overlap
+        if pusher_overlap is not None:
+            cost = cost + self.weights.alpha4 * pusher_overlap
         return cost
 
     @staticmethod
