@@ -6,8 +6,12 @@ from pathlib import Path
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
+def _python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+
+
 def test_tour_runs_and_its_push_lowers_the_cost():
-    (code,) = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    code, _ = _python_blocks()
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert tuple(scope["r"].shape) == (1, 64, 64)
@@ -15,4 +19,14 @@ def test_tour_runs_and_its_push_lowers_the_cost():
     gather_cost, s0, s_pred, goal = (scope[k] for k in ("gather_cost", "s0", "s_pred", "G"))
     assert float(gather_cost(s_pred, goal)) < float(gather_cost(s0, goal))  # predicted progress
     assert scope["info"]["normalized_cost"] < 1.0  # and real progress in pybullet
+    scope["env"].close()
+
+
+def test_gymnasium_lines_run():
+    _, code = _python_blocks()
+    assert len(code.strip().splitlines()) == 3
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["obs"].shape == (3, 64, 64) and scope["env"].spec.id == "nfd_taichi/PileGather-v0"
+    assert scope["info"]["pushes"] == 1 and isinstance(scope["reward"], float)
     scope["env"].close()
