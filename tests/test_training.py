@@ -419,3 +419,74 @@ def test_unrolled_fine_tuning_from_init_lowers_the_unrolled_error(tiny_data, tmp
         )
     with pytest.raises(ValueError, match="augment"):
         TrainConfig(unroll=2, augment=True)
+
+
+def test_strided_transitions_span_k_steps_of_one_push_in_consecutive_chains(tiny_data):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.training.data import strided
+    from nfd_taichi.training.loop import unroll_starts
+
+    ds = TransitionDataset(tiny_data)
+    data = load_transitions(ds, np.arange(len(ds)))
+    assert strided(data, 1) is data
+    two = strided(data, 2)
+    row = {
+        (e, p, s): i
+        for i, (e, p, s) in enumerate(zip(data.episode, data.push, data.step, strict=True))
+    }
+    # one pair for every step with a next step in its push
+    assert len(two) == sum((e, p, s + 1) in row for e, p, s in row)
+    for i in range(len(two)):
+        push, t = two.push[i] // 2, 2 * two.step[i] + two.push[i] % 2
+        a, b = row[(two.episode[i], push, t)], row[(two.episode[i], push, t + 1)]
+        assert torch.equal(two.s_t[i], data.s_t[a]) and torch.equal(two.x_t[i], data.x_t[a])
+        assert torch.equal(two.s_t1[i], data.s_t1[b]) and torch.equal(two.x_t1[i], data.x_t1[b])
+    starts = unroll_starts(two, 2)
+    assert len(starts) > 0
+    for i in starts.tolist():  # chains continue: each pair starts where the last one ended
+        torch.testing.assert_close(two.x_t[i + 1], two.x_t1[i])
+        torch.testing.assert_close(two.s_t[i + 1], two.s_t1[i])
+    with pytest.raises(ValueError, match="stride"):
+        strided(data, 0)
+    with pytest.raises(ValueError, match="consecutive steps"):
+        strided(data, 100)
+
+
+def test_a_stride_two_model_plans_with_half_the_waypoints_and_is_scored_on_every_second_field(
+    tiny_data, tmp_path
+):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import model_stride, sequential_mse
+    from nfd_taichi.planning import PlannerConfig, config_for_model
+
+    cfg = TrainConfig(epochs=1, batch_size=8, lr=1e-3, seed=0, val_fraction=0.25, stride=2)
+    model, _ = train_nfd(tiny_data, cfg, ModelConfig((4, 8), stem=2, skip="add"), tmp_path,
+                         progress=False)  # fmt: skip
+    ds = TransitionDataset(tiny_data)
+    model = NFDModel.load(tmp_path / "best.pt")
+    assert model_stride(model) == 2
+    assert model.training_info["waypoint_spacing"] == pytest.approx(
+        2 * ds.pusher["waypoint_spacing"]
+    )
+    planner = config_for_model(model)
+    spacing = 2 * ds.pusher["waypoint_spacing"]
+    assert planner.num_points - 1 == math.ceil((PlannerConfig.num_points - 1) / 2)
+    assert planner.short_points - 1 == math.ceil((PlannerConfig.short_points - 1) / 2)
+    assert planner.max_length == pytest.approx((planner.num_points - 1) * spacing)
+    assert config_for_model(model, num_points=5).num_points == 5
+    _, va = ds.split_by_episode(0.25, 0)
+    got = sequential_mse(model, ds, va, every=2)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for push in ds.pushes(va):
+            push = push[: len(push) // 2 * 2]
+            if len(push) == 0:
+                continue
+            s = torch.from_numpy(ds.s_t[push[:1]])
+            for a, b in zip(push[0::2], push[1::2], strict=True):  # one prediction, two steps
+                s = model.step(s, torch.from_numpy(ds.x_t[[a]]), torch.from_numpy(ds.x_t1[[b]]))
+                total += float(((s[0] - torch.from_numpy(ds.s_t1[b])) ** 2).sum())
+                count += s[0].numel()
+    assert got["seq_mse"] == pytest.approx(total / count, rel=1e-5)
+    with pytest.raises(ValueError, match="multiple of the model's stride 2"):
+        sequential_mse(model, ds, va, every=1)

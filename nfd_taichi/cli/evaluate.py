@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --checkpoint: every row of DATA (a file no model trained on)")  # fmt: skip
     p.add_argument("--crops", type=crop_pair, nargs="*", default=[],
                    help="with --checkpoint: also the sequential MSE of rollouts cropped SIZE:MARGIN")  # fmt: skip
+    p.add_argument("--every", type=positive_int,
+                   help="with --checkpoint: compare fields every EVERY recorded steps (default: each "
+                   "model's stride; set it to compare models of different strides)")  # fmt: skip
     p.add_argument("--sizes", type=positive_int, nargs="+", default=[2000, 6000, 20000],
                    help="training-set sizes (transitions, whole episodes)")  # fmt: skip
     p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="models")
@@ -302,7 +305,7 @@ def _prediction(args, command: str) -> int:
         results = {}
         for path in args.checkpoint:
             results[path] = evaluate_checkpoint(load_model(path, ds.grid), ds, args.val_fraction,
-                                                args.seed, args.all_rows, args.crops)  # fmt: skip
+                                                args.seed, args.all_rows, args.crops, args.every)  # fmt: skip
             print(json.dumps({path: results[path]}, indent=1), flush=True)
         body = checkpoint_table(results, args.crops)
         names = ", ".join(args.checkpoint)

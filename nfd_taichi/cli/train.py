@@ -48,6 +48,8 @@ def build_parser():
                    help="skip connections: concat + double conv (U-Net), or add + one conv")  # fmt: skip
     p.add_argument("--unroll", type=positive_int, default=t.unroll,
                    help="train on rollouts of this many consecutive steps of a push (1: single steps)")  # fmt: skip
+    p.add_argument("--stride", type=positive_int, default=t.stride,
+                   help="predict STRIDE recorded steps of a push at once (waypoints STRIDE× as far apart)")  # fmt: skip
     p.add_argument("--init", help="start from this checkpoint's weights (same architecture)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--export", help="copy the best checkpoint here when done")
@@ -70,6 +72,7 @@ def _main(args, command: str) -> int:
         lr=args.lr,
         lr_schedule=args.lr_schedule,
         unroll=args.unroll,
+        stride=args.stride,
         init=args.init,
         seed=args.seed,
         val_fraction=args.val_fraction,

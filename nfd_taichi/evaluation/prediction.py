@@ -24,13 +24,23 @@ import torch
 
 from ..atomic_io import atomic_write_json
 from ..models import MODELS, build_model
-from ..training.data import load_transitions, subset_by_episode
+from ..training.data import load_transitions, strided, subset_by_episode
 from ..training.loop import TrainConfig, train_model
 
 
 @torch.no_grad()
+def model_stride(model) -> int:
+    """How many recorded steps one prediction of ``model`` spans (``TrainConfig.stride``)."""
+    return int(getattr(model, "training_info", {}).get("stride", 1))
+
+
 def sequential_mse(
-    model, dataset, rows: np.ndarray, max_batch: int = 128, crop: tuple[int, int] | None = None
+    model,
+    dataset,
+    rows: np.ndarray,
+    max_batch: int = 128,
+    crop: tuple[int, int] | None = None,
+    every: int | None = None,
 ) -> dict[str, float]:
     """Roll out every push among ``rows`` from its first field; MSE over all predicted fields.
 
@@ -41,14 +51,29 @@ def sequential_mse(
     ``seq_mse_drift_corrected`` (the no-pusher rollout subtracted, as the planner does without
     crops), ``drift_l1`` (mean Σ|drift| at the last step) and ``change_l1`` (mean
     Σ|s_T − s_0| of the simulated pushes), in pixels of mass.
+
+    A model of stride ``k`` (``model_stride``) steps along every ``k``-th recorded pose;
+    its fields are compared at every ``every``-th recorded step (default ``k``; a multiple
+    of it), each push cut to a whole number of them, so models of different strides are
+    compared on the same fields with the same ``every``.
     """
+    k = model_stride(model)
+    every = k if every is None else int(every)
+    if every < 1 or every % k:
+        raise ValueError(
+            f"every must be a positive multiple of the model's stride {k}, got {every}"
+        )
     model.eval()
     pushes = dataset.pushes(rows)
     if not pushes:
         raise ValueError("no pushes among the given rows")
     by_len: dict[int, list[np.ndarray]] = {}
     for p in pushes:
-        by_len.setdefault(len(p), []).append(p)
+        if len(p) >= every:
+            p = p[: len(p) // every * every]
+            by_len.setdefault(len(p), []).append(p)
+    if not by_len:
+        raise ValueError(f"no push among the given rows has {every} steps")
     s_t, s_t1, x_t, x_t1 = dataset.s_t, dataset.s_t1, dataset.x_t, dataset.x_t1
     total, count, final, n_push, per_push = 0.0, 0, 0.0, 0, []
     has_drift = hasattr(model, "drift") and crop is None
@@ -56,10 +81,13 @@ def sequential_mse(
     corrected, drift_l1, change_l1 = 0.0, 0.0, 0.0
     for _, group in sorted(by_len.items()):
         for a in range(0, len(group), max_batch):
-            idx = np.stack(group[a : a + max_batch])  # [B, T] rows in step order
-            s0 = torch.from_numpy(s_t[idx[:, 0]].astype(np.float32))
-            poses = np.concatenate([x_t[idx[:, :1]], x_t1[idx]], 1)  # [B, T+1, 3]
+            rows_ = np.stack(group[a : a + max_batch])  # [B, T] rows in step order
+            s0 = torch.from_numpy(s_t[rows_[:, 0]].astype(np.float32))
+            ends = rows_[:, k - 1 :: k]  # the recorded steps the model's predictions end on
+            poses = np.concatenate([x_t[rows_[:, :1]], x_t1[ends]], 1)  # [B, T/k + 1, 3]
             pred = model.rollout(s0, torch.from_numpy(poses.astype(np.float32)), **options)
+            pred = pred[:, every // k - 1 :: every // k]
+            idx = rows_[:, every - 1 :: every]
             target = torch.from_numpy(s_t1[idx].astype(np.float32))
             err = (pred - target) ** 2
             per_push += err.mean((1, 2, 3)).tolist()
@@ -68,7 +96,7 @@ def sequential_mse(
             final += float(err[:, -1].mean((-1, -2)).sum())
             n_push += len(idx)
             if has_drift:
-                drift = model.drift(s0, idx.shape[1])
+                drift = model.drift(s0, ends.shape[1])[:, every // k - 1 :: every // k]
                 corrected += float(((pred - drift - target) ** 2).sum())
                 drift_l1 += float(drift[:, -1].abs().sum())
                 change_l1 += float((target[:, -1] - s0).abs().sum())
@@ -90,22 +118,29 @@ def sequential_mse(
     return out
 
 
-def evaluate_model(model, dataset, val_rows: np.ndarray, val) -> dict[str, float]:
-    """Single-step and sequential MSE of ``model`` on the held-out rows."""
+def evaluate_model(
+    model, dataset, val_rows: np.ndarray, val, every: int | None = None
+) -> dict[str, float]:
+    """Single-step MSE (one prediction, over the model's stride) and sequential MSE (at
+    every ``every``-th step, see ``sequential_mse``) of ``model`` on the held-out rows."""
     from ..training.loop import single_step_mse
 
-    out = {"single_mse": single_step_mse(model, val)}
-    out.update(sequential_mse(model, dataset, val_rows))
+    out = {"single_mse": single_step_mse(model, strided(val, model_stride(model)))}
+    out.update(sequential_mse(model, dataset, val_rows, every=every))
     return out
 
 
-def identity_baseline(dataset, val_rows: np.ndarray, val) -> dict[str, float]:
-    """The "nothing moves" predictor (s_{t+1} = s_t), the floor any model must beat."""
+def identity_baseline(dataset, val_rows: np.ndarray, val, every: int = 1) -> dict[str, float]:
+    """The "nothing moves" predictor (s_{t+1} = s_t), the floor any model must beat; its
+    sequential MSE on the fields ``sequential_mse(..., every=every)`` compares."""
     single = float(((val.s_t - val.s_t1) ** 2).mean())
     total, count = 0.0, 0
     for p in dataset.pushes(val_rows):
+        ends = p[: len(p) // every * every][every - 1 :: every]
+        if len(ends) == 0:
+            continue
         s0 = dataset.s_t[p[0]]
-        err = (dataset.s_t1[p] - s0[None]) ** 2
+        err = (dataset.s_t1[ends] - s0[None]) ** 2
         total += float(err.sum())
         count += err.size
     return {"single_mse": single, "seq_mse": total / count}
@@ -142,22 +177,28 @@ def evaluate_checkpoint(
     seed: int = 0,
     all_rows: bool = False,
     crops: list[tuple[int, int]] = (),
+    every: int | None = None,
 ) -> dict:
     """Single-step and sequential MSE of a trained ``model`` and of "nothing moves" on the
     held-out episodes (``held_out_rows``; every row with ``all_rows``, for a file the model
     never saw), and the sequential MSE of each cropped rollout ``(size, margin)`` in
-    ``crops`` (under ``"crop{size}m{margin}"``); a model made for another grid or pusher than
-    the data's raises ``ValueError``."""
+    ``crops`` (under ``"crop{size}m{margin}"``), on the fields of every ``every``-th step
+    (``sequential_mse``); a model made for another grid or pusher than the data's raises
+    ``ValueError``."""
     check_model_fits_data(model, dataset)
     if all_rows:
         rows = np.arange(len(dataset))
     else:
         rows = held_out_rows(dataset, model, val_fraction, seed)
     val = load_transitions(dataset, rows)
-    res = evaluate_model(model, dataset, rows, val)
+    every = model_stride(model) if every is None else int(every)
+    res = evaluate_model(model, dataset, rows, val, every)
     for size, margin in crops:
-        res[f"crop{size}m{margin}"] = sequential_mse(model, dataset, rows, crop=(size, margin))
-    res["identity"] = identity_baseline(dataset, rows, val)
+        res[f"crop{size}m{margin}"] = sequential_mse(
+            model, dataset, rows, crop=(size, margin), every=every
+        )
+    res["identity"] = identity_baseline(dataset, rows, val, every)
+    res["stride"], res["every"] = model_stride(model), every
     res["label"] = getattr(model, "label", type(model).__name__)
     if hasattr(model, "flops_per_prediction"):
         res["params"] = int(model.num_parameters())

@@ -127,9 +127,10 @@ def sweep_table(records: list[dict]) -> str:
 
 
 def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
-    """One row per checkpoint of ``evaluate_checkpoint`` results: size, work, single and
-    sequential MSE (± s.e. over pushes), full and cropped rollouts; "nothing moves" last."""
-    headers = ["checkpoint", "model", "params", "MFLOP / prediction (whole field)",
+    """One row per checkpoint of ``evaluate_checkpoint`` results: size, work, stride (recorded
+    steps a prediction spans), single and sequential MSE (± s.e. over pushes), full and
+    cropped rollouts; "nothing moves" last."""
+    headers = ["checkpoint", "model", "params", "MFLOP / prediction (whole field)", "stride",
                "single MSE", "seq MSE ± s.e."] + [f"seq MSE, crop {c}:{m}" for c, m in crops]  # fmt: skip
 
     def seq(r: dict) -> str:
@@ -139,10 +140,10 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
     for path, r in results.items():
         body.append([f"`{path}`", r.get("label", "–"), r.get("params", "–"),
                      f"{r['flops_per_prediction'] / 1e6:.1f}" if "flops_per_prediction" in r else "–",
-                     f"{r['single_mse']:.2e}", seq(r)]
+                     r.get("stride", 1), f"{r['single_mse']:.2e}", seq(r)]
                     + [seq(r[f"crop{c}m{m}"]) for c, m in crops])  # fmt: skip
     ident = next(iter(results.values()))["identity"]
-    body.append(["nothing moves (s_t+1 = s_t)", "–", 0, "0", f"{ident['single_mse']:.2e}",
+    body.append(["nothing moves (s_t+1 = s_t)", "–", 0, "0", "–", f"{ident['single_mse']:.2e}",
                  f"{ident['seq_mse']:.2e}"] + ["–"] * len(crops))  # fmt: skip
     return markdown_table(headers, body)
 

@@ -3,6 +3,7 @@ training pushes (``config_for_model``)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from .trajectory import DEFAULT_SPACING, CurveBasis, bezier_basis
@@ -127,9 +128,18 @@ def training_spacing(model) -> float | None:
 
 
 def config_for_model(model, **kwargs) -> PlannerConfig:
-    """A config whose pushes keep the waypoint spacing in ``[1/2, 1] ×`` the training spacing
-    (read from ``model.training_info`` if recorded, else ``DEFAULT_SPACING`` = 1.5 cm)."""
+    """A config whose pushes keep the waypoint spacing in ``[1/2, 1] ×`` the model's spacing
+    (read from ``model.training_info`` if recorded, else ``DEFAULT_SPACING`` = 1.5 cm).
+
+    Unless given, ``num_points`` and ``short_points`` keep the default pushes' reach in
+    metres: a model that predicts two recorded steps at once (3 cm apart) plans pushes of
+    half as many waypoints."""
     spacing = training_spacing(model) or DEFAULT_SPACING
+    scale = DEFAULT_SPACING / spacing
+    for name in ("num_points", "short_points"):
+        default = getattr(PlannerConfig, name)
+        if name not in kwargs and default and scale != 1:
+            kwargs[name] = max(2, math.ceil((default - 1) * scale - 1e-9) + 1)
     steps = int(kwargs.get("num_points", PlannerConfig.num_points)) - 1
     return PlannerConfig(
         **{"min_length": steps * spacing / 2, "max_length": steps * spacing, **kwargs}

@@ -70,3 +70,43 @@ def subset_by_episode(
         if total >= max_transitions:
             break
     return np.sort(np.concatenate(chosen))
+
+
+def strided(data: Transitions, stride: int) -> Transitions:
+    """Transitions over ``stride`` recorded steps of a push: ``(s_t, x_t) → (s_{t+k}, x_{t+k})``
+    for every ``t`` with ``k = stride`` steps of the same push after it.
+
+    A model trained on them predicts ``k`` steps at once (its waypoints ``k`` times as far
+    apart). Rows are ordered so that each chain ``t, t+k, t+2k, …`` is consecutive with
+    ``step`` counting it (``push`` numbers the chains of a push by ``t mod k``), as
+    ``unroll_starts`` expects."""
+    k = int(stride)
+    if k != stride or k < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride}")
+    if k == 1:
+        return data
+    order = np.lexsort((data.step, data.push, data.episode))
+    ep, push, step = data.episode[order], data.push[order], data.step[order]
+    n = len(order) - k + 1
+    ok = (
+        (ep[k - 1 :] == ep[:n]) & (push[k - 1 :] == push[:n]) & (step[k - 1 :] == step[:n] + k - 1)
+        if n > 0
+        else np.zeros(0, dtype=bool)
+    )
+    first = np.flatnonzero(ok)
+    if first.size == 0:
+        raise ValueError(f"no push in the data has {k} consecutive steps")
+    start, end = order[first], order[first + k - 1]
+    chain = push[first] * k + step[first] % k
+    # consecutive rows of a chain: sort by (episode, chain, step)
+    resort = np.lexsort((step[first], chain, ep[first]))
+    start, end = start[resort], end[resort]
+    return Transitions(
+        s_t=data.s_t[start],
+        s_t1=data.s_t1[end],
+        x_t=data.x_t[start],
+        x_t1=data.x_t1[end],
+        episode=ep[first][resort],
+        push=chain[resort],
+        step=(step[first] // k)[resort],
+    )

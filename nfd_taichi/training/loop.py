@@ -27,7 +27,7 @@ from torch import nn
 
 from ..models.nfd import ModelConfig
 from .augment import augment_batch
-from .data import Transitions, load_transitions, subset_by_episode
+from .data import Transitions, load_transitions, strided, subset_by_episode
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -53,10 +53,13 @@ class TrainConfig:
     unroll: int = 1
     # start from these weights (a checkpoint of the same architecture) instead of random ones
     init: str | None = None
+    # predict this many recorded steps of a push at once (``strided``): a planned push then
+    # takes 1/stride as many predictions, its waypoints stride times as far apart
+    stride: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "unroll"):
+        for name in ("epochs", "batch_size", "unroll", "stride"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if not self.lr > 0:
@@ -290,15 +293,20 @@ def train_nfd(
     train_idx = subset_by_episode(ds, train_idx, config.max_transitions, config.seed)
     pusher = ds.pusher
     model = build_model("nfd", ds.grid, pusher, model_config)
-    train = load_transitions(ds, train_idx)
-    val = load_transitions(ds, val_idx)
+    train = strided(load_transitions(ds, train_idx), config.stride)
+    val = strided(load_transitions(ds, val_idx), config.stride)
     # which episodes it saw, so an evaluation on a grown dataset can hold out all the others
     model.training_info = {
         "dataset": str(data_path),
         "dataset_rows": len(ds),
-        "data_pusher": dict(pusher),  # incl. waypoint_spacing, which the planner reads
+        "data_pusher": dict(pusher),
+        "stride": config.stride,
         "train_episodes": [int(e) for e in np.unique(train.episode)],
     }
+    if "waypoint_spacing" in pusher:  # the spacing of the model's own waypoints (the planner's)
+        model.training_info["waypoint_spacing"] = float(pusher["waypoint_spacing"]) * config.stride
+    elif config.stride > 1:
+        raise ValueError(f"{data_path} records no waypoint spacing: cannot train with a stride")
     if progress:
         print(
             f"train: {len(train)} transitions, val: {len(val)} (episodes "
