@@ -94,7 +94,10 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         (["--checkpoint", "/nonexistent/model.pt"], "does not exist"),
         (["--samples", "0"], "--samples"),
         (["--task", "split", "--goal", "0.5", "0.1"], "at least 2"),
-    ],
+        (["--device", "nonsense"], "not a torch device"),
+        (["--device", "mps"], "the planner runs on cpu or cuda"),
+    ]
+    + ([] if torch.cuda.is_available() else [(["--device", "cuda"], "no CUDA device")]),
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, checkpoint, capsys, bad, message):
     out = tmp_path / "out"

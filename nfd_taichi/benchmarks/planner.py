@@ -16,6 +16,7 @@ in one run, the work each does, and this CPU's peak.
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 
@@ -56,6 +57,8 @@ ROWS = [
     ("net only", "paper", "opt"),
 ]
 QUICK_ROWS = [("reference", "quick", "opt"), ("default", "quick", "opt")]
+# rows timed again with the model and the search on a CUDA device, where torch sees one
+DEVICE_ROWS = [("default", "paper", "opt"), ("default", "paper", "curve")]
 QUICK_BUDGET = {"samples": 8, "refine": 2, "iters": 1}
 
 
@@ -142,9 +145,12 @@ def run(quick: bool = False) -> dict:
     models = {name: _frozen(IMPLEMENTATIONS[name][0]) for name in dict.fromkeys(r[0] for r in rows)}
     cases = scenes(models["default"], 2 if quick else 4)
     peak = matmul_gflops(256 if quick else 1024, 3 if quick else 5)
+    cuda = torch.cuda.is_available()
     results: dict = {"threads": torch.get_num_threads(), "scenes": len(cases),
-                     "matmul_peak_gflops": peak, "rows": []}  # fmt: skip
-    print(f"matmul peak {peak:.1f} GFLOP/s, {len(cases)} scenes, {results['threads']} threads")
+                     "matmul_peak_gflops": peak, "rows": [],
+                     "cuda": torch.cuda.get_device_name() if cuda else None}  # fmt: skip
+    print(f"matmul peak {peak:.1f} GFLOP/s, {len(cases)} scenes, {results['threads']} threads; "
+          f"CUDA: {results['cuda'] or 'none, its rows skipped'}")  # fmt: skip
 
     def config(name: str, budget: dict, planner: str) -> PlannerConfig:
         return config_for_model(
@@ -153,16 +159,21 @@ def run(quick: bool = False) -> dict:
 
     for name, model in models.items():  # warm-up: compile the kernels, size the allocator
         plan_push(model, *cases[0], config(name, QUICK_BUDGET, "opt"), seed=0)
-    for name, budget, planner in rows:
-        model, cfg = models[name], config(name, budgets[budget], planner)
-        flops = push_flops(model, *cases[0], cfg) if planner == "opt" else None
+    timed = [(*r, "cpu") for r in rows] + [(*r, "cuda") for r in DEVICE_ROWS if cuda and not quick]
+    for name, budget, planner, device in timed:
+        model, cfg = models[name].to(device), config(name, budgets[budget], planner)
+        if device != "cpu":  # warm-up on the device
+            plan_push(model, *cases[0], config(name, QUICK_BUDGET, planner), seed=0)
+        flops = push_flops(model, *cases[0], cfg) if planner == "opt" and device == "cpu" else None
         row = {"implementation": name, "label": model.label, "budget": budget,
-               "planner": planner, "options": {**budgets[budget], **IMPLEMENTATIONS[name][1]},
+               "planner": planner, "device": device,
+               "options": {**budgets[budget], **IMPLEMENTATIONS[name][1]},
                "mflop_per_prediction": prediction_mflop(model, cfg),
-               **_row(model, cases, cfg, peak, flops)}  # fmt: skip
+               **_row(model, cases, cfg, peak if device == "cpu" else math.nan, flops)}  # fmt: skip
+        models[name].to("cpu")
         results["rows"].append(row)
-        print(f"{name} ({model.label}) {budget} {planner}: median {row['median_s']:.2f} s "
-              f"(p90 {row['p90_s']:.2f} s)", flush=True)  # fmt: skip
+        print(f"{name} ({model.label}) {budget} {planner} on {device}: median "
+              f"{row['median_s']:.2f} s (p90 {row['p90_s']:.2f} s)", flush=True)  # fmt: skip
     reference = {(r["budget"], r["planner"]): r["median_s"] for r in results["rows"]
                  if r["implementation"] == "reference"}  # fmt: skip
     for r in results["rows"]:
@@ -183,11 +194,11 @@ def report_body(results: dict) -> str:
     def pct(r: dict, key: str, text: str) -> str:
         return text.format(r[key]) if r.get(key) is not None else "–"
 
-    body = [[r["implementation"], r["label"], work(r["mflop_per_prediction"]), r["budget"],
+    body = [[r["implementation"], r["label"], r.get("device", "cpu"), work(r["mflop_per_prediction"]), r["budget"],
              r["planner"], f"{r['median_s']:.2f}", f"{r['p90_s']:.2f}",
              pct(r, "gflop_per_push", "{:.0f}"), pct(r, "fraction_of_peak", "{:.1%}"),
              pct(r, "speedup_vs_reference", "{:.1f}×")] for r in results["rows"]]  # fmt: skip
-    headers = ["implementation", "model", "MFLOP / prediction", "budget", "planner",
+    headers = ["implementation", "model", "device", "MFLOP / prediction", "budget", "planner",
                "median s / push", "p90 s / push", "GFLOP / push", "of matmul peak",
                "speed-up vs reference"]  # fmt: skip
     note = (f"\n{results['scenes']} dev-split gather scenes (every other one with an obstacle), "
@@ -195,5 +206,7 @@ def report_body(results: dict) -> str:
             "GFLOP/s. Budgets: " + "; ".join(f"{k} {v}" for k, v in BUDGETS.items())
             + ", each plus the short-push group at half the samples. reference: the classic "
             "U-Net over the whole field with drift correction; default: the shipped model and "
-            "planner; crop only / net only: each lever on its own.\n")  # fmt: skip
+            "planner; crop only / net only: each lever on its own. CUDA rows: "
+            + (f"on {results['cuda']} (speed-up against the CPU reference)"
+               if results.get("cuda") else "skipped, torch sees no CUDA device") + ".\n")  # fmt: skip
     return markdown_table(headers, body) + note

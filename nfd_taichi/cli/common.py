@@ -141,12 +141,38 @@ def set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
-def planning_model(checkpoint: str | None):
-    """``load_model(checkpoint)`` with its weights frozen: planners differentiate the poses
-    only."""
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device of the model and the planner's search (cpu, cuda, cuda:N); with "
+        "cuda the Taichi kernels run on CUDA too unless NFD_TAICHI_ARCH says otherwise",
+    )
+
+
+def torch_device(name: str):
+    """The torch device ``--device`` names; ``ValueError`` for an unknown or absent one."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device {name!r} is not a torch device (cpu, cuda, cuda:N)") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name!r}: the planner runs on cpu or cuda")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {name}: torch sees no CUDA device on this machine")
+        os.environ.setdefault("NFD_TAICHI_ARCH", "cuda")  # before Taichi starts
+    return device
+
+
+def planning_model(checkpoint: str | None, device: str = "cpu"):
+    """``load_model(checkpoint)`` on ``device`` with its weights frozen: planners
+    differentiate the poses only."""
     from ..models import load_model
 
-    model = load_model(checkpoint)
+    model = load_model(checkpoint).to(torch_device(device))
     for p in model.parameters():
         p.requires_grad_(False)
     return model

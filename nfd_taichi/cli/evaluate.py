@@ -26,6 +26,7 @@ from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
     HelpFormatter,
     add_backend_arguments,
+    add_device_argument,
     add_planner_arguments,
     add_threads_argument,
     backend_from_args,
@@ -100,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     r.add_argument("--out", required=True, help="folder of trials.jsonl, config.json, report")
     add_threads_argument(r, 1)
+    add_device_argument(r)
     add_backend_arguments(r, "trials")
 
     s = sub.add_parser(
@@ -213,9 +215,11 @@ def _rollout(args, command: str) -> int:
 
     # none asked for: every trial in this process, in one env; --threads is each task's
     asked = args.ray or args.workers or args.address
+    if asked and args.device != "cpu":
+        raise ValueError("--device is for trials in this process: drop --workers/--ray/--address")
     backend = backend_from_args(args, args.threads) if asked else None
     set_threads(args.threads)
-    model = planning_model(args.checkpoint)
+    model = planning_model(args.checkpoint, args.device)
     try:
         for config in configs:
             run_rollouts(config, model, args.out, command,

@@ -30,6 +30,7 @@ from ..planning import PlannerConfig
 from ..scene import GOAL_HALF_SIZE, TASKS
 from .common import (
     PLANNERS,
+    add_device_argument,
     add_planner_arguments,
     add_threads_argument,
     cpu_count,
@@ -120,6 +121,7 @@ def build_parser():
         "intrinsics and table plane in the calibration",
     )
     add_threads_argument(p, cpu_count())
+    add_device_argument(p)
     return p
 
 
@@ -146,7 +148,7 @@ def _main(args, command: str) -> int:
     _check_observation_options(args)
     set_threads(args.threads)
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
-    model = planning_model(args.checkpoint)
+    model = planning_model(args.checkpoint, args.device)
     cfg = config_for_model(model, planner=args.planner, **planner_options(args), seed=args.seed)
     if args.pusher_length is not None:
         if not args.pusher_length > 0:

@@ -84,7 +84,7 @@ def cell_masses(s: torch.Tensor, labels: torch.Tensor, n_cells: int) -> torch.Te
     if n_cells < 1 or int(labels.min()) < 0 or int(labels.max()) >= n_cells:
         raise ValueError(f"labels must lie in [0, n_cells) with n_cells = {n_cells} >= 1")
     ensure_taichi()
-    lab = labels.to(torch.int32).contiguous()
+    lab = labels.to(device=s.device, dtype=torch.int32).contiguous()
     batch = s.shape[:-2]
     out = _CellMasses.apply(s.reshape(-1, *s.shape[-2:]), lab, n_cells)
     return out.reshape(*batch, n_cells)

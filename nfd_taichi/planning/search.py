@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..fields import costs
 from .config import PlannerConfig, curve_basis, planning_margin
 from .sampling import FEASIBLE_OVERLAP, initial_controls, project
 from .task import Task
@@ -46,50 +47,82 @@ class Plan:
     feasible: bool = True  # clear of obstacles and mass at the start, and touches mass
 
 
-def _evaluate(
-    model,
-    s0: torch.Tensor,
-    poses: torch.Tensor,
-    task: Task,
-    movable: torch.Tensor,
-    drift: torch.Tensor | None = None,
-    cfg: PlannerConfig | None = None,
-):
+@dataclass
+class _Scene:
+    """What scoring pushes from one observed field needs, computed once a push and held on
+    the model's device."""
+
+    s0: torch.Tensor  # [1, H, W]
+    task: Task
+    movable: torch.Tensor  # [H, W]: mass still outside the goals
+    drift: torch.Tensor | None  # [1, T, H, W] for whole-field rollouts with drift correction
+    lost_price: float  # Task.lost_mass_price(s0)
+
+
+def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
+    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
+    task.grid.check_field(s0, "field")
+    if s0.dim() != 2:
+        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
+    if model.grid != task.grid:
+        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
+    device = model_device(model)
+    movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
+    s0, movable, task = s0.to(device), movable.to(device), task.to(device)
+    drift = None
+    # cropped rollouts keep the field outside their windows as observed: no drift to remove
+    if cfg.drift_correction and cfg.crop is None:
+        with torch.no_grad():
+            drift = model.drift(s0[None], steps)
+    return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0))
+
+
+def model_device(model) -> torch.device:
+    """The device of ``model``'s parameters (the CPU for a model without any)."""
+    p = next(iter(model.parameters()), None)
+    return torch.device("cpu") if p is None else p.device
+
+
+def _evaluate(model, scene: _Scene, poses: torch.Tensor, cfg: PlannerConfig):
     """Plan cost ``[B]`` of poses ``[B, T+1, 3]`` and its selection key ``[B]`` (float64).
 
-    ``drift [1, T, H, W]`` (the model's change without a pusher) is subtracted from
-    whole-field rollouts before scoring.
+    Whole-field rollouts have the model's drift (its change without a pusher) subtracted
+    before scoring.
 
     The key puts last the pushes that break a constraint — the blade over an obstacle at any
     waypoint, or lowered in onto mass (training pushes always start on bare table) — and
-    next to last those whose blade never meets ``movable`` mass (mass still outside the
+    next to last those whose blade never meets movable mass (mass still outside the
     goals): in reality they change nothing, so a lower predicted cost can only be the
     model's error (an early checkpoint created mass inside the goal under an empty push).
     """
+    s0, task = scene.s0, scene.task
     start = s0.expand(poses.shape[0], *s0.shape[-2:])
     o = None if task.obstacle_mask is None else task.obstacle_mask.to(s0.dtype)
-    if cfg is not None and cfg.crop is not None:
+    if cfg.crop is not None:
         # every term from the windows: ⟨·, s_t⟩ from the changes, ⟨·, r(x_i)⟩ from the blade
         # rendered in them; no whole-field frame or rendering
-        # (cropped rollouts carry no drift: the field outside the windows stays as observed)
         roll = model.rollout_windows(start, poses, cfg.crop, cfg.crop_margin)
         state = None if o is None else roll.state_dots(start, o).sum(1)
         blade = None if o is None else roll.pusher_dots(o).sum(1)
-        cost = task.plan_cost_of(roll.final, state, blade, s0)
+        cost = task.plan_cost_of(roll.final, state, blade, s0, scene.lost_price)
         with torch.no_grad():
             overlap = 0.0 if blade is None else blade.detach()
             violation = overlap + roll.pusher_dots(s0)[:, 0]
-            contact = roll.pusher_dots(movable)[:, 1:].sum(1)
+            contact = roll.pusher_dots(scene.movable)[:, 1:].sum(1)
     else:
         pusher = model.render(poses)  # rendered once, for the rollout and the cost
         fields = model.rollout(start, poses, pusher=pusher)
-        if drift is not None:
-            fields = fields - drift
-        cost = task.plan_cost(fields, pusher, s0)
+        if scene.drift is not None:
+            fields = fields - scene.drift[:, : fields.shape[1]]
+        state = blade = None
+        if o is not None:
+            state = costs.obstacle_cost(fields, o).sum(1)
+            blade = costs.obstacle_cost(pusher, o).sum(1)
+        cost = task.plan_cost_of(fields[:, -1], state, blade, s0, scene.lost_price)
         with torch.no_grad():  # ⟨r(x), s⟩ as matrix-vector products
             frames = pusher.detach().flatten(2)
-            violation = task.pusher_overlap(pusher.detach()) + frames[:, 0] @ s0.flatten()
-            contact = (frames[:, 1:] @ movable.flatten()).sum(1)
+            violation = (0.0 if blade is None else blade.detach()) + frames[:, 0] @ s0.flatten()
+            contact = (frames[:, 1:] @ scene.movable.flatten()).sum(1)
     key = (
         cost.detach().double()
         + 1e12 * (violation > FEASIBLE_OVERLAP).double()
@@ -98,33 +131,26 @@ def _evaluate(
     return cost, key
 
 
-def _evaluate_chunked(model, s0, poses, task, movable, drift, cfg):
+def _evaluate_chunked(model, scene: _Scene, poses: torch.Tensor, cfg: PlannerConfig):
     with torch.no_grad():
         parts = [
-            _evaluate(model, s0, poses[i : i + cfg.chunk], task, movable, drift, cfg)
+            _evaluate(model, scene, poses[i : i + cfg.chunk], cfg)
             for i in range(0, len(poses), cfg.chunk)
         ]
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
-def _search(
-    model,
-    s0: torch.Tensor,
-    task: Task,
-    cfg: PlannerConfig,
-    movable: torch.Tensor,
-    drift: torch.Tensor | None,
-    g: torch.Generator,
-):
+def _search(model, scene: _Scene, task: Task, cfg: PlannerConfig, g: torch.Generator):
     """Draw, score and refine one group of pushes with ``cfg.num_points`` waypoints.
 
-    Returns ``(key, control points, cost, best cost among the draws, history)``."""
+    Draws are made on the CPU with ``g`` (the same plan on every device); scoring and
+    refinement run on the model's device. Returns ``(key, control points, cost, best cost
+    among the draws, history)``."""
     margin = planning_margin(model, cfg)
-    basis = curve_basis(cfg)
-    ctrl = initial_controls(s0, task, cfg, model, margin, g)
-    if drift is not None:
-        drift = drift[:, : cfg.num_points - 1]
-    cost, key = _evaluate_chunked(model, s0[None], basis.poses(ctrl), task, movable, drift, cfg)
+    device = scene.s0.device
+    basis = curve_basis(cfg).to(device=device)
+    ctrl = initial_controls(scene.s0[0].cpu(), task, cfg, model, margin, g).to(device)
+    cost, key = _evaluate_chunked(model, scene, basis.poses(ctrl), cfg)
     initial_cost = float(cost[torch.argmin(key)])
     best_key, best_ctrl, best_cost = key.min(), ctrl[torch.argmin(key)], initial_cost
     history = []
@@ -140,9 +166,7 @@ def _search(
             # the model's parameters untouched
             for part in x.split(cfg.chunk):
                 with torch.set_grad_enabled(not last):
-                    part_c, part_k = _evaluate(
-                        model, s0[None], basis.poses(part), task, movable, drift, cfg
-                    )
+                    part_c, part_k = _evaluate(model, scene, basis.poses(part), cfg)
                 if not last:
                     grad.append(torch.autograd.grad(part_c.sum(), part)[0])
                 c.append(part_c.detach())
@@ -158,37 +182,17 @@ def _search(
             x.grad = torch.cat(grad)
             opt.step()
             with torch.no_grad():
-                x.copy_(project(x, task, cfg, basis, margin))
-    return float(best_key), best_ctrl.detach(), best_cost, initial_cost, history
-
-
-def _start_field(field_, task: Task, model) -> torch.Tensor:
-    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
-    task.grid.check_field(s0, "field")
-    if s0.dim() != 2:
-        raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
-    if model.grid != task.grid:
-        raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
-    return s0
-
-
-def _drift(model, s0: torch.Tensor, cfg: PlannerConfig, steps: int) -> torch.Tensor | None:
-    """The no-pusher rollout subtracted from full-field rollouts (cropped ones keep the
-    field outside their windows as observed, so there is no drift there to remove)."""
-    if not cfg.drift_correction or cfg.crop is not None:
-        return None
-    with torch.no_grad():
-        return model.drift(s0[None], steps)
+                x.copy_(project(x, scene.task, cfg, basis, margin))
+    return float(best_key), best_ctrl.detach().cpu(), best_cost, initial_cost, history
 
 
 def predicted_cost(model, field_, waypoints: torch.Tensor, task: Task, cfg: PlannerConfig) -> float:
     """The plan cost the planner assigns to ``waypoints [T+1, 3]`` from the observed field
     ``[H, W]``: the same rollout (cropped or drift-corrected as ``cfg`` says) and objective."""
-    s0 = _start_field(field_, task, model)
     poses = torch.as_tensor(waypoints, dtype=torch.float32)[None]
-    drift = _drift(model, s0, cfg, poses.shape[1] - 1)
+    scene = _scene(model, field_, task, cfg, poses.shape[1] - 1)
     with torch.no_grad():
-        cost, _ = _evaluate(model, s0[None], poses, task, s0, drift, cfg)
+        cost, _ = _evaluate(model, scene, poses.to(scene.s0.device), cfg)
     return float(cost[0])
 
 
@@ -196,16 +200,15 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     """Plan one push for the observed field ``[H, W]``; deterministic for ``(cfg.seed, seed)``.
 
     With ``cfg.short_points`` a group of short pushes is searched too and the better push of
-    the two groups (by the same selection key) is returned."""
+    the two groups (by the same selection key) is returned. The search runs on the model's
+    device; the plan comes back on the CPU."""
     t0 = time.perf_counter()
-    s0 = _start_field(field_, task, model)
+    scene = _scene(model, field_, task, cfg, cfg.num_points - 1)
     g = torch.Generator().manual_seed(
         int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
     )
-    drift = _drift(model, s0, cfg, cfg.num_points - 1)
-    movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)  # mass still outside the goals
     groups = [cfg] + ([cfg.short_group()] if cfg.short_points else [])
-    results = [(_search(model, s0, task, c, movable, drift, g), c) for c in groups]
+    results = [(_search(model, scene, task, c, g), c) for c in groups]
     (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
     waypoints = curve_basis(won).poses(ctrl[None])[0].detach()
     return Plan(

@@ -13,6 +13,7 @@ object positions (``nfd_taichi.metrics``).
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,6 +108,13 @@ class Task:
             self.plan_distance = costs.goal_geodesic_pixels(
                 self.plan_goal_masks, self.obstacle_mask, self.grid
             )
+        # the distance ℓ_task charges (pixels), computed once: the geodesic one, else the EDF
+        # of the inset goals
+        self._task_distance = self.plan_distance
+        if self.goals and self._task_distance is None:
+            self._task_distance = costs.goal_distance_pixels(
+                self.plan_goal_masks, self.grid, torch.float64
+            )[0]
 
     @classmethod
     def from_info(cls, kind: str, info: dict, grid: Grid, weights: Weights | None = None) -> Task:
@@ -114,6 +122,26 @@ class Task:
         return cls(
             kind, grid, list(info.get("goals", [])), info.get("obstacle_mask"), weights or Weights()
         )
+
+    def to(self, device: torch.device | str) -> Task:
+        """This task with its masks and distance fields on ``device`` (itself if there)."""
+        names = (
+            "goal_masks",
+            "plan_goal_masks",
+            "obstacle_mask",
+            "plan_distance",
+            "_task_distance",
+        )
+        if all(
+            getattr(self, n) is None or getattr(self, n).device == torch.device(device)
+            for n in names
+        ):
+            return self
+        out = copy.copy(self)
+        for name in names:
+            if getattr(self, name) is not None:
+                setattr(out, name, getattr(self, name).to(device))
+        return out
 
     @property
     def has_obstacles(self) -> bool:
@@ -131,11 +159,11 @@ class Task:
         w = self.weights
         if self.kind == "gather":
             return costs.gather_cost(
-                s, self.plan_goal_masks[0], self.grid, w.alpha1, w.alpha2, self.plan_distance
+                s, self.plan_goal_masks[0], self.grid, w.alpha1, w.alpha2, self._task_distance
             )
         if self.kind == "split":
             return costs.split_cost(
-                s, self.plan_goal_masks, self.grid, w.alpha1, w.alpha2, distance=self.plan_distance
+                s, self.plan_goal_masks, self.grid, w.alpha1, w.alpha2, distance=self._task_distance
             )
         return costs.spread_cost(s, self.grid, w.spread_cells)
 
@@ -164,14 +192,17 @@ class Task:
         state_overlap: torch.Tensor | None,
         pusher_overlap: torch.Tensor | None,
         s0: torch.Tensor | None = None,
+        lost_price: float | None = None,
     ) -> torch.Tensor:
         """Eq. 2 from its parts: the last fields ``[B, H, W]``, ``Σ_i ⟨O, s_i⟩`` and
         ``Σ_i ⟨O, r(x_i)⟩`` ``[B]`` (None: no obstacle term), as ``plan_cost`` (which
-        computes the parts from whole fields) and planners on cropped rollouts compute them."""
+        computes the parts from whole fields) and planners on cropped rollouts compute them.
+        ``lost_price``: ``lost_mass_price(s0)`` if the caller has it (it depends on s0 only)."""
         lost_cost = 0.0
         if s0 is not None and self.weights.conserve_mass:
             s_T, lost = self.mass_balanced(s_T, s0)
-            lost_cost = self.lost_mass_price(s0) * lost
+            price = self.lost_mass_price(s0) if lost_price is None else lost_price
+            lost_cost = price * lost
         cost = self.terminal_cost(s_T) + lost_cost
         if state_overlap is not None:
             cost = cost + self.weights.alpha3 * state_overlap

@@ -47,13 +47,13 @@ class CurveBasis:
     def num_points(self) -> int:
         return self.position.shape[0]
 
-    def to(self, dtype: torch.dtype) -> CurveBasis:
+    def to(
+        self, dtype: torch.dtype | None = None, device: torch.device | str | None = None
+    ) -> CurveBasis:
+        """This basis in ``dtype`` and on ``device`` (each unchanged where None)."""
+        move = lambda t: t.to(device=device, dtype=dtype)  # noqa: E731
         return CurveBasis(
-            self.kind,
-            self.degree,
-            self.u.to(dtype),
-            self.position.to(dtype),
-            self.velocity.to(dtype),
+            self.kind, self.degree, move(self.u), move(self.position), move(self.velocity)
         )
 
     def _check_ctrl(self, ctrl: torch.Tensor) -> None:
@@ -70,12 +70,12 @@ class CurveBasis:
     def points(self, ctrl: torch.Tensor) -> torch.Tensor:
         """Waypoint positions ``[..., T, 2]`` of control points ``[..., M, 2]``."""
         self._check_ctrl(ctrl)
-        return self.position.to(ctrl.dtype) @ ctrl
+        return self.position.to(ctrl) @ ctrl
 
     def tangents(self, ctrl: torch.Tensor) -> torch.Tensor:
         """Curve derivatives ``dC/du`` ``[..., T, 2]`` at the waypoints."""
         self._check_ctrl(ctrl)
-        return self.velocity.to(ctrl.dtype) @ ctrl
+        return self.velocity.to(ctrl) @ ctrl
 
     def poses(self, ctrl: torch.Tensor) -> torch.Tensor:
         """Waypoint poses ``[..., T, 3]`` (x, y, yaw), yaw along the tangent."""
