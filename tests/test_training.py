@@ -464,7 +464,7 @@ def test_a_stride_two_model_plans_with_half_the_waypoints_and_is_scored_on_every
                          progress=False)  # fmt: skip
     ds = TransitionDataset(tiny_data)
     model = NFDModel.load(tmp_path / "best.pt")
-    assert model_stride(model) == 2
+    assert model_stride(model) == 2 and model.label == "NFD 4/8 stem2 add stride2"
     assert model.training_info["waypoint_spacing"] == pytest.approx(
         2 * ds.pusher["waypoint_spacing"]
     )

@@ -2,9 +2,12 @@
 in one run, the work each does, and this CPU's peak.
 
 - implementations: ``reference`` is the classic 6/12/24 U-Net (``nfd_6_12_24.pt``) rolled
-  out over the whole field with drift correction; ``default`` is the shipped model with
-  ``PlannerConfig``'s defaults (cropped rollouts); the levers on their own (``crop only``,
-  ``net only``) are timed at the paper's budget;
+  out over the whole field with drift correction; ``default`` is the shipped model (8/16 at
+  half resolution, one prediction every two recorded steps) with ``PlannerConfig``'s
+  defaults (cropped rollouts); the levers are timed at the paper's budget on their own
+  (``crop only``: the classic net on windows; ``net only``: the small net of stride 1 over
+  the whole field) and together but for the stride (``stride 1``: the small net of stride 1
+  on windows, twice the sequential steps);
 - time a push: ``plan_push`` on the first field of dev-split gather scenes (an obstacle in
   every other one), after a warm-up push that compiles the kernels; median and 90th
   percentile over the scenes, for each budget and planner;
@@ -32,13 +35,15 @@ from ..planning import PlannerConfig, Task, config_for_model, plan_push
 from ..scene import sample_scene
 
 REFERENCE_CHECKPOINT = CHECKPOINT_DIR / "nfd_6_12_24.pt"
+STRIDE1_CHECKPOINT = CHECKPOINT_DIR / "nfd_8_16_stride1.pt"
 # name -> (checkpoint (None: the shipped one), PlannerConfig overrides): the classic U-Net
 # over the whole field with drift correction, the shipped planner, and each lever alone
 IMPLEMENTATIONS = {
     "reference": (REFERENCE_CHECKPOINT, {"crop": None}),
     "default": (None, {}),
+    "stride 1": (STRIDE1_CHECKPOINT, {}),
     "crop only": (REFERENCE_CHECKPOINT, {}),
-    "net only": (None, {"crop": None}),
+    "net only": (STRIDE1_CHECKPOINT, {"crop": None}),
 }
 # the paper's budget (256 samples, every one refined for 10 Adam steps) and the reduced one
 # the planner ran before it ran the paper's; both with the short-push group
@@ -53,6 +58,7 @@ ROWS = [
     ("reference", "paper", "opt"),
     ("default", "paper", "opt"),
     ("default", "paper", "curve"),
+    ("stride 1", "paper", "opt"),
     ("crop only", "paper", "opt"),
     ("net only", "paper", "opt"),
 ]
@@ -166,7 +172,8 @@ def run(quick: bool = False) -> dict:
             plan_push(model, *cases[0], config(name, QUICK_BUDGET, planner), seed=0)
         flops = push_flops(model, *cases[0], cfg) if planner == "opt" and device == "cpu" else None
         row = {"implementation": name, "label": model.label, "budget": budget,
-               "planner": planner, "device": device,
+               "planner": planner, "device": device, "steps": [cfg.num_points - 1]
+               + ([cfg.short_points - 1] if cfg.short_points else []),
                "options": {**budgets[budget], **IMPLEMENTATIONS[name][1]},
                "mflop_per_prediction": prediction_mflop(model, cfg),
                **_row(model, cases, cfg, peak if device == "cpu" else math.nan, flops)}  # fmt: skip
@@ -194,11 +201,12 @@ def report_body(results: dict) -> str:
     def pct(r: dict, key: str, text: str) -> str:
         return text.format(r[key]) if r.get(key) is not None else "–"
 
-    body = [[r["implementation"], r["label"], r.get("device", "cpu"), work(r["mflop_per_prediction"]), r["budget"],
+    body = [[r["implementation"], r["label"], r.get("device", "cpu"), work(r["mflop_per_prediction"]),
+             " + ".join(map(str, r.get("steps", []))), r["budget"],
              r["planner"], f"{r['median_s']:.2f}", f"{r['p90_s']:.2f}",
              pct(r, "gflop_per_push", "{:.0f}"), pct(r, "fraction_of_peak", "{:.1%}"),
              pct(r, "speedup_vs_reference", "{:.1f}×")] for r in results["rows"]]  # fmt: skip
-    headers = ["implementation", "model", "device", "MFLOP / prediction", "budget", "planner",
+    headers = ["implementation", "model", "device", "MFLOP / prediction", "steps a push", "budget", "planner",
                "median s / push", "p90 s / push", "GFLOP / push", "of matmul peak",
                "speed-up vs reference"]  # fmt: skip
     note = (f"\n{results['scenes']} dev-split gather scenes (every other one with an obstacle), "

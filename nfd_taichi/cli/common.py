@@ -91,14 +91,14 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--short-points",
         type=non_negative_int,
-        default=d.short_points,
-        help="waypoints of the short-push group (0: off)",
+        help=f"waypoints of the short-push group (0: off; None: {d.short_points} for a model "
+        "of the data's waypoint spacing, fewer for a longer-stepping one, the same reach)",
     )
     g.add_argument(
         "--num-points",
         type=positive_int,
-        default=d.num_points,
-        help="waypoints a push (the length range scales with it)",
+        help=f"waypoints a push, the length range scaling with it (None: {d.num_points} for a "
+        "model of the data's waypoint spacing, fewer for a longer-stepping one, the same reach)",
     )
     g.add_argument(
         "--edge-margin",
@@ -121,8 +121,14 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def planner_options(args: argparse.Namespace) -> dict:
-    """The ``add_planner_arguments`` options of parsed ``args`` as ``PlannerConfig`` fields."""
-    return {name: getattr(args, name) for name in PLANNER_OPTIONS}
+    """The ``add_planner_arguments`` options of parsed ``args`` as ``PlannerConfig`` fields
+    (waypoint counts left unset are ``config_for_model``'s choice)."""
+    unset = {"num_points", "short_points"}
+    return {
+        name: getattr(args, name)
+        for name in PLANNER_OPTIONS
+        if not (name in unset and getattr(args, name) is None)
+    }
 
 
 def add_threads_argument(parser: argparse.ArgumentParser, default: int | None) -> None:

@@ -219,14 +219,17 @@ class NFDModel(nn.Module):
 
     @property
     def label(self) -> str:
-        """The architecture in a few characters, for tables: ``NFD 8/16 stem2 add``."""
+        """The architecture in a few characters, for tables: ``NFD 8/16 stem2 add``, and the
+        recorded steps one prediction spans where more than one (``stride2``)."""
         c = self.config
         text = "NFD " + "/".join(map(str, c.channels))
         if c.stem > 1:
             text += f" stem{c.stem}"
         if c.skip != "concat":
             text += f" {c.skip}"
-        return text + ("" if c.head == "gated" else f" {c.head}")
+        text += "" if c.head == "gated" else f" {c.head}"
+        stride = int(self.training_info.get("stride", 1))
+        return text + (f" stride{stride}" if stride > 1 else "")
 
     @property
     def alignment(self) -> int:
