@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ from scipy.ndimage import distance_transform_edt
 from nfd_taichi.fields.costs import goal_distance_pixels
 from nfd_taichi.grid import Grid
 from nfd_taichi.models import NFDModel, load_model
+from nfd_taichi.models.checkpoint import CHECKPOINT_DIR
 from nfd_taichi.planning import (
     PlannerConfig,
     Task,
@@ -182,7 +184,7 @@ def test_sample_scene_is_deterministic_and_valid(kind):
 def test_initial_pushes_start_on_bare_table_behind_mass_and_touch_it():
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = PlannerConfig(planner="opt", samples=64)
+    cfg = config_for_model(model, planner="opt", samples=64)
     renderer = NFDModel()
     ctrl = initial_controls(s, task, cfg, renderer, 0.03, torch.Generator().manual_seed(0))
     poses = curve_basis(cfg).poses(ctrl)
@@ -215,7 +217,7 @@ def test_seed_weights_skip_mass_already_in_goal():
 def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = PlannerConfig(planner=planner, samples=16, refine=8, iters=6, seed=3)
+    cfg = config_for_model(model, planner=planner, samples=16, refine=8, iters=6, seed=3)
     plan = plan_push(model, s, task, cfg)
     assert plan.predicted_cost < plan.initial_cost
     assert all(b <= a for a, b in zip(plan.history, plan.history[1:], strict=False))
@@ -237,7 +239,10 @@ def test_optimiser_lowers_cost_of_fixed_scene(model, planner):
         )
 
 
-def test_drift_correction_scores_a_push_that_touches_nothing_as_no_change(model):
+def test_drift_correction_scores_a_push_that_touches_nothing_as_no_change():
+    # the stride-1 model: most of what it changes away from the blade is drift (the shipped
+    # stride-2 model drifts a third as much, and cropped rollouts have none)
+    model = load_model(CHECKPOINT_DIR / "nfd_8_16_stride1.pt")
     s = blob()
     task = Task("gather", GRID, [GOAL])
     far = torch.tensor([[[0.33, 0.17 - 0.01 * i, -math.pi / 2] for i in range(13)]])
@@ -251,16 +256,16 @@ def test_drift_correction_scores_a_push_that_touches_nothing_as_no_change(model)
 
 
 def test_short_push_group_keeps_the_spacing_and_competes_by_the_same_key(model):
-    cfg = PlannerConfig(planner="opt", samples=8, refine=4, iters=2, seed=1)
-    assert cfg.short_points == 6  # on by default
+    cfg = config_for_model(model, planner="opt", samples=8, refine=4, iters=2, seed=1)
+    assert cfg.short_points == 4  # on by default: 3 of the shipped model's 3 cm steps
     short = cfg.short_group()
-    assert (short.num_points, short.samples, short.refine, short.short_points) == (6, 4, 2, 0)
+    assert (short.num_points, short.samples, short.refine, short.short_points) == (4, 4, 2, 0)
     assert short.spacing_range == pytest.approx(cfg.spacing_range)
     s = blob()
     task = Task("gather", GRID, [GOAL])
     plan = plan_push(model, s, task, cfg)
-    assert len(plan.waypoints) in (6, 17)
-    long_only = plan_push(model, s, task, PlannerConfig(**{**cfg.__dict__, "short_points": 0}))
+    assert len(plan.waypoints) in (4, 9)
+    long_only = plan_push(model, s, task, replace(cfg, short_points=0))
     assert plan.predicted_cost <= long_only.predicted_cost + 1e-4  # the long group is searched too
     with pytest.raises(ValueError, match="short_points"):
         PlannerConfig(short_points=17)
@@ -274,8 +279,8 @@ def test_edge_margin_lets_the_blade_get_behind_mass_beside_a_side(model):
     task = Task("gather", GRID, [{"center": (0.5, 0.08), "half_size": (0.06, 0.06)}])
     starts = {}
     for margin in (None, 0.008):
-        cfg = PlannerConfig(
-            planner="opt", samples=32, refine=4, iters=2, seed=0, edge_margin=margin
+        cfg = config_for_model(
+            model, planner="opt", samples=32, refine=4, iters=2, seed=0, edge_margin=margin
         )
         plan = plan_push(model, s, task, cfg)
         keep = model.pusher_length / 2 if margin is None else margin
@@ -291,7 +296,7 @@ def test_edge_margin_lets_the_blade_get_behind_mass_beside_a_side(model):
 def test_same_seed_same_plan(model):
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = PlannerConfig(planner="curve", samples=6, refine=2, iters=1, seed=5)
+    cfg = config_for_model(model, planner="curve", samples=6, refine=2, iters=1, seed=5)
     a = plan_push(model, s, task, cfg, seed=2)
     b = plan_push(model, s, task, cfg, seed=2)
     c = plan_push(model, s, task, cfg, seed=3)
@@ -309,8 +314,8 @@ def test_batched_and_unbatched_planning_give_the_same_plan(model, crop):
             model,
             s,
             task,
-            PlannerConfig(
-                planner="opt", samples=8, refine=8, iters=2, seed=4, crop=crop, chunk=chunk
+            config_for_model(
+                model, planner="opt", samples=8, refine=8, iters=2, seed=4, crop=crop, chunk=chunk
             ),
         )  # fmt: skip
         for chunk in (1, 64)
@@ -322,12 +327,12 @@ def test_batched_and_unbatched_planning_give_the_same_plan(model, crop):
 def test_cropped_planning_lowers_the_cost_and_scores_by_cropped_rollouts(model):
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = PlannerConfig(planner="opt", samples=16, refine=8, iters=6, seed=3, crop=32)
+    cfg = config_for_model(model, planner="opt", samples=16, refine=8, iters=6, seed=3, crop=32)
     plan = plan_push(model, s, task, cfg)
     assert plan.predicted_cost < plan.initial_cost
     cropped = predicted_cost(model, s, plan.waypoints, task, cfg)
     assert cropped == pytest.approx(plan.predicted_cost, rel=1e-4, abs=1e-4)
-    whole = predicted_cost(model, s, plan.waypoints, task, PlannerConfig(crop=None))
+    whole = predicted_cost(model, s, plan.waypoints, task, config_for_model(model, crop=None))
     assert cropped != pytest.approx(whole, rel=1e-4)  # the crop is what was scored
     # with an obstacle, the windowed terms are Eq. 2 of the cropped frames and the blade
     obstacle = GRID.disk_mask((0.53, 0.03), 0.03)
@@ -346,7 +351,7 @@ def test_rs_prefers_pushes_clear_of_obstacle(model):
     s = blob((0.45, -0.02))
     obstacle = GRID.disk_mask((0.53, 0.03), 0.02)
     task = Task("gather", GRID, [GOAL], obstacle)
-    plan = plan_push(model, s, task, PlannerConfig(planner="rs", samples=32, seed=0))
+    plan = plan_push(model, s, task, config_for_model(model, planner="rs", samples=32, seed=0))
     assert plan.feasible
     overlap = task.pusher_overlap(model.render(plan.waypoints[None]))
     assert float(overlap) <= FEASIBLE_OVERLAP
@@ -383,7 +388,7 @@ def test_planned_push_moves_mass_toward_goal_in_pybullet(model):
 
     env = PileEnv(EnvConfig(num_objects=12))
     try:
-        cfg = PlannerConfig(planner="opt", samples=16, refine=4, iters=2, seed=0)
+        cfg = config_for_model(model, planner="opt", samples=16, refine=4, iters=2, seed=0)
         rec = run_episode(env, model, "gather", cfg, seed=11, pushes=1)
     finally:
         env.close()
@@ -405,9 +410,23 @@ def test_physics_blow_up_in_an_episode_raises_instead_of_scoring_it(model):
         return real_step(waypoints)
 
     env.step = step_with_blow_up
-    cfg = PlannerConfig(planner="rs", samples=4, seed=0)
+    cfg = config_for_model(model, planner="rs", samples=4, seed=0)
     try:
         with pytest.raises(ValueError, match="push 0: the physics blew up"):
             run_episode(env, model, "gather", cfg, seed=11, pushes=2)
     finally:
         env.close()
+
+
+def test_a_config_that_does_not_fit_the_models_steps_is_refused(model):
+    """The shipped model predicts two recorded steps (3 cm) at once: the stride-1 defaults'
+    0.75-1.5 cm waypoints are refused, config_for_model's fit."""
+    s = blob()
+    task = Task("gather", GRID, [GOAL])
+    assert model.training_info["waypoint_spacing"] == pytest.approx(0.03)
+    with pytest.raises(ValueError, match="does not fit the model's 3.00 cm steps"):
+        plan_push(model, s, task, PlannerConfig(samples=4, refine=1, iters=1))
+    fits = config_for_model(model, samples=4, refine=1, iters=1)
+    assert fits.spacing_range == pytest.approx((0.015, 0.03))
+    assert (fits.num_points, fits.short_points) == (9, 4)
+    assert plan_push(model, s, task, fits).waypoints.shape[1] == 3

@@ -15,7 +15,7 @@ def test_tour_runs_and_its_push_lowers_the_cost():
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert tuple(scope["r"].shape) == (1, 64, 64)
-    assert tuple(scope["plan"].waypoints.shape) in ((17, 3), (6, 3))  # a long or a short push
+    assert tuple(scope["plan"].waypoints.shape) in ((9, 3), (4, 3))  # a long or a short push
     gather_cost, s0, s_pred, goal = (scope[k] for k in ("gather_cost", "s0", "s_pred", "G"))
     assert float(gather_cost(s_pred, goal)) < float(gather_cost(s0, goal))  # predicted progress
     assert scope["info"]["normalized_cost"] < 1.0  # and real progress in pybullet

@@ -29,9 +29,10 @@ import numpy as np
 import torch
 
 from ..fields import costs
-from .config import PlannerConfig, curve_basis, planning_margin
+from .config import PlannerConfig, curve_basis, planning_margin, training_spacing
 from .sampling import FEASIBLE_OVERLAP, initial_controls, project
 from .task import Task
+from .trajectory import DEFAULT_SPACING
 
 
 @dataclass
@@ -66,6 +67,7 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
         raise ValueError(f"field must be [H, W], got shape {tuple(s0.shape)}")
     if model.grid != task.grid:
         raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
+    check_spacing(model, cfg)
     device = model_device(model)
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
     s0, movable, task = s0.to(device), movable.to(device), task.to(device)
@@ -75,6 +77,20 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
         with torch.no_grad():
             drift = model.drift(s0[None], steps)
     return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0))
+
+
+def check_spacing(model, cfg: PlannerConfig) -> None:
+    """``ValueError`` unless ``cfg``'s waypoint spacing lies in ``[1/2, 1] ×`` the model's
+    (the steps it was trained on, ``config_for_model``): a model that predicts 3 cm steps
+    fed 1.5 cm ones sees poses it never saw."""
+    d = training_spacing(model) or DEFAULT_SPACING
+    lo, hi = cfg.spacing_range
+    if lo < d / 2 * (1 - 1e-3) or hi > d * (1 + 1e-3):
+        raise ValueError(
+            f"the planner's waypoint spacing {lo * 100:.2f}-{hi * 100:.2f} cm does not fit the "
+            f"model's {d * 100:.2f} cm steps (allowed: {d * 50:.2f}-{d * 100:.2f} cm): build "
+            "the config with config_for_model(model, ...)"
+        )
 
 
 def model_device(model) -> torch.device:
