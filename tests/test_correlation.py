@@ -267,3 +267,39 @@ def test_script_on_one_real_pybullet_episode(tmp_path):
     assert np.all(np.array(c["value"])[far] < 0.1), c["value"]  # pushes act locally
     assert 0.005 < c["fit"]["xi_m"] < 0.1
     assert (out / "correlation.png").stat().st_size > 10_000
+
+
+def test_dataset_inputs_of_a_stride_two_model_end_two_recorded_steps_on(tmp_path):
+    from nfd_taichi.analysis.curves import dataset_inputs
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.data.generate import generate_dataset
+    from nfd_taichi.fields.rasterize import render_pusher
+
+    path = tmp_path / "one_episode.h5"
+    generate_dataset(str(path), 10, seed=0, progress=False)
+    ds = TransitionDataset(path)
+    rows = np.arange(len(ds))
+    s, r_t, r_t1 = dataset_inputs(ds, rows, stride=2)(64, torch.Generator().manual_seed(0))
+    # every drawn input is some row's field and pose with the pose two steps on, same push
+    last = {
+        (int(e), int(p), int(t)): i
+        for i, (e, p, t) in enumerate(zip(ds.episode, ds.push, ds.step, strict=True))
+    }
+    ends = [
+        last.get((int(e), int(p), int(t) + 1))
+        for e, p, t in zip(ds.episode, ds.push, ds.step, strict=True)
+    ]
+    pairs = [(i, j) for i, j in enumerate(ends) if j is not None]
+    assert pairs
+    pose = torch.from_numpy(np.stack([[ds.x_t[i], ds.x_t1[j]] for i, j in pairs])).float()
+    want = render_pusher(pose, ds.grid, ds.pusher["length"], ds.pusher["thickness"])
+    for k in range(len(s)):
+        match = [
+            n for n, (i, _) in enumerate(pairs) if torch.equal(torch.from_numpy(ds.s_t[i]), s[k])
+        ]
+        assert any(
+            torch.allclose(want[n, 1], r_t1[k]) and torch.allclose(want[n, 0], r_t[k])
+            for n in match
+        )
+    with pytest.raises(ValueError, match="100 steps"):
+        dataset_inputs(ds, rows, stride=100)

@@ -82,7 +82,7 @@ def analyse(
             (
                 "NFD (trained)",
                 lambda k: trained,
-                dataset_inputs(dataset, indices),
+                dataset_inputs(dataset, indices, int(trained.training_info.get("stride", 1))),
                 model_samples,
                 seed_list,
             )
