@@ -274,10 +274,10 @@ def test_camera_observation_keeps_the_true_scene_costs_and_success(camera_env):
 def test_run_episode_records_true_costs_with_a_camera():
     from nfd_taichi.evaluation.episode import run_episode
     from nfd_taichi.models import load_model
-    from nfd_taichi.planning import PlannerConfig
+    from nfd_taichi.planning import config_for_model
 
     model = load_model()
-    cfg = PlannerConfig(planner="opt", samples=4, refine=1, iters=1, short_points=0)
+    cfg = config_for_model(model, planner="opt", samples=4, refine=1, iters=1, short_points=0)
     recs = []
     for observation in ("segmentation", "camera"):
         env = PileEnv(EnvConfig(num_objects=12, observation=observation))
@@ -485,7 +485,7 @@ def test_plan_from_a_photo_without_pybullet(photo, tmp_path):
     assert "planned one opt push" in done.stdout
     doc = json.loads((out / "plan.json").read_text())
     w = np.array(doc["waypoints"])
-    assert doc["columns"] == ["t", "x", "y", "yaw"] and w.shape == (17, 4)
+    assert doc["columns"] == ["t", "x", "y", "yaw"] and w.shape in ((9, 4), (4, 4))
     assert w[0, 0] == 0 and np.all(np.diff(w[:, 0]) > 0) and doc["duration"] == w[-1, 0]
     assert GRID.contains(w[:, 1:3]).all()
     assert doc["pusher"] == {"length": 0.05, "thickness": 0.01} and doc["task"] == "gather"

@@ -71,7 +71,7 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         ):
             assert key in p
         w = np.array(p["waypoints"])
-        assert w.shape in ((17, 3), (6, 3)) and np.isfinite(w).all()  # long or short push
+        assert w.shape in ((9, 3), (4, 3)) and np.isfinite(w).all()  # long or short push
         assert p["planning_time"] > 0
     (goal,) = ep["goals"]
     assert len(goal["center"]) == 2 and goal["half_size"] == [0.06, 0.06]
@@ -168,7 +168,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert evaluate.main(argv) == 0
     records = read_records(out / "trials.jsonl")
     assert sorted(r["key"] for r in records) == sorted(
-        f"dev/{s}[num_objects=6]/rs/s4r1i0p17c32m4+short6+edge0.008/trial{t}"
+        f"dev/{s}[num_objects=6]/rs/s4r1i0p9c32m4+short4+edge0.008/trial{t}"
         for s in ("gather", "spread")
         for t in (0, 1)
     )
