@@ -430,3 +430,22 @@ def test_a_config_that_does_not_fit_the_models_steps_is_refused(model):
     assert fits.spacing_range == pytest.approx((0.015, 0.03))
     assert (fits.num_points, fits.short_points) == (9, 4)
     assert plan_push(model, s, task, fits).waypoints.shape[1] == 3
+
+
+def test_a_model_the_planner_cannot_score_is_refused_with_a_clear_error():
+    from nfd_taichi.models import DVFModel
+
+    dvf = DVFModel(GRID).eval()
+    s, task = blob(), Task("gather", GRID, [GOAL])
+    with pytest.raises(ValueError, match="renders no pusher fields"):
+        plan_push(dvf, s, task, config_for_model(dvf, samples=4, refine=1, iters=1))
+
+    class NoWindows(NFDModel):
+        rollout_windows = property(lambda self: (_ for _ in ()).throw(AttributeError))
+        drift = property(lambda self: (_ for _ in ()).throw(AttributeError))
+
+    bare = NoWindows(GRID).eval()
+    with pytest.raises(ValueError, match="crop=None"):
+        plan_push(bare, s, task, config_for_model(bare, samples=4, refine=1, iters=1))
+    with pytest.raises(ValueError, match="drift_correction=False"):
+        plan_push(bare, s, task, config_for_model(bare, samples=4, refine=1, iters=1, crop=None))

@@ -68,6 +68,19 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
     if model.grid != task.grid:
         raise ValueError(f"model grid {model.grid} differs from the task grid {task.grid}")
     check_spacing(model, cfg)
+    if not hasattr(model, "render"):
+        raise ValueError(
+            f"{type(model).__name__} renders no pusher fields: the planner scores models with "
+            "render(poses) and rollout(s0, poses, pusher=...)"
+        )
+    if cfg.crop is not None and not hasattr(model, "rollout_windows"):
+        raise ValueError(
+            f"{type(model).__name__} has no cropped rollouts: plan it with crop=None (whole field)"
+        )
+    if cfg.crop is None and cfg.drift_correction and not hasattr(model, "drift"):
+        raise ValueError(
+            f"{type(model).__name__} has no drift to correct: plan it with drift_correction=False"
+        )
     device = model_device(model)
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
     s0, movable, task = s0.to(device), movable.to(device), task.to(device)
