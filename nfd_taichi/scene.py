@@ -20,6 +20,9 @@ GOALS_PER_TASK = {"gather": 1, "split": 2, "spread": 0}
 GOAL_HALF_SIZE = 0.06  # 12 cm × 12 cm goal zones, as in the paper's appendix
 OBSTACLE_RADIUS = 0.02
 PILE_SPREAD = 0.04
+# the "far" evaluation setting: pile and goal centres at least this fraction of the workspace
+# side apart (0.3 m in the 0.4 m workspace; opposite corners are at most 0.375 m apart)
+FAR_FRACTION = 0.75
 
 
 def check_goal(goal: dict, grid: Grid) -> dict:
@@ -75,13 +78,15 @@ def sample_scene(
     grid: Grid | None = None,
     obstacle: bool = False,
     goals: list[dict] | None = None,
+    min_goal_distance: float = 0.0,
 ) -> dict:
     """Random ``{"pile_center", "goals", "obstacles"}`` for ``PileEnv.reset(options=...)``.
 
     The pile (radius ``PILE_SPREAD``) is placed at least 6 cm clear of the goal zones (12 cm
     squares), so no object starts inside one; with ``obstacle`` a cylinder sits halfway between the pile and
     the (first) goal, or at the pile's side for spread. Given ``goals`` are kept (the pile is
-    then placed clear of them where possible).
+    then placed clear of them where possible). ``min_goal_distance`` (m): the pile's centre at
+    least this far from every goal zone's centre (long transport: ``FAR_FRACTION``).
     """
     if kind not in TASKS:
         raise ValueError(f"unknown task {kind!r}: expected one of {TASKS}")
@@ -122,11 +127,15 @@ def sample_scene(
             for i, a in enumerate(centers)
             for b in centers[i + 1 :]
         )
-        if far and apart:
+        distant = all(np.linalg.norm(c - pile) >= min_goal_distance for c in centers)
+        if far and apart and distant:
             break
     else:
-        if fixed is None:  # pragma: no cover - the workspace is large enough for these sizes
-            raise ValueError("could not place the pile and goals in the workspace")
+        if fixed is None or min_goal_distance > 0:
+            raise ValueError(
+                f"could not place the pile and goals in the workspace (min_goal_distance "
+                f"{min_goal_distance} m)"
+            )
     obstacles = []
     if obstacle:
         if centers:

@@ -250,3 +250,24 @@ def test_paired_comparison_matches_trials_by_setting_planner_and_number():
     # differences 0.5 and 0.0: sample std 0.3536, over sqrt(2) trials
     assert row["difference"] == 0.25 and row["standard_error"] == pytest.approx(0.25)
     assert (row["left_outside_before"], row["left_outside_after"]) == (1, 0)
+
+
+def test_the_far_setting_reaches_the_scene(tmp_path, checkpoint):
+    from nfd_taichi.evaluation.store import read_records
+    from nfd_taichi.scene import FAR_FRACTION
+
+    spec = importlib.util.spec_from_file_location(
+        "evaluate_script", SCRIPT.with_name("evaluate.py")
+    )
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+    out = tmp_path / "far"
+    argv = ["rollout", "--split", "dev", "--trials", "1", "--pushes", "1", "--settings", "far",
+            "--planners", "rs", "--samples", "4", "--num-objects", "6", "--checkpoint", checkpoint,
+            "--out", str(out)]  # fmt: skip
+    assert evaluate.main(argv) == 0
+    (rec,) = read_records(out / "trials.jsonl")
+    assert rec["setting"] == "far" and rec["key"].startswith("dev/far[num_objects=6]/rs/")
+    pile = np.array(rec["scene"]["pile_center"])
+    goal = np.array(rec["scene"]["goals"][0]["center"])
+    assert np.linalg.norm(pile - goal) >= FAR_FRACTION * rec["grid"]["size"]

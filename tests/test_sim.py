@@ -267,3 +267,27 @@ def test_octahedra_mass_matches_rendered_silhouettes():
     area = sum(ConvexHull(Rotation.from_quat(q).apply(verts)[:, :2]).volume for q in st[:, 3:])
     assert obs.sum() * e.grid.resolution**2 == pytest.approx(area, rel=0.03)
     assert np.all(st[:, 2] > 0)
+
+
+def test_far_scenes_put_the_pile_at_least_the_far_distance_from_the_goal():
+    from nfd_taichi.evaluation.rollout import DEFAULT_SETTINGS, SETTINGS, RolloutConfig
+    from nfd_taichi.scene import FAR_FRACTION, sample_scene
+
+    grid = Grid()
+    far = FAR_FRACTION * grid.size
+    dists = []
+    for seed in range(20):
+        scene = sample_scene("gather", np.random.default_rng(seed), grid, min_goal_distance=far)
+        pile, goal = np.array(scene["pile_center"]), np.array(scene["goals"][0]["center"])
+        dists.append(np.linalg.norm(pile - goal))
+        assert np.all(np.abs(goal - np.array(grid.center)) <= grid.size / 2 - 0.06 + 1e-9)
+    assert min(dists) >= far
+    plain = [
+        np.linalg.norm(np.subtract(s["pile_center"], s["goals"][0]["center"]))
+        for s in (sample_scene("gather", np.random.default_rng(k), grid) for k in range(20))
+    ]
+    assert np.median(plain) < far  # the standard setting mostly is not far
+    assert SETTINGS["far"] == ("gather", False, FAR_FRACTION) and "far" not in DEFAULT_SETTINGS
+    assert RolloutConfig(settings=("far",)).planners_for("far") == RolloutConfig().planners
+    with pytest.raises(ValueError, match="min_goal_distance"):
+        sample_scene("gather", np.random.default_rng(0), grid, min_goal_distance=0.5)

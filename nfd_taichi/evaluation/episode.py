@@ -37,16 +37,20 @@ def run_episode(
     keep_frames: bool = False,
     goals: list[dict] | None = None,
     weights: Weights | None = None,
+    min_goal_distance: float = 0.0,
 ) -> dict:
     """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute).
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
     executed and reached waypoints, the metrics after the push, and the final object poses.
     ``keep_frames`` adds ``"frames"`` (numpy fields seen during the pushes) for animations;
-    ``goals`` replaces the random goal zones; ``weights`` the planning cost's weights.
+    ``goals`` replaces the random goal zones; ``weights`` the planning cost's weights;
+    ``min_goal_distance`` places the pile that far from the goals (``sample_scene``).
     A physics blow-up (NaN object poses) raises ``ValueError``.
     """
-    scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, goals)
+    scene = sample_scene(
+        kind, np.random.default_rng(seed), env.grid, obstacle, goals, min_goal_distance
+    )
     obs, info = env.reset(seed=seed, options=scene)
     task = Task.from_info(kind, info, env.grid, weights)
     # costs and frames from the true field: the observation may be a perceived one

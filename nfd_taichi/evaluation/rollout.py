@@ -19,6 +19,7 @@ from pathlib import Path
 from ..atomic_io import atomic_write_json
 from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model
 from ..reports import git_commit
+from ..scene import FAR_FRACTION
 from ..sim.env import EnvConfig
 from . import seeds
 from .episode import env_for_model, run_episode
@@ -48,20 +49,25 @@ PRESETS = {
     },
 }
 
-# setting -> (task, with an obstacle); split/spread run the ``other_planners``
+# setting -> (task, with an obstacle, least pile-goal distance as a fraction of the
+# workspace side); split/spread run the ``other_planners``. "far": long transport, pile and
+# goal in opposite corners or halves of the workspace.
 SETTINGS = {
-    "gather": ("gather", False),
-    "gather+obstacle": ("gather", True),
-    "split": ("split", False),
-    "spread": ("spread", False),
+    "gather": ("gather", False, 0.0),
+    "gather+obstacle": ("gather", True, 0.0),
+    "split": ("split", False, 0.0),
+    "spread": ("spread", False, 0.0),
+    "far": ("gather", False, FAR_FRACTION),
 }
+# the paper's table: what a rollout evaluation runs unless told
+DEFAULT_SETTINGS = ("gather", "gather+obstacle", "split", "spread")
 
 
 @dataclass(frozen=True)
 class RolloutConfig:
     """What a rollout evaluation runs; ``planner`` overrides ``PlannerConfig`` fields."""
 
-    settings: tuple[str, ...] = tuple(SETTINGS)
+    settings: tuple[str, ...] = DEFAULT_SETTINGS
     planners: tuple[str, ...] = PLANNERS  # for gather, with and without an obstacle
     other_planners: tuple[str, ...] = ("curve",)  # for split and spread
     split: str = "test"
@@ -225,11 +231,12 @@ def pending_trials(config: RolloutConfig, model, done: set[str]) -> list[Trial]:
 
 def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -> dict:
     """The record of trial ``t`` run with ``model`` (already ``scene_model``'s) in ``env``."""
-    kind, obstacle = SETTINGS[t.setting]
+    kind, obstacle, far = SETTINGS[t.setting]
     seed = seeds.scene_seed(config.split, t.trial)
     rec = run_episode(
-        env, model, kind, t.cfg, seed, config.pushes, obstacle, weights=config.weights
-    )
+        env, model, kind, t.cfg, seed, config.pushes, obstacle, weights=config.weights,
+        min_goal_distance=far * env.grid.size,
+    )  # fmt: skip
     rec.update(
         key=t.key,
         split=config.split,
