@@ -11,6 +11,15 @@ from nfd_taichi.models import DEFAULT_CHECKPOINT, load_model
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "plan.py"
 
 
+def load_evaluate_script():
+    spec = importlib.util.spec_from_file_location(
+        "evaluate_script", SCRIPT.with_name("evaluate.py")
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def load_script():
     spec = importlib.util.spec_from_file_location("plan_script", SCRIPT)
     module = importlib.util.module_from_spec(spec)
@@ -126,11 +135,7 @@ def test_damaged_checkpoint_and_unknown_task_exit_2(tmp_path, capsys):
 def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     from nfd_taichi.evaluation.store import read_records
 
-    spec = importlib.util.spec_from_file_location(
-        "evaluate_script", SCRIPT.with_name("evaluate.py")
-    )
-    evaluate = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(evaluate)
+    evaluate = load_evaluate_script()
     out = tmp_path / "rollout"
     argv = [
         "rollout",
@@ -256,11 +261,7 @@ def test_the_far_setting_reaches_the_scene(tmp_path, checkpoint):
     from nfd_taichi.evaluation.store import read_records
     from nfd_taichi.scene import FAR_FRACTION
 
-    spec = importlib.util.spec_from_file_location(
-        "evaluate_script", SCRIPT.with_name("evaluate.py")
-    )
-    evaluate = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(evaluate)
+    evaluate = load_evaluate_script()
     out = tmp_path / "far"
     argv = ["rollout", "--split", "dev", "--trials", "1", "--pushes", "1", "--settings", "far",
             "--planners", "rs", "--samples", "4", "--num-objects", "6", "--checkpoint", checkpoint,
