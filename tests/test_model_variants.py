@@ -163,6 +163,10 @@ def test_windowed_rollout_terms_equal_the_whole_field_ones():
     torch.testing.assert_close(roll.state_dots(s0, weight), dense_state, atol=1e-9, rtol=0)
     dense_blade = model.render(poses).flatten(2) @ weight.flatten()
     torch.testing.assert_close(roll.pusher_dots(weight), dense_blade, atol=1e-9, rtol=0)
+    torch.testing.assert_close(roll.start_dot(weight), dense_blade[:, 0], atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        roll.state_dots(s0[:1], weight)[:1], dense_state[:1], atol=1e-9, rtol=0
+    )
     assert float(dense_blade.min()) > 0.1  # the blade does cover weighted pixels
     (g_win,) = torch.autograd.grad(
         (roll.state_dots(s0, weight) + roll.pusher_dots(weight)[:, 1:]).sum(), poses

@@ -306,24 +306,22 @@ def dataset_inputs(dataset, indices: np.ndarray, stride: int = 1) -> InputSample
     """Inputs ``(s_t, r(x_t), r(x_{t+k}))`` drawn at random from the given dataset rows (for the
     trained model, whose Jacobian only means something on the data it was trained on), ``k``
     the model's ``stride``: the pose ``k`` recorded steps on in the same push."""
-    indices = np.asarray(indices, dtype=np.int64)
+    from ..training.data import stride_pairs
+
     k = int(stride)
-    if k < 1:
-        raise ValueError(f"stride must be a positive integer, got {stride}")
-    ep, push, step = (np.asarray(getattr(dataset, n)) for n in ("episode", "push", "step"))
-    end = indices + k - 1
-    ok = end < len(ep)
-    end_ok = np.where(ok, end, 0)
-    ok &= (ep[end_ok] == ep[indices]) & (push[end_ok] == push[indices])
-    ok &= step[end_ok] == step[indices] + k - 1
-    starts = indices[ok]
+    arrays = (np.asarray(getattr(dataset, n)) for n in ("episode", "push", "step"))
+    starts, ends = stride_pairs(*arrays, k)
+    keep = np.isin(starts, np.asarray(indices, dtype=np.int64))
+    by_row = np.argsort(starts[keep], kind="stable")  # draws index the rows in file order
+    starts, ends = starts[keep][by_row], ends[keep][by_row]
     if len(starts) == 0:
         raise ValueError(f"dataset_inputs needs at least one row with {k} steps of its push")
     length, thickness = dataset.pusher["length"], dataset.pusher["thickness"]
 
     def sample(n: int, gen: torch.Generator):
-        rows = starts[torch.randint(0, len(starts), (n,), generator=gen).numpy()]
-        poses = torch.from_numpy(np.stack([dataset.x_t[rows], dataset.x_t1[rows + k - 1]], 1))
+        pick = torch.randint(0, len(starts), (n,), generator=gen).numpy()
+        rows = starts[pick]
+        poses = torch.from_numpy(np.stack([dataset.x_t[rows], dataset.x_t1[ends[pick]]], 1))
         r = render_pusher(poses.float(), dataset.grid, length, thickness)
         return torch.from_numpy(np.asarray(dataset.s_t[rows], dtype=np.float32)), r[:, 0], r[:, 1]
 

@@ -11,6 +11,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ..models import MLPDynamics, NFDModel
+from ..models.checkpoint import model_stride
 from .curves import (
     CorrelationCurve,
     PairAccumulator,
@@ -82,7 +83,7 @@ def analyse(
             (
                 "NFD (trained)",
                 lambda k: trained,
-                dataset_inputs(dataset, indices, int(trained.training_info.get("stride", 1))),
+                dataset_inputs(dataset, indices, model_stride(trained)),
                 model_samples,
                 seed_list,
             )

@@ -24,16 +24,12 @@ import torch
 
 from ..atomic_io import atomic_write_json
 from ..models import MODELS, build_model
+from ..models.checkpoint import model_stride
 from ..training.data import load_transitions, strided, subset_by_episode
 from ..training.loop import TrainConfig, train_model
 
 
 @torch.no_grad()
-def model_stride(model) -> int:
-    """How many recorded steps one prediction of ``model`` spans (``TrainConfig.stride``)."""
-    return int(getattr(model, "training_info", {}).get("stride", 1))
-
-
 def sequential_mse(
     model,
     dataset,

@@ -37,3 +37,9 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 def save_atomic(obj: Any, path: str | os.PathLike) -> None:
     """``torch.save`` to a temp file next to ``path``, then rename over it."""
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def model_stride(model) -> int:
+    """How many recorded steps one prediction of ``model`` spans (``TrainConfig.stride``, as
+    its ``training_info`` records; 1 where nothing is recorded)."""
+    return int(getattr(model, "training_info", {}).get("stride", 1))

@@ -31,7 +31,7 @@ from torch import nn
 
 from ..fields.rasterize import default_softness, render_pusher
 from ..grid import Grid
-from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint, save_atomic
+from .checkpoint import DEFAULT_CHECKPOINT, model_stride, read_checkpoint, save_atomic
 
 CHECKPOINT_FORMAT = "nfd_taichi.NFDModel"
 CHECKPOINT_VERSION = 1
@@ -113,10 +113,15 @@ class WindowedRollout:
         return torch.stack(out, 1)
 
     def state_dots(self, s0: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """``⟨weight, s_t⟩`` for ``t = 1..T``, ``[B, T]``, from ``s0 [B, H, W]`` and the
+        """``⟨weight, s_t⟩`` for ``t = 1..T``, ``[B, T]``, from ``s0 [B or 1, H, W]`` and the
         changes alone (``s_t`` is ``s_{t-1}`` plus step ``t``'s change)."""
         w = weight.flatten().to(self.change.dtype)
         return (s0.flatten(1) @ w)[:, None] + ((w[self.index] * self.change).sum(2)).cumsum(1)
+
+    def start_dot(self, weight: torch.Tensor) -> torch.Tensor:
+        """``⟨weight, r(x_0)⟩`` ``[B]``: the blade where it is lowered, from window 0."""
+        w = weight.flatten().to(self.blade.dtype)
+        return (w[self.index[:, 0]] * self.blade[:, 0, 0].flatten(1)).sum(1)
 
     def pusher_dots(self, weight: torch.Tensor) -> torch.Tensor:
         """``⟨weight, r(x_i)⟩`` for the waypoints ``i = 0..T``, ``[B, T+1]``: waypoint ``t``
@@ -228,7 +233,7 @@ class NFDModel(nn.Module):
         if c.skip != "concat":
             text += f" {c.skip}"
         text += "" if c.head == "gated" else f" {c.head}"
-        stride = int(self.training_info.get("stride", 1))
+        stride = model_stride(self)
         return text + (f" stride{stride}" if stride > 1 else "")
 
     @property

@@ -127,6 +127,12 @@ def training_spacing(model) -> float | None:
     return find(getattr(model, "training_info", {}))
 
 
+def model_spacing(model) -> float:
+    """The spacing (m) of the model's own waypoints: ``training_spacing``, else
+    ``DEFAULT_SPACING``."""
+    return training_spacing(model) or DEFAULT_SPACING
+
+
 def config_for_model(model, **kwargs) -> PlannerConfig:
     """A config whose pushes keep the waypoint spacing in ``[1/2, 1] ×`` the model's spacing
     (read from ``model.training_info`` if recorded, else ``DEFAULT_SPACING`` = 1.5 cm).
@@ -134,7 +140,7 @@ def config_for_model(model, **kwargs) -> PlannerConfig:
     Unless given, ``num_points`` and ``short_points`` keep the default pushes' reach in
     metres: a model that predicts two recorded steps at once (3 cm apart) plans pushes of
     half as many waypoints."""
-    spacing = training_spacing(model) or DEFAULT_SPACING
+    spacing = model_spacing(model)
     scale = DEFAULT_SPACING / spacing
     for name in ("num_points", "short_points"):
         default = getattr(PlannerConfig, name)

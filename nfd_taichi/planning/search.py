@@ -29,10 +29,9 @@ import numpy as np
 import torch
 
 from ..fields import costs
-from .config import PlannerConfig, curve_basis, planning_margin, training_spacing
+from .config import PlannerConfig, curve_basis, model_spacing, planning_margin
 from .sampling import FEASIBLE_OVERLAP, initial_controls, project
 from .task import Task
-from .trajectory import DEFAULT_SPACING
 
 
 @dataclass
@@ -96,7 +95,7 @@ def check_spacing(model, cfg: PlannerConfig) -> None:
     """``ValueError`` unless ``cfg``'s waypoint spacing lies in ``[1/2, 1] ×`` the model's
     (the steps it was trained on, ``config_for_model``): a model that predicts 3 cm steps
     fed 1.5 cm ones sees poses it never saw."""
-    d = training_spacing(model) or DEFAULT_SPACING
+    d = model_spacing(model)
     lo, hi = cfg.spacing_range
     if lo < d / 2 * (1 - 1e-3) or hi > d * (1 + 1e-3):
         raise ValueError(
@@ -131,12 +130,12 @@ def _evaluate(model, scene: _Scene, poses: torch.Tensor, cfg: PlannerConfig):
         # every term from the windows: ⟨·, s_t⟩ from the changes, ⟨·, r(x_i)⟩ from the blade
         # rendered in them; no whole-field frame or rendering
         roll = model.rollout_windows(start, poses, cfg.crop, cfg.crop_margin)
-        state = None if o is None else roll.state_dots(start, o).sum(1)
+        state = None if o is None else roll.state_dots(s0, o).sum(1)
         blade = None if o is None else roll.pusher_dots(o).sum(1)
         cost = task.plan_cost_of(roll.final, state, blade, s0, scene.lost_price)
         with torch.no_grad():
             overlap = 0.0 if blade is None else blade.detach()
-            violation = overlap + roll.pusher_dots(s0)[:, 0]
+            violation = overlap + roll.start_dot(s0)
             contact = roll.pusher_dots(scene.movable)[:, 1:].sum(1)
     else:
         pusher = model.render(poses)  # rendered once, for the rollout and the cost

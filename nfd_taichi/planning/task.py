@@ -124,21 +124,15 @@ class Task:
         )
 
     def to(self, device: torch.device | str) -> Task:
-        """This task with its masks and distance fields on ``device`` (itself if there)."""
-        names = (
+        """This task with its masks and distance fields on ``device``."""
+        out = copy.copy(self)
+        for name in (
             "goal_masks",
             "plan_goal_masks",
             "obstacle_mask",
             "plan_distance",
             "_task_distance",
-        )
-        if all(
-            getattr(self, n) is None or getattr(self, n).device == torch.device(device)
-            for n in names
         ):
-            return self
-        out = copy.copy(self)
-        for name in names:
             if getattr(self, name) is not None:
                 setattr(out, name, getattr(self, name).to(device))
         return out

@@ -72,6 +72,26 @@ def subset_by_episode(
     return np.sort(np.concatenate(chosen))
 
 
+def stride_pairs(
+    episode: np.ndarray, push: np.ndarray, step: np.ndarray, stride: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Row pairs ``(i, j)`` (indices into the given arrays, any order) where row ``j`` is
+    ``stride - 1`` recorded steps after row ``i`` in the same push: a transition of row ``i``'s
+    ``s_t`` to row ``j``'s ``s_{t+1}`` spans ``stride`` steps. Sorted by ``(episode, push,
+    step)`` of ``i``; empty where no push is long enough."""
+    k = int(stride)
+    if k != stride or k < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride}")
+    order = np.lexsort((step, push, episode))
+    ep, pu, st = episode[order], push[order], step[order]
+    n = len(order) - k + 1
+    if n <= 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    ok = (ep[k - 1 :] == ep[:n]) & (pu[k - 1 :] == pu[:n]) & (st[k - 1 :] == st[:n] + k - 1)
+    first = np.flatnonzero(ok)
+    return order[first], order[first + k - 1]
+
+
 def strided(data: Transitions, stride: int) -> Transitions:
     """Transitions over ``stride`` recorded steps of a push: ``(s_t, x_t) → (s_{t+k}, x_{t+k})``
     for every ``t`` with ``k = stride`` steps of the same push after it.
@@ -80,33 +100,23 @@ def strided(data: Transitions, stride: int) -> Transitions:
     apart). Rows are ordered so that each chain ``t, t+k, t+2k, …`` is consecutive with
     ``step`` counting it (``push`` numbers the chains of a push by ``t mod k``), as
     ``unroll_starts`` expects."""
-    k = int(stride)
-    if k != stride or k < 1:
-        raise ValueError(f"stride must be a positive integer, got {stride}")
-    if k == 1:
+    if stride == 1:
         return data
-    order = np.lexsort((data.step, data.push, data.episode))
-    ep, push, step = data.episode[order], data.push[order], data.step[order]
-    n = len(order) - k + 1
-    ok = (
-        (ep[k - 1 :] == ep[:n]) & (push[k - 1 :] == push[:n]) & (step[k - 1 :] == step[:n] + k - 1)
-        if n > 0
-        else np.zeros(0, dtype=bool)
-    )
-    first = np.flatnonzero(ok)
-    if first.size == 0:
+    start, end = stride_pairs(data.episode, data.push, data.step, stride)
+    k = int(stride)
+    if start.size == 0:
         raise ValueError(f"no push in the data has {k} consecutive steps")
-    start, end = order[first], order[first + k - 1]
-    chain = push[first] * k + step[first] % k
+    ep, step = data.episode[start], data.step[start]
+    chain = data.push[start] * k + step % k
     # consecutive rows of a chain: sort by (episode, chain, step)
-    resort = np.lexsort((step[first], chain, ep[first]))
+    resort = np.lexsort((step, chain, ep))
     start, end = start[resort], end[resort]
     return Transitions(
         s_t=data.s_t[start],
         s_t1=data.s_t1[end],
         x_t=data.x_t[start],
         x_t1=data.x_t1[end],
-        episode=ep[first][resort],
+        episode=ep[resort],
         push=chain[resort],
-        step=(step[first] // k)[resort],
+        step=(step // k)[resort],
     )
