@@ -114,21 +114,29 @@ class WindowedRollout:
 
     def state_dots(self, s0: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """``⟨weight, s_t⟩`` for ``t = 1..T``, ``[B, T]``, from ``s0 [B or 1, H, W]`` and the
-        changes alone (``s_t`` is ``s_{t-1}`` plus step ``t``'s change)."""
+        changes alone (``s_t`` is ``s_{t-1}`` plus step ``t``'s change); ``weight`` is one map
+        ``[H, W]`` for every push."""
         w = weight.flatten().to(self.change.dtype)
         return (s0.flatten(1) @ w)[:, None] + ((w[self.index] * self.change).sum(2)).cumsum(1)
 
+    def _at(self, weight: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``weight`` at the flat pixels ``index [B, ...]``: one map ``[H, W]`` (or
+        ``[1, H, W]``) for every push, or a map per push ``[B, H, W]``."""
+        w = weight.to(self.blade.dtype)
+        if w.dim() == 2 or w.shape[0] == 1:
+            return w.flatten()[index]
+        return w.flatten(1).gather(1, index.flatten(1)).view_as(index)
+
     def start_dot(self, weight: torch.Tensor) -> torch.Tensor:
         """``⟨weight, r(x_0)⟩`` ``[B]``: the blade where it is lowered, from window 0."""
-        w = weight.flatten().to(self.blade.dtype)
-        return (w[self.index[:, 0]] * self.blade[:, 0, 0].flatten(1)).sum(1)
+        return (self._at(weight, self.index[:, 0]) * self.blade[:, 0, 0].flatten(1)).sum(1)
 
     def pusher_dots(self, weight: torch.Tensor) -> torch.Tensor:
         """``⟨weight, r(x_i)⟩`` for the waypoints ``i = 0..T``, ``[B, T+1]``: waypoint ``t``
-        from window ``t``, the last from the last window."""
-        w = weight.flatten().to(self.blade.dtype)
-        before = (w[self.index] * self.blade[:, :, 0].flatten(2)).sum(2)
-        last = (w[self.index[:, -1]] * self.blade[:, -1, 1].flatten(1)).sum(1)
+        from window ``t``, the last from the last window. ``weight``: ``[H, W]`` or one map
+        a push ``[B, H, W]``."""
+        before = (self._at(weight, self.index) * self.blade[:, :, 0].flatten(2)).sum(2)
+        last = (self._at(weight, self.index[:, -1]) * self.blade[:, -1, 1].flatten(1)).sum(1)
         return torch.cat([before, last[:, None]], 1)
 
 

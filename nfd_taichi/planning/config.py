@@ -51,6 +51,12 @@ class PlannerConfig:
     # the training pushes' centres); 8 mm lets a blade held parallel to a side get behind
     # objects lying against it
     edge_margin: float | None = 0.008
+    # pushes planned jointly through the chained rollouts, the first executed (1: the
+    # paper's one-push planner); refine // horizon sequences are refined, so an Adam step
+    # rolls out as many pushes as with one
+    horizon: int = 1
+    # weight of the task cost after each push before the last in a sequence's objective
+    horizon_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -62,6 +68,12 @@ class PlannerConfig:
         if int(self.iters) != self.iters or self.iters < 0:
             raise ValueError(
                 f"PlannerConfig.iters must be a non-negative integer, got {self.iters}"
+            )
+        if int(self.horizon) != self.horizon or self.horizon < 1:
+            raise ValueError(f"PlannerConfig.horizon must be an integer >= 1, got {self.horizon}")
+        if not self.horizon_weight >= 0:
+            raise ValueError(
+                f"PlannerConfig.horizon_weight must be >= 0, got {self.horizon_weight}"
             )
         if self.num_points < 2:
             raise ValueError(f"a push needs at least 2 waypoints, got num_points={self.num_points}")

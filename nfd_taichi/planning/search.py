@@ -23,7 +23,7 @@ in on bare table, and meets mass that is still outside the goals.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -45,6 +45,9 @@ class Plan:
     history: list[float] = field(default_factory=list)  # best cost after each Adam step
     planning_time: float = 0.0
     feasible: bool = True  # clear of obstacles and mass at the start, and touches mass
+    # the pushes planned to follow it (a horizon of K > 1), each [T+1, 3]; only the first
+    # push is executed before the planner looks again
+    later: list[torch.Tensor] = field(default_factory=list)
 
 
 @dataclass
@@ -111,76 +114,191 @@ def model_device(model) -> torch.device:
     return torch.device("cpu") if p is None else p.device
 
 
-def _evaluate(model, scene: _Scene, poses: torch.Tensor, cfg: PlannerConfig):
-    """Plan cost ``[B]`` of poses ``[B, T+1, 3]`` and its selection key ``[B]`` (float64).
+@dataclass
+class _PushTerms:
+    """One push of ``B`` scored from its start fields: what the objective and the selection
+    key need."""
 
-    Whole-field rollouts have the model's drift (its change without a pusher) subtracted
-    before scoring.
+    final: torch.Tensor  # [B, H, W]
+    state: torch.Tensor | None  # Σ_t ⟨O, s_t⟩ [B] (None: no obstacle)
+    blade: torch.Tensor | None  # Σ_i ⟨O, r(x_i)⟩ [B]
+    violation: torch.Tensor  # [B], no gradient: blade over an obstacle or lowered onto mass
+    contact: torch.Tensor  # [B], no gradient: blade over movable mass after it is lowered
 
-    The key puts last the pushes that break a constraint — the blade over an obstacle at any
-    waypoint, or lowered in onto mass (training pushes always start on bare table) — and
-    next to last those whose blade never meets movable mass (mass still outside the
-    goals): in reality they change nothing, so a lower predicted cost can only be the
-    model's error (an early checkpoint created mass inside the goal under an empty push).
-    """
-    s0, task = scene.s0, scene.task
-    start = s0.expand(poses.shape[0], *s0.shape[-2:])
-    o = None if task.obstacle_mask is None else task.obstacle_mask.to(s0.dtype)
+
+def _push_terms(model, scene: _Scene, start, movable, poses, drift, cfg: PlannerConfig):
+    """``_PushTerms`` of poses ``[B, T+1, 3]`` from start fields ``[1 or B, H, W]`` with the
+    movable mass ``[H, W]`` (or one a push ``[B, H, W]``) and the no-pusher drift to subtract
+    from whole-field rollouts (None: none)."""
+    task = scene.task
+    one = start.shape[0] == 1
+    expanded = start.expand(poses.shape[0], *start.shape[-2:])
+    o = None if task.obstacle_mask is None else task.obstacle_mask.to(start.dtype)
     if cfg.crop is not None:
         # every term from the windows: ⟨·, s_t⟩ from the changes, ⟨·, r(x_i)⟩ from the blade
         # rendered in them; no whole-field frame or rendering
-        roll = model.rollout_windows(start, poses, cfg.crop, cfg.crop_margin)
-        state = None if o is None else roll.state_dots(s0, o).sum(1)
+        roll = model.rollout_windows(expanded, poses, cfg.crop, cfg.crop_margin)
+        state = None if o is None else roll.state_dots(start, o).sum(1)
         blade = None if o is None else roll.pusher_dots(o).sum(1)
-        cost = task.plan_cost_of(roll.final, state, blade, s0, scene.lost_price)
         with torch.no_grad():
             overlap = 0.0 if blade is None else blade.detach()
-            violation = overlap + roll.start_dot(s0)
-            contact = roll.pusher_dots(scene.movable)[:, 1:].sum(1)
+            violation = overlap + roll.start_dot(start.detach())
+            contact = roll.pusher_dots(movable)[:, 1:].sum(1)
+        return _PushTerms(roll.final, state, blade, violation, contact)
+    pusher = model.render(poses)  # rendered once, for the rollout and the cost
+    fields = model.rollout(expanded, poses, pusher=pusher)
+    if drift is not None:
+        fields = fields - drift[:, : fields.shape[1]]
+    state = blade = None
+    if o is not None:
+        state = costs.obstacle_cost(fields, o).sum(1)
+        blade = costs.obstacle_cost(pusher, o).sum(1)
+    with torch.no_grad():  # ⟨r(x), s⟩ as matrix-vector products
+        frames = pusher.detach().flatten(2)
+        base = start.detach().flatten(1)
+        m = movable.flatten(movable.dim() - 2)
+        if one:
+            lowered = frames[:, 0] @ base[0]
+        else:
+            lowered = (frames[:, 0] * base).sum(1)
+        if m.dim() == 1:
+            touched = (frames[:, 1:] @ m).sum(1)
+        else:
+            touched = (frames[:, 1:] @ m[:, :, None]).squeeze(-1).sum(1)
+        violation = (0.0 if blade is None else blade.detach()) + lowered
+    return _PushTerms(fields[:, -1], state, blade, violation, touched)
+
+
+def _plus(a: torch.Tensor | None, b: torch.Tensor | None) -> torch.Tensor | None:
+    return b if a is None else a + b
+
+
+def _evaluate(model, scene: _Scene, pushes: list[torch.Tensor], cfg: PlannerConfig):
+    """Plan cost ``[B]`` of a sequence of pushes (poses ``[B, T+1, 3]`` each, executed one
+    after another from the observed field), its selection key ``[B]`` (float64) and how many
+    of its pushes count ``[B]``.
+
+    The cost of the first k pushes is the objective after them (the obstacle terms of each
+    summed); a sequence scores its best first k (the pushes after them may be left out: a
+    pile already in the goal needs no more), plus ``cfg.horizon_weight`` × the task cost
+    after each push before the last. Whole-field rollouts have the model's drift (its change
+    without a pusher) subtracted before scoring.
+
+    The key puts last the sequences that break a constraint — the blade over an obstacle at
+    any waypoint, or lowered in onto mass (training pushes always start on bare table) — and
+    next to last those whose first push never meets movable mass (mass still outside the
+    goals): in reality it changes nothing, so a lower predicted cost can only be the model's
+    error (an early checkpoint created mass inside the goal under an empty push).
+    """
+    s0, task = scene.s0, scene.task
+    field_, movable, drift = s0, scene.movable, scene.drift
+    state = blade = violation = contact = None
+    costs_, keys, middle = [], [], []
+    for k, poses in enumerate(pushes):
+        if k > 0:
+            middle.append(field_)
+            movable = task.movable_mass(field_)
+            if cfg.crop is None and cfg.drift_correction:
+                with torch.no_grad():
+                    drift = model.drift(field_.detach(), poses.shape[1] - 1)
+        terms = _push_terms(model, scene, field_, movable, poses, drift, cfg)
+        field_ = terms.final
+        state, blade = _plus(state, terms.state), _plus(blade, terms.blade)
+        violation = terms.violation if violation is None else violation + terms.violation
+        contact = terms.contact if contact is None else contact
+        cost = task.plan_cost_of(field_, state, blade, s0, scene.lost_price)
+        costs_.append(cost)
+        keys.append(
+            cost.detach().double()
+            + 1e12 * (violation > FEASIBLE_OVERLAP).double()
+            + 1e9 * (contact < FEASIBLE_OVERLAP).double()
+        )
+    if len(pushes) == 1:
+        cost, key, used = costs_[0], keys[0], torch.ones_like(keys[0], dtype=torch.long)
     else:
-        pusher = model.render(poses)  # rendered once, for the rollout and the cost
-        fields = model.rollout(start, poses, pusher=pusher)
-        if scene.drift is not None:
-            fields = fields - scene.drift[:, : fields.shape[1]]
-        state = blade = None
-        if o is not None:
-            state = costs.obstacle_cost(fields, o).sum(1)
-            blade = costs.obstacle_cost(pusher, o).sum(1)
-        cost = task.plan_cost_of(fields[:, -1], state, blade, s0, scene.lost_price)
-        with torch.no_grad():  # ⟨r(x), s⟩ as matrix-vector products
-            frames = pusher.detach().flatten(2)
-            violation = (0.0 if blade is None else blade.detach()) + frames[:, 0] @ s0.flatten()
-            contact = (frames[:, 1:] @ scene.movable.flatten()).sum(1)
-    key = (
-        cost.detach().double()
-        + 1e12 * (violation > FEASIBLE_OVERLAP).double()
-        + 1e9 * (contact < FEASIBLE_OVERLAP).double()
-    )
-    return cost, key
+        key, best = torch.stack(keys, 1).min(1)
+        cost, used = torch.stack(costs_, 1).gather(1, best[:, None])[:, 0], best + 1
+    if middle and cfg.horizon_weight > 0:
+        extra = sum(task.plan_cost_of(f, None, None, s0, scene.lost_price) for f in middle)
+        cost = cost + cfg.horizon_weight * extra
+        key = key + cfg.horizon_weight * extra.detach().double()
+    return cost, key, used
 
 
-def _evaluate_chunked(model, scene: _Scene, poses: torch.Tensor, cfg: PlannerConfig):
+def _evaluate_chunked(model, scene: _Scene, controls: torch.Tensor, basis, cfg: PlannerConfig):
+    """``_evaluate`` of control points ``[N, K, M, 2]`` (K pushes a sequence) in chunks,
+    without gradients."""
     with torch.no_grad():
         parts = [
-            _evaluate(model, scene, poses[i : i + cfg.chunk], cfg)
-            for i in range(0, len(poses), cfg.chunk)
+            _evaluate(model, scene, _pushes(basis, controls[i : i + cfg.chunk]), cfg)
+            for i in range(0, len(controls), cfg.chunk)
         ]
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    return tuple(torch.cat([p[j] for p in parts]) for j in range(3))
+
+
+def _pushes(basis, controls: torch.Tensor) -> list[torch.Tensor]:
+    """The poses ``[N, T+1, 3]`` of each of the K pushes of control points ``[N, K, M, 2]``."""
+    n, k = controls.shape[:2]
+    poses = basis.poses(controls.flatten(0, 1))
+    return list(poses.view(n, k, *poses.shape[1:]).unbind(1))
+
+
+def _extend(model, scene, task, cfg, basis, margin, ctrl, g: torch.Generator):
+    """Each sequence of ``ctrl [B, k, M, 2]`` extended by one push: ``samples // B`` (at
+    least one) draws behind the mass its predicted end field still has to move, the one
+    that scores best kept. Returns ``[B, k+1, M, 2]``."""
+    b = ctrl.shape[0]
+    per = max(1, cfg.samples // b)
+    with torch.no_grad():
+        ends = []
+        for i in range(0, b, cfg.chunk):
+            part = _pushes(basis, ctrl[i : i + cfg.chunk])
+            field_ = scene.s0
+            for k, poses in enumerate(part):
+                movable = scene.task.movable_mass(field_) if k else scene.movable
+                drift = None
+                if cfg.crop is None and cfg.drift_correction:
+                    drift = scene.drift if k == 0 else model.drift(field_, poses.shape[1] - 1)
+                field_ = _push_terms(model, scene, field_, movable, poses, drift, cfg).final
+            ends.append(field_)
+        ends = torch.cat(ends).cpu()
+    draw = replace(cfg, samples=per)
+    new = torch.stack([initial_controls(e, task, draw, model, margin, g) for e in ends])
+    new = new.to(ctrl.device)  # [B, per, M, 2]
+    candidates = torch.cat(
+        [ctrl[:, None].expand(b, per, *ctrl.shape[1:]), new[:, :, None]], 2
+    ).flatten(0, 1)  # [B·per, k+1, M, 2]
+    _, key, _ = _evaluate_chunked(model, scene, candidates, basis, cfg)
+    best = key.view(b, per).argmin(1)
+    return candidates.view(b, per, *candidates.shape[1:])[torch.arange(b), best]
 
 
 def _search(model, scene: _Scene, task: Task, cfg: PlannerConfig, g: torch.Generator):
-    """Draw, score and refine one group of pushes with ``cfg.num_points`` waypoints.
+    """Draw, score and refine one group of push sequences (``cfg.horizon`` pushes of
+    ``cfg.num_points`` waypoints each).
 
-    Draws are made on the CPU with ``g`` (the same plan on every device); scoring and
-    refinement run on the model's device. Returns ``(key, control points, cost, best cost
-    among the draws, history)``."""
+    The first pushes are drawn behind mass in the observed field; with a horizon of K > 1
+    the ``refine // K`` best of them (the same number of push rollouts an Adam step as one
+    push) are extended push by push, each by draws behind the mass its predicted field still
+    has to move, and Adam refines the K pushes of every sequence together through the
+    chained rollouts. Draws are made on the CPU with ``g`` (the same plan on every device);
+    scoring and refinement run on the model's device. Returns ``(key, control points
+    [k, M, 2] of the pushes that count (k ≤ K), cost, best cost among the draws, history)``."""
     margin = planning_margin(model, cfg)
     device = scene.s0.device
     basis = curve_basis(cfg).to(device=device)
-    ctrl = initial_controls(scene.s0[0].cpu(), task, cfg, model, margin, g).to(device)
-    cost, key = _evaluate_chunked(model, scene, basis.poses(ctrl), cfg)
+    horizon = cfg.horizon
+    ctrl = initial_controls(scene.s0[0].cpu(), task, cfg, model, margin, g).to(device)[:, None]
+    if horizon > 1:
+        once = replace(cfg, horizon=1)
+        _, key, _ = _evaluate_chunked(model, scene, ctrl, basis, once)
+        ctrl = ctrl[torch.argsort(key)[: max(1, cfg.refine // horizon)]]
+        for _ in range(1, horizon):
+            ctrl = _extend(model, scene, task, cfg, basis, margin, ctrl, g)
+    cost, key, used = _evaluate_chunked(model, scene, ctrl, basis, cfg)
     initial_cost = float(cost[torch.argmin(key)])
     best_key, best_ctrl, best_cost = key.min(), ctrl[torch.argmin(key)], initial_cost
+    best_used = int(used[torch.argmin(key)])
     history = []
     if cfg.planner != "rs" and cfg.iters > 0:
         keep = torch.argsort(key)[: min(cfg.refine, cfg.samples)]
@@ -188,21 +306,23 @@ def _search(model, scene: _Scene, task: Task, cfg: PlannerConfig, g: torch.Gener
         opt = torch.optim.Adam([x], lr=cfg.lr)
         for it in range(cfg.iters + 1):
             last = it == cfg.iters  # the last evaluation only scores the final step
-            c, k, grad = [], [], []
+            c, k, u, grad = [], [], [], []
             # chunks of cfg.chunk samples keep every temporary small; samples are independent,
             # so each chunk's gradient is its samples' own, and grad() w.r.t. x only leaves
             # the model's parameters untouched
             for part in x.split(cfg.chunk):
                 with torch.set_grad_enabled(not last):
-                    part_c, part_k = _evaluate(model, scene, basis.poses(part), cfg)
+                    part_c, part_k, part_u = _evaluate(model, scene, _pushes(basis, part), cfg)
                 if not last:
                     grad.append(torch.autograd.grad(part_c.sum(), part)[0])
                 c.append(part_c.detach())
                 k.append(part_k)
-            c, k = torch.cat(c), torch.cat(k)
+                u.append(part_u)
+            c, k, u = torch.cat(c), torch.cat(k), torch.cat(u)
             i = torch.argmin(k)
             if k[i] < best_key:
                 best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i])
+                best_used = int(u[i])
             if it > 0:
                 history.append(best_cost)
             if last:
@@ -210,17 +330,20 @@ def _search(model, scene: _Scene, task: Task, cfg: PlannerConfig, g: torch.Gener
             x.grad = torch.cat(grad)
             opt.step()
             with torch.no_grad():
-                x.copy_(project(x, scene.task, cfg, basis, margin))
-    return float(best_key), best_ctrl.detach().cpu(), best_cost, initial_cost, history
+                flat = project(x.flatten(0, 1), scene.task, cfg, basis, margin)
+                x.copy_(flat.view_as(x))
+    ctrl = best_ctrl.detach().cpu()[:best_used]
+    return float(best_key), ctrl, best_cost, initial_cost, history
 
 
 def predicted_cost(model, field_, waypoints: torch.Tensor, task: Task, cfg: PlannerConfig) -> float:
     """The plan cost the planner assigns to ``waypoints [T+1, 3]`` from the observed field
-    ``[H, W]``: the same rollout (cropped or drift-corrected as ``cfg`` says) and objective."""
+    ``[H, W]``: the same rollout (cropped or drift-corrected as ``cfg`` says) and objective,
+    for this one push (a horizon's later pushes are not part of it)."""
     poses = torch.as_tensor(waypoints, dtype=torch.float32)[None]
     scene = _scene(model, field_, task, cfg, poses.shape[1] - 1)
     with torch.no_grad():
-        cost, _ = _evaluate(model, scene, poses.to(scene.s0.device), cfg)
+        cost, _, _ = _evaluate(model, scene, [poses.to(scene.s0.device)], cfg)
     return float(cost[0])
 
 
@@ -228,7 +351,9 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     """Plan one push for the observed field ``[H, W]``; deterministic for ``(cfg.seed, seed)``.
 
     With ``cfg.short_points`` a group of short pushes is searched too and the better push of
-    the two groups (by the same selection key) is returned. The search runs on the model's
+    the two groups (by the same selection key) is returned. With ``cfg.horizon`` K > 1 the
+    push is the first of the best sequence of K found (receding horizon); K = 1 is the
+    paper's one-push planner. The search runs on the model's
     device; the plan comes back on the CPU."""
     t0 = time.perf_counter()
     scene = _scene(model, field_, task, cfg, cfg.num_points - 1)
@@ -238,10 +363,11 @@ def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = 
     groups = [cfg] + ([cfg.short_group()] if cfg.short_points else [])
     results = [(_search(model, scene, task, c, g), c) for c in groups]
     (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
-    waypoints = curve_basis(won).poses(ctrl[None])[0].detach()
+    pushes = curve_basis(won).poses(ctrl).detach()  # [K, T+1, 3]
     return Plan(
-        waypoints=waypoints,
-        control_points=ctrl,
+        waypoints=pushes[0],
+        control_points=ctrl[0],
+        later=list(pushes[1:].unbind(0)),
         predicted_cost=cost,
         initial_cost=initial_cost,
         history=history,

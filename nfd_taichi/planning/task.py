@@ -47,6 +47,20 @@ class Weights:
     # than straight through: mass held behind an obstacle then costs what it takes to get it
     # round, so pushes that free it pay off. Evaluation keeps the paper's Euclidean EDF.
     geodesic: bool = True
+    # A value of the pushes still needed, added to ℓ_task: each unit of mass costs
+    # ``value_weight`` × the reach in pixels × ⌈its planning distance / value_reach⌉, so a
+    # single push already prefers to leave less mass more than one more push away (gather
+    # and split; 0: off, the paper's objective). ``value_reach``: one push's reach (m), the
+    # longest push of the shipped planner.
+    value_weight: float = 0.0
+    value_reach: float = 0.24
+
+    def __post_init__(self) -> None:
+        if not (self.value_weight >= 0 and self.value_reach > 0):
+            raise ValueError(
+                "Weights need value_weight >= 0 and value_reach > 0, got "
+                f"{self.value_weight} and {self.value_reach}"
+            )
 
 
 def _as_mask(mask, grid: Grid, name: str) -> torch.Tensor:
@@ -111,6 +125,14 @@ class Task:
         # the distance ℓ_task charges (pixels), computed once: the geodesic one, else the EDF
         # of the inset goals
         self._task_distance = self.plan_distance
+        self._seed_cache = None
+        # pixels × pushes still needed per unit of mass (None: no value term)
+        self._value_map = None
+        if self.weights.value_weight > 0:
+            if not self.goals:
+                raise ValueError(f"value_weight needs goal zones; task {self.kind!r} has none")
+            reach = self.weights.value_reach / self.grid.resolution
+            self._value_map = reach * torch.ceil(self._task_distance / reach - 1e-9).clamp(min=0)
         if self.goals and self._task_distance is None:
             self._task_distance = costs.goal_distance_pixels(
                 self.plan_goal_masks, self.grid, torch.float64
@@ -132,9 +154,12 @@ class Task:
             "obstacle_mask",
             "plan_distance",
             "_task_distance",
+            "_value_map",
         ):
             if getattr(self, name) is not None:
                 setattr(out, name, getattr(self, name).to(device))
+        if self.goals:  # computed here, on the CPU, where the distance kernels run
+            out._seed_cache = tuple(t.to(device) for t in self._seed_distance())
         return out
 
     @property
@@ -152,14 +177,18 @@ class Task:
         """ℓ_task of fields ``[..., H, W]`` → ``[...]``, against the inset planning goals."""
         w = self.weights
         if self.kind == "gather":
-            return costs.gather_cost(
+            cost = costs.gather_cost(
                 s, self.plan_goal_masks[0], self.grid, w.alpha1, w.alpha2, self._task_distance
             )
-        if self.kind == "split":
-            return costs.split_cost(
+        elif self.kind == "split":
+            cost = costs.split_cost(
                 s, self.plan_goal_masks, self.grid, w.alpha1, w.alpha2, distance=self._task_distance
             )
-        return costs.spread_cost(s, self.grid, w.spread_cells)
+        else:
+            return costs.spread_cost(s, self.grid, w.spread_cells)
+        if self._value_map is not None:
+            cost = cost + w.value_weight * (s * self._value_map.to(s.dtype)).sum((-2, -1))
+        return cost
 
     def plan_cost(
         self,
@@ -235,11 +264,30 @@ class Task:
         s = s.detach().clamp(min=0)
         if self.kind == "spread":
             return s
-        edf, inside = costs.goal_distance_pixels(
-            self.plan_goal_masks, self.grid, s.dtype, self.plan_distance
-        )
-        w = s * (1.0 + edf) * (1.0 - inside)
+        edf, inside = self._seed_distance()
+        w = s * (1.0 + edf.to(s.dtype)) * (1.0 - inside.to(s.dtype))
         return w if float(w.sum()) > 1e-6 else s
+
+    def movable_mass(self, s: torch.Tensor) -> torch.Tensor:
+        """The mass of fields ``[..., H, W]`` where ``seed_weights`` is positive (mass still
+        outside the goals; all of it where none is left outside), each field on its own."""
+        s = s.detach()
+        if self.kind == "spread":
+            return s * (s > 0)
+        edf, inside = self._seed_distance()
+        held = s.clamp(min=0) * (1.0 + edf.to(s.dtype)) * (1.0 - inside.to(s.dtype))
+        outside = s * (held > 0)
+        empty = held.sum((-2, -1), keepdim=True) <= 1e-6
+        return torch.where(empty, s * (s > 0), outside)
+
+    def _seed_distance(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(distance in pixels, inside)`` of the inset goals that ``seed_weights`` uses,
+        computed once (float64)."""
+        if self._seed_cache is None:
+            self._seed_cache = costs.goal_distance_pixels(
+                self.plan_goal_masks, self.grid, torch.float64, self.plan_distance
+            )
+        return self._seed_cache
 
     # ---- evaluation ----------------------------------------------------------------------
 
