@@ -20,9 +20,16 @@ GOALS_PER_TASK = {"gather": 1, "split": 2, "spread": 0}
 GOAL_HALF_SIZE = 0.06  # 12 cm × 12 cm goal zones, as in the paper's appendix
 OBSTACLE_RADIUS = 0.02
 PILE_SPREAD = 0.04
-# the "far" evaluation setting: pile and goal centres at least this fraction of the workspace
-# side apart (0.3 m in the 0.4 m workspace; opposite corners are at most 0.375 m apart)
+# the "far" evaluation setting: pile and goal centres at least this fraction of the workspace's
+# shorter side apart (0.3 m in the 0.4 m workspace, where opposite corners are at most
+# 0.375 m apart; the shorter side, not the diagonal, so that every rectangle can place it)
 FAR_FRACTION = 0.75
+
+
+def far_distance(grid: Grid, fraction: float = FAR_FRACTION) -> float:
+    """The "far" setting's least pile-goal distance (m) on ``grid``: ``fraction`` of its
+    shorter side."""
+    return fraction * min(grid.sides)
 
 
 def check_goal(goal: dict, grid: Grid) -> dict:
@@ -86,7 +93,8 @@ def sample_scene(
     squares), so no object starts inside one; with ``obstacle`` a cylinder sits halfway between the pile and
     the (first) goal, or at the pile's side for spread. Given ``goals`` are kept (the pile is
     then placed clear of them where possible). ``min_goal_distance`` (m): the pile's centre at
-    least this far from every goal zone's centre (long transport: ``FAR_FRACTION``).
+    least this far from every goal zone's centre (long transport: ``far_distance``). The pile
+    and the goals may lie anywhere in the workspace rectangle.
     """
     if kind not in TASKS:
         raise ValueError(f"unknown task {kind!r}: expected one of {TASKS}")

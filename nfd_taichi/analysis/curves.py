@@ -48,14 +48,15 @@ from .pairs import (
 
 
 def distance_bin_edges(grid: Grid, bins: int, max_distance: float | None = None) -> np.ndarray:
-    """``bins + 1`` equal-width edges from 0 to ``max_distance`` metres (default half the side).
+    """``bins + 1`` equal-width edges from 0 to ``max_distance`` metres (default half the
+    workspace's shorter side).
 
     With the defaults (32 bins, 0.2 m) a bin is one pixel wide and the first bin holds only
     ``d = 0``, so "normalised to C(0)" is exact.
     """
     if int(bins) != bins or bins < 2:
         raise ValueError(f"bins must be an integer >= 2, got {bins}")
-    d_max = grid.size / 2 if max_distance is None else float(max_distance)
+    d_max = min(grid.sides) / 2 if max_distance is None else float(max_distance)
     if not (d_max > 0 and math.isfinite(d_max)):
         raise ValueError(f"max_distance must be positive and finite, got {max_distance}")
     return np.linspace(0.0, d_max, int(bins) + 1)
@@ -70,7 +71,7 @@ class CorrelationCurve:
     value: np.ndarray  # [B] C(d) / C(0)
     pairs: np.ndarray  # [B] pairs (or sampled pairs) behind each bin
     edges: np.ndarray  # [B+1] metres
-    workspace: float  # workspace side in metres, for distances as a fraction
+    workspace: float  # the workspace's shorter side in metres, for distances as a fraction
     spread: np.ndarray | None = None  # [B] std over seeds of the normalised curve
     info: dict = field(default_factory=dict)
 
@@ -124,7 +125,7 @@ def binned_curve(
         raise ValueError(
             f"{name}: the first distance bin has no positive correlation to normalise by"
         )
-    return CorrelationCurve(name, distance, value / value[0], counts, edges, grid.size)
+    return CorrelationCurve(name, distance, value / value[0], counts, edges, min(grid.sides))
 
 
 class PairAccumulator:

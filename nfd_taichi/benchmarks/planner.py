@@ -138,9 +138,9 @@ def _row(model, cases, cfg: PlannerConfig, peak: float, flops: int | None) -> di
 def prediction_mflop(model, cfg: PlannerConfig) -> dict:
     """MFLOP of one prediction over the whole field and over one rollout window."""
     out = {"whole_field": model.flops_per_prediction() / 1e6}
-    if cfg.crop is not None and cfg.crop < model.grid.n:
+    if cfg.crop is not None and cfg.crop < min(model.grid.shape):
         g = model.grid
-        window = Grid(size=g.size * cfg.crop / g.n, n=cfg.crop, center=g.center)
+        window = Grid(size=g.resolution * cfg.crop, n=cfg.crop, center=g.center)
         out["window"] = model.flops_per_prediction(window) / 1e6
     return out
 

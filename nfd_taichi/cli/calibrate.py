@@ -61,8 +61,8 @@ def _main(args, command: str) -> int:
     )
     preview = None
     if args.preview:
-        side = 4 * grid.n
-        top_down = cv2.warpPerspective(rgb, calib.warp_matrix(4), (side, side))
+        rows, cols = (4 * k for k in grid.shape)
+        top_down = cv2.warpPerspective(rgb, calib.warp_matrix(4), (cols, rows))
         preview = cv2.flip(cv2.transpose(top_down), 0)  # rows y (up), columns x (right)
     calib.save(args.out)
     if preview is not None:

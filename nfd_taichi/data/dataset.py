@@ -39,11 +39,11 @@ def _removed_on_error(tmp: str):
         raise
 
 
-def _specs(n: int, k: int) -> dict[str, tuple[tuple[int, ...], type, int]]:
-    """name -> (row shape, dtype, chunk rows)."""
+def _specs(shape: tuple[int, int], k: int) -> dict[str, tuple[tuple[int, ...], type, int]]:
+    """name -> (row shape, dtype, chunk rows), for fields of ``shape`` (H, W)."""
     return {
-        "s_t": ((n, n), np.float32, FIELD_CHUNK),
-        "s_t1": ((n, n), np.float32, FIELD_CHUNK),
+        "s_t": (tuple(shape), np.float32, FIELD_CHUNK),
+        "s_t1": (tuple(shape), np.float32, FIELD_CHUNK),
         "x_t": ((3,), np.float32, ROW_CHUNK),
         "x_t1": ((3,), np.float32, ROW_CHUNK),
         "episode": ((), np.int64, ROW_CHUNK),
@@ -60,7 +60,7 @@ class TransitionWriter:
         self.path = path
         grid = Grid.from_dict(meta["grid"])
         k = int(meta["objects"]["num_objects"])
-        self.specs = _specs(grid.n, k)
+        self.specs = _specs(grid.shape, k)
         if resume and os.path.exists(path):
             self._open_existing(meta)
         else:

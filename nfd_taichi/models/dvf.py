@@ -27,7 +27,7 @@ ACTIONS = ("vector", "field")
 
 
 class DVFModel(nn.Module):
-    """Latent encoder–decoder dynamics; ``grid.n`` must be a multiple of 8."""
+    """Latent encoder–decoder dynamics; both grid sides (pixels) must be multiples of 8."""
 
     def __init__(
         self,
@@ -43,16 +43,15 @@ class DVFModel(nn.Module):
         self.grid = Grid() if grid is None else grid
         if action not in ACTIONS:
             raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
-        if self.grid.n % 8:
-            raise ValueError(
-                f"DVFModel needs a grid side that is a multiple of 8, got {self.grid.n}"
-            )
+        h, w = self.grid.shape
+        if h % 8 or w % 8:
+            raise ValueError(f"DVFModel needs grid sides that are multiples of 8, got {h}×{w}")
         self.action = action
         self.pusher_length = float(pusher_length)
         self.pusher_thickness = float(pusher_thickness)
         self.softness = default_softness(self.grid) if softness is None else float(softness)
-        w, b = width, self.grid.n // 8
-        self._bottleneck = (4 * w, b, b)
+        w, bh, bw = width, h // 8, w // 8
+        self._bottleneck = (4 * w, bh, bw)
         c_in = 1 if action == "vector" else 3
         self.encoder = nn.Sequential(
             nn.Conv2d(c_in, w, 4, 2, 1),
@@ -62,7 +61,7 @@ class DVFModel(nn.Module):
             nn.Conv2d(2 * w, 4 * w, 4, 2, 1),
             nn.ReLU(inplace=True),
         )
-        flat = 4 * w * b * b
+        flat = 4 * w * bh * bw
         self.dynamics = nn.Sequential(
             nn.Linear(flat + (4 if action == "vector" else 0), latent),
             nn.ReLU(inplace=True),
@@ -87,7 +86,7 @@ class DVFModel(nn.Module):
     def push_vector(self, poses_t: torch.Tensor, poses_t1: torch.Tensor) -> torch.Tensor:
         """``[B, 4]``: start and end (x, y) of the step, scaled to [-1, 1] over the grid."""
         c = poses_t.new_tensor(self.grid.center)
-        half = self.grid.size / 2
+        half = poses_t.new_tensor(self.grid.sides) / 2
         return torch.cat([(poses_t[:, :2] - c) / half, (poses_t1[:, :2] - c) / half], -1)
 
     def predict(

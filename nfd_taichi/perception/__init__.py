@@ -1,5 +1,5 @@
 """From a camera image to the density field (the real-robot path): a ``Calibration`` of the
-camera against the workspace square (``calibration``), the field of an RGB(-D) image
+camera against the workspace rectangle (``calibration``), the field of an RGB(-D) image
 (``density``) and the image files (``images``). OpenCV only; no pybullet, no torch."""
 
 from .calibration import CORNER_ORDER, Calibration, calibrate_from_corners, workspace_corners

@@ -1,4 +1,4 @@
-"""The camera's calibration against the workspace square: the homography from image pixels to
+"""The camera's calibration against the workspace rectangle: the homography from image pixels to
 the table frame, made from the four workspace corners seen in an image, and (for depth) the
 camera intrinsics and the table plane in the camera frame.
 

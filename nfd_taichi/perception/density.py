@@ -1,4 +1,4 @@
-"""The density field of a camera image: warp to the workspace square, threshold the objects'
+"""The density field of a camera image: warp to the workspace rectangle, threshold the objects'
 colour (and their height above the table, with depth), pool to the grid.
 
 The field has the simulated field's meaning: the fraction of each grid pixel covered by
@@ -77,7 +77,7 @@ def density_from_image(
 ) -> np.ndarray:
     """Density field ``[H, W]`` float32 in [0, 1] of an RGB image (uint8 ``[h, w, 3]``).
 
-    The image is warped by the calibration's homography onto the workspace square at
+    The image is warped by the calibration's homography onto the workspace at
     ``supersample`` × the grid's resolution, its pixels of the ``color`` HSV range (and, with
     ``depth`` in metres, at least ``min_height`` above the table) count as object, and each
     grid pixel gets the fraction of its fine pixels that do. A field with no object pixel
@@ -91,10 +91,10 @@ def density_from_image(
         raise ValueError(f"rgb must be uint8 (0-255), got {rgb.dtype}")
     if int(supersample) != supersample or supersample < 1:
         raise ValueError(f"supersample must be a positive integer, got {supersample}")
-    n = g.n * int(supersample)
+    rows, cols = (k * int(supersample) for k in g.shape)
     warp = calibration.warp_matrix(int(supersample), plane_height)
-    # out-of-image parts of the square come out black: not the object colour
-    warped = cv2.warpPerspective(rgb, warp, (n, n), flags=cv2.INTER_LINEAR)
+    # out-of-image parts of the workspace come out black: not the object colour
+    warped = cv2.warpPerspective(rgb, warp, (cols, rows), flags=cv2.INTER_LINEAR)
     mask = color_mask(warped, color)
     if depth is not None:
         if not (np.isfinite(min_height) and min_height >= 0):
@@ -104,7 +104,7 @@ def density_from_image(
         height = height_above_table(depth, calibration)
         # nearest: a blend of an object's top and the table behind it is neither
         high = cv2.warpPerspective(
-            height, warp, (n, n), flags=cv2.INTER_NEAREST, borderValue=float("nan")
+            height, warp, (cols, rows), flags=cv2.INTER_NEAREST, borderValue=float("nan")
         )
         with np.errstate(invalid="ignore"):
             mask[~(high >= min_height)] = 0

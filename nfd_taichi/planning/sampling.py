@@ -25,12 +25,13 @@ def downhill_at(task: Task, xy: torch.Tensor) -> torch.Tensor:
     d = task.plan_distance.to(xy.dtype)
     if task.obstacle_mask is not None:
         d = d.masked_fill(task.obstacle_mask, math.inf)
-    ij = grid.world_to_pixel(xy).floor().long().clamp(0, grid.n - 1)
-    i, j = ij[:, 0], ij[:, 1]
+    h, w = grid.shape
+    ij = grid.world_to_pixel(xy).floor().long()
+    i, j = ij[:, 0].clamp(0, h - 1), ij[:, 1].clamp(0, w - 1)
     steps = torch.tensor(STEPS, dtype=torch.long)  # [16, 2]
     ni, nj = i[:, None] + steps[:, 0], j[:, None] + steps[:, 1]
-    inside = (ni >= 0) & (ni < grid.n) & (nj >= 0) & (nj < grid.n)
-    dn = d[ni.clamp(0, grid.n - 1), nj.clamp(0, grid.n - 1)].masked_fill(~inside, math.inf)
+    inside = (ni >= 0) & (ni < h) & (nj >= 0) & (nj < w)
+    dn = d[ni.clamp(0, h - 1), nj.clamp(0, w - 1)].masked_fill(~inside, math.inf)
     length = steps.to(xy.dtype).norm(dim=-1)
     drop = (d[i, j][:, None] - dn) / length  # [N, 16]
     best = drop.argmax(-1)

@@ -15,6 +15,7 @@ import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
 TABLE_HALF_EXTENTS = (1.0, 1.0, 0.05)
+TABLE_MARGIN = 0.8  # least table beyond each workspace side (m): the 2 m table round 0.4 m
 PUSHER_HEIGHT = 0.04  # tall enough that a pile never climbs over the blade
 PUSHER_CLEARANCE = 0.001  # blade bottom above the table
 PUSHER_MASS = 1.0
@@ -52,10 +53,24 @@ def configure_world(client: BulletClient, time_step: float, solver_iterations: i
     client.setGravity(0, 0, -9.81)
 
 
-def add_table(client: BulletClient, friction: float) -> int:
+def table_half_extents(sides: tuple[float, float]) -> tuple[float, float, float]:
+    """The table's half extents for a workspace of ``sides`` (m): the 2 m square table, or
+    larger where the workspace reaches within ``TABLE_MARGIN`` of its edge (objects pushed
+    past a workspace side must still lie on the table)."""
     hx, hy, hz = TABLE_HALF_EXTENTS
+    return (max(hx, sides[0] / 2 + TABLE_MARGIN), max(hy, sides[1] / 2 + TABLE_MARGIN), hz)
+
+
+def add_table(
+    client: BulletClient,
+    friction: float,
+    center: tuple[float, float] = (0.5, 0.0),
+    sides: tuple[float, float] = (0.4, 0.4),
+) -> int:
+    """The table under a workspace of ``sides`` (m) centred at ``center``, its top at z = 0."""
+    hx, hy, hz = table_half_extents(sides)
     col = client.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, hz])
-    table = client.createMultiBody(0, col, -1, basePosition=[0.5, 0.0, -hz])
+    table = client.createMultiBody(0, col, -1, basePosition=[center[0], center[1], -hz])
     client.changeDynamics(table, -1, lateralFriction=friction)
     client.changeVisualShape(table, -1, rgbaColor=list(TABLE_RGBA))
     return table

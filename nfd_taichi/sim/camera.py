@@ -30,10 +30,10 @@ def orthographic_projection(left: float, right: float, bottom: float, top: float
 
 
 class TopDownCamera:
-    """Renders grid pixels at ``supersample`` × the grid resolution and pools to ``[n, n]``.
+    """Renders grid pixels at ``supersample`` × the grid resolution and pools to ``[H, W]``.
 
     Only the grid-aligned window around the given object centres is rendered (the rest is
-    empty by construction), which is several times cheaper than the whole square."""
+    empty by construction), which is several times cheaper than the whole workspace."""
 
     def __init__(self, grid: Grid, supersample: int = 4) -> None:
         if int(supersample) != supersample or supersample < 1:
@@ -50,14 +50,15 @@ class TopDownCamera:
 
     def window(self, centers_xy: np.ndarray | None, radius: float) -> tuple[int, int, int, int]:
         """Grid pixel window ``(i0, i1, j0, j1)`` covering every object of that ``radius``."""
-        n = self.grid.n
+        h, w = self.grid.shape
         if centers_xy is None:
-            return 0, n, 0, n
+            return 0, h, 0, w
         xy = np.asarray(centers_xy, dtype=np.float64).reshape(-1, 2)
         if len(xy) == 0 or not np.isfinite(xy).all():
-            return 0, n, 0, n
+            return 0, h, 0, w
         r = radius / self.grid.resolution + 1.0
         ij = self.grid.world_to_pixel(xy)
+        n = np.array([h, w])
         lo = np.clip(np.floor(ij.min(axis=0) - r), 0, n).astype(int)
         hi = np.clip(np.ceil(ij.max(axis=0) + r), 0, n).astype(int)
         return int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])
@@ -67,7 +68,7 @@ class TopDownCamera:
     ) -> np.ndarray:
         """Body id seen at each fine pixel of a grid window, ``[rows·ss, cols·ss]``."""
         g, ss = self.grid, self.supersample
-        i0, i1, j0, j1 = window or (0, g.n, 0, g.n)
+        i0, i1, j0, j1 = window or (0, g.shape[0], 0, g.shape[1])
         res, (cx, cy) = g.resolution, g.center
         x0, x1 = g.x_min + i0 * res - cx, g.x_min + i1 * res - cx
         y0, y1 = g.y_min + j0 * res - cy, g.y_min + j1 * res - cy
@@ -91,7 +92,7 @@ class TopDownCamera:
         centers_xy: np.ndarray | None = None,
         radius: float = 0.0,
     ) -> np.ndarray:
-        """Covered fraction of each grid pixel by the given bodies, float32 ``[n, n]``.
+        """Covered fraction of each grid pixel by the given bodies, float32 ``[H, W]``.
 
         With ``centers_xy`` (the bodies' centres) and ``radius`` (their largest half
         extent), only the window around them is rendered."""

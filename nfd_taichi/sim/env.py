@@ -142,7 +142,7 @@ class PileEnv:
         self.obstacles = [dict(o) for o in options.get("obstacles", cfg.obstacles)]
         c = self.client
         scene.configure_world(c, cfg.time_step, cfg.solver_iterations)
-        table = scene.add_table(c, cfg.friction)
+        table = scene.add_table(c, cfg.friction, self.grid.center, self.grid.sides)
         states = options.get("object_states")
         if states is not None:
             states = np.asarray(states, dtype=np.float64)

@@ -41,6 +41,7 @@ LIGHTINGS = {
     },
 }
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0])  # camera y up, z back -> y down, z forward
+EYE_WORKSPACE = 0.4  # workspace side (m) that CameraConfig.eye is set for
 TOP_FRACTION = 0.8  # with depth, object pixels lie at least this share of the tops' height up
 
 
@@ -59,11 +60,13 @@ def object_perception(top_height: float, depth: bool = True) -> dict:
 class CameraConfig:
     """Image size, vertical field of view (degrees), the stand's pose relative to the grid
     centre on the table (metres: ``eye`` above and beyond the far side, looking at the
-    centre), depth range, and the faults: ``pose_error`` (metres, degrees) moves the camera
-    off the pose it was calibrated at, by that distance in a random direction and that
-    angle about a random axis; ``rgb_noise`` (0-255 units) and ``depth_noise`` (m) are the
-    standard deviations of Gaussian pixel noise; ``blur`` the Gaussian blur's sigma (pixels);
-    ``lighting`` a ``LIGHTINGS`` name. ``seed`` draws the pose error and the noise."""
+    centre; set for the 0.4 m workspace and scaled by the longer side of a larger one, so
+    the workspace fills the image alike), depth range, and the faults: ``pose_error``
+    (metres, degrees) moves the camera off the pose it was calibrated at, by that distance
+    in a random direction and that angle about a random axis; ``rgb_noise`` (0-255 units)
+    and ``depth_noise`` (m) are the standard deviations of Gaussian pixel noise; ``blur`` the
+    Gaussian blur's sigma (pixels); ``lighting`` a ``LIGHTINGS`` name. ``seed`` draws the
+    pose error and the noise."""
 
     width: int = 640
     height: int = 480
@@ -111,7 +114,10 @@ class RGBDCamera:
         self.config = config or CameraConfig()
         cfg = self.config
         cx, cy = self.grid.center
-        self.eye = np.array([cx + cfg.eye[0], cy + cfg.eye[1], cfg.eye[2]])
+        # the stand of the 0.4 m workspace moved out with a larger one: the same view angles
+        scale = max(1.0, max(self.grid.sides) / EYE_WORKSPACE)
+        ex, ey, ez = (scale * v for v in cfg.eye)
+        self.eye = np.array([cx + ex, cy + ey, ez])
         self.target = np.array([cx, cy, 0.0])
         self.up = np.array([0.0, 0.0, 1.0])  # no roll: image up = away from the camera
         self.view = _look_at(self.eye, self.target, self.up)
