@@ -8,17 +8,22 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from ..planning import PlannerConfig, Task, Weights, plan_push
+from ..grid import Grid
+from ..planning import PlannerConfig, Task, Weights, model_on_grid, plan_push
 from ..scene import sample_scene
 from ..sim.env import EnvConfig, PileEnv
 
 
-def env_for_model(model, **config) -> PileEnv:
-    """A ``PileEnv`` on the model's grid with the pusher the model renders (so plans execute
-    with the blade they were planned for); ``config`` sets the other ``EnvConfig`` fields."""
+def env_for_model(model, grid: Grid | None = None, **config) -> PileEnv:
+    """A ``PileEnv`` on ``grid`` (None: the model's) with the pusher the model renders (so
+    plans execute with the blade they were planned for); ``config`` sets the other
+    ``EnvConfig`` fields. A grid the model cannot run on (``model_on_grid``: another
+    resolution) raises ``ValueError`` before any env is built."""
+    grid = model.grid if grid is None else grid
+    model_on_grid(model, grid)
     return PileEnv(
         EnvConfig(
-            grid=model.grid,
+            grid=grid,
             pusher_length=model.pusher_length,
             pusher_thickness=model.pusher_thickness,
             **config,
@@ -39,7 +44,8 @@ def run_episode(
     weights: Weights | None = None,
     min_goal_distance: float = 0.0,
 ) -> dict:
-    """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute).
+    """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute), on the
+    env's grid (the model runs on it, ``model_on_grid``).
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
     executed and reached waypoints, the metrics after the push, and the final object poses.
@@ -48,6 +54,7 @@ def run_episode(
     ``min_goal_distance`` places the pile that far from the goals (``sample_scene``).
     A physics blow-up (NaN object poses) raises ``ValueError``.
     """
+    model = model_on_grid(model, env.grid)  # fields, tasks and rollouts on the env's grid
     scene = sample_scene(
         kind, np.random.default_rng(seed), env.grid, obstacle, goals, min_goal_distance
     )

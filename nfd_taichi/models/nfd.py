@@ -21,6 +21,7 @@ inputs whose sides are not a multiple of it are padded and cropped back.
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -254,6 +255,33 @@ class NFDModel(nn.Module):
             radius += stem * 2**k + convs_up * stem * 2**k  # upsampling, then convolutions
         return radius
 
+    def on_grid(self, grid: Grid) -> NFDModel:
+        """This model on another workspace ``grid`` of its resolution: the same weights
+        (shared, not copied), rendering and rolling out on ``grid``. The net is fully
+        convolutional, so a model trained on one table runs zero-shot on a larger one;
+        ``ValueError`` for another pixel size (the net learnt motions in pixels) or a side
+        that is not a multiple of ``alignment`` (rollout windows tile the field in steps of
+        it)."""
+        if grid == self.grid:
+            return self
+        if not grid.same_resolution(self.grid):
+            raise ValueError(
+                f"the model was trained on {self.grid.resolution * 1000:g} mm pixels, the grid "
+                f"{grid} has {grid.resolution * 1000:g} mm ones: run it on a grid of its "
+                f"resolution (Grid.rect(size_x, size_y, {self.grid.resolution:g}))"
+            )
+        h, w = grid.shape
+        a = self.alignment
+        if h % a or w % a:
+            raise ValueError(
+                f"the model runs on fields whose sides are multiples of its alignment {a} "
+                f"pixels ({self.levels} pooling levels after a stem of {self.config.stem}), "
+                f"got {h}×{w} ({grid.size_x:g} × {grid.size_y:g} m)"
+            )
+        other = copy.copy(self)  # shares the parameters and submodules
+        other.grid = grid
+        return other
+
     # -- poses -> fields -----------------------------------------------------------------
     def render(self, poses: torch.Tensor) -> torch.Tensor:
         """The pusher rendered at ``poses [..., 3]`` on this model's grid, ``[..., H, W]``."""
@@ -331,10 +359,11 @@ class NFDModel(nn.Module):
 
     def crop_windows(self, poses: torch.Tensor, crop: int) -> torch.Tensor:
         """Window origins ``[B, T, 2]`` (pixel ``(i, j)``, long) of a cropped rollout."""
-        a, n = self.alignment, self.grid.n
+        a, (h, w) = self.alignment, self.grid.shape
         centre = self.grid.world_to_pixel((poses[:, :-1, :2] + poses[:, 1:, :2]).detach() / 2)
         origin = torch.round((centre - crop / 2) / a) * a
-        return origin.clamp(0, (n - crop) // a * a).long()
+        last = origin.new_tensor([(h - crop) // a * a, (w - crop) // a * a])
+        return torch.minimum(origin.clamp(min=0), last).long()
 
     def rollout_windows(
         self, s0: torch.Tensor, poses: torch.Tensor, crop: int, crop_margin: int = 0
@@ -345,18 +374,18 @@ class NFDModel(nn.Module):
         self._check_state(s0, "s0")
         self._check_crop(crop, crop_margin)
         crop, margin = int(crop), int(crop_margin)
-        b, (h, w), n = s0.shape[0], self.grid.shape, self.grid.n
+        b, (h, w) = s0.shape[0], self.grid.shape
         if crop > min(h, w):
             raise ValueError(f"crop {crop} is larger than the field {h}×{w}")
         origin = self.crop_windows(poses, crop)  # [B, T, 2]
         span = torch.arange(crop, device=s0.device)
 
-        def inner(o):  # the part of the window written back: margin off the inner sides
+        def inner(o, n):  # the part of the window written back: margin off the inner sides
             lo = torch.where(o > 0, margin, 0)[..., None]
             hi = torch.where(o + crop < n, crop - margin, crop)[..., None]
             return (span >= lo) & (span < hi)
 
-        keep = inner(origin[..., 0])[..., :, None] & inner(origin[..., 1])[..., None, :]
+        keep = inner(origin[..., 0], h)[..., :, None] & inner(origin[..., 1], w)[..., None, :]
         keep = keep.flatten(2).to(s0.dtype).unbind(1)
         # the blade before and after each step rendered straight into that step's window:
         # the pose moved by the window's offset, on a crop-sized grid at the field's corner

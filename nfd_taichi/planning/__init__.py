@@ -7,7 +7,7 @@ here runs pybullet or parses a command line.
 """
 
 from .config import PLANNERS, PlannerConfig, config_for_model
-from .search import Plan, plan_push, predicted_cost
+from .search import Plan, model_on_grid, plan_push, predicted_cost
 from .task import Task, Weights
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "Task",
     "Weights",
     "config_for_model",
+    "model_on_grid",
     "plan_push",
     "predicted_cost",
 ]

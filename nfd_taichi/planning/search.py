@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..fields import costs
+from ..grid import Grid
 from .config import PlannerConfig, curve_basis, model_spacing, planning_margin
 from .sampling import FEASIBLE_OVERLAP, initial_controls, project
 from .task import Task
@@ -57,6 +58,20 @@ class _Scene:
     movable: torch.Tensor  # [H, W]: mass still outside the goals
     drift: torch.Tensor | None  # [1, T, H, W] for whole-field rollouts with drift correction
     lost_price: float  # Task.lost_mass_price(s0)
+
+
+def model_on_grid(model, grid: Grid):
+    """``model`` rendering and rolling out on ``grid``: itself on its own grid, else its
+    ``on_grid(grid)`` (a fully convolutional model on another workspace of its resolution);
+    ``ValueError`` for a model that runs on its training grid only, or a grid it cannot run
+    on (another resolution, sides that do not fit the net)."""
+    if model.grid == grid:
+        return model
+    if not hasattr(model, "on_grid"):
+        raise ValueError(
+            f"{type(model).__name__} runs on its training grid {model.grid} only, not on {grid}"
+        )
+    return model.on_grid(grid)
 
 
 def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
@@ -218,6 +233,7 @@ def predicted_cost(model, field_, waypoints: torch.Tensor, task: Task, cfg: Plan
     """The plan cost the planner assigns to ``waypoints [T+1, 3]`` from the observed field
     ``[H, W]``: the same rollout (cropped or drift-corrected as ``cfg`` says) and objective."""
     poses = torch.as_tensor(waypoints, dtype=torch.float32)[None]
+    model = model_on_grid(model, task.grid)
     scene = _scene(model, field_, task, cfg, poses.shape[1] - 1)
     with torch.no_grad():
         cost, _ = _evaluate(model, scene, poses.to(scene.s0.device), cfg)
@@ -225,12 +241,14 @@ def predicted_cost(model, field_, waypoints: torch.Tensor, task: Task, cfg: Plan
 
 
 def plan_push(model, field_, task: Task, cfg: PlannerConfig, seed: int | None = None) -> Plan:
-    """Plan one push for the observed field ``[H, W]``; deterministic for ``(cfg.seed, seed)``.
+    """Plan one push for the observed field ``[H, W]`` on the task's grid (the model runs on
+    it: ``model_on_grid``); deterministic for ``(cfg.seed, seed)``.
 
     With ``cfg.short_points`` a group of short pushes is searched too and the better push of
     the two groups (by the same selection key) is returned. The search runs on the model's
     device; the plan comes back on the CPU."""
     t0 = time.perf_counter()
+    model = model_on_grid(model, task.grid)  # the task's workspace, which may be the model's
     scene = _scene(model, field_, task, cfg, cfg.num_points - 1)
     g = torch.Generator().manual_seed(
         int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
