@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from ..atomic_io import atomic_write_json
-from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model
+from ..grid import Grid
+from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model, model_on_grid
 from ..reports import git_commit
-from ..scene import FAR_FRACTION
+from ..scene import FAR_FRACTION, far_distance
 from ..sim.env import EnvConfig
 from . import seeds
 from .episode import env_for_model, run_episode
@@ -30,6 +32,9 @@ from .store import append_record, read_records
 SCENE_OPTIONS = (
     "objects", "num_objects", "object_size", "pusher_length", "mass", "friction", "observation"
 )  # fmt: skip
+# and the workspace: [size_x, size_y] metres at the model's resolution and centre (absent:
+# the model's own grid), a scene option that is not an EnvConfig field
+WORKSPACE = "workspace"
 # zero-shot scenes of the paper's Table 5 and beyond it: name -> EnvConfig overrides
 PRESETS = {
     "generalization": {
@@ -47,11 +52,17 @@ PRESETS = {
         "25 cubes": {"num_objects": 25},
         "100 cubes": {"num_objects": 100},
     },
+    # the fully convolutional model zero-shot on other tables at its resolution
+    "workspaces": {
+        "0.4 m square (training)": {},
+        "0.6 m square": {WORKSPACE: [0.6, 0.6]},
+        "0.5 x 1.0 m": {WORKSPACE: [0.5, 1.0]},
+    },
 }
 
 # setting -> (task, with an obstacle, least pile-goal distance as a fraction of the
-# workspace side); split/spread run the ``other_planners``. "far": long transport, pile and
-# goal in opposite corners or halves of the workspace.
+# workspace's shorter side); split/spread run the ``other_planners``. "far": long transport,
+# pile and goal in opposite corners or halves of the workspace.
 SETTINGS = {
     "gather": ("gather", False, 0.0),
     "gather+obstacle": ("gather", True, 0.0),
@@ -97,10 +108,15 @@ class RolloutConfig:
         if unknown:
             raise ValueError(f"unknown planner options {unknown}: choose from {sorted(names)}")
         PlannerConfig(**self.planner)  # the options themselves are valid
-        unknown = sorted(set(self.scene) - set(SCENE_OPTIONS))
+        unknown = sorted(set(self.scene) - {*SCENE_OPTIONS, WORKSPACE})
         if unknown:
-            raise ValueError(f"unknown scene options {unknown}: choose from {list(SCENE_OPTIONS)}")
-        EnvConfig(**self.scene)  # the scene itself is valid
+            choices = [*SCENE_OPTIONS, WORKSPACE]
+            raise ValueError(f"unknown scene options {unknown}: choose from {choices}")
+        scene = dict(self.scene)
+        if WORKSPACE in scene:  # a JSON-ready [x, y] pair, as records store it
+            scene[WORKSPACE] = list(check_workspace(scene[WORKSPACE]))
+            object.__setattr__(self, "scene", scene)
+        EnvConfig(**env_options(scene))  # the scene itself is valid
 
     def planners_for(self, setting: str) -> tuple[str, ...]:
         return self.planners if SETTINGS[setting][0] == "gather" else self.other_planners
@@ -137,13 +153,57 @@ def parse_weights(items: list[str]) -> Weights:
     return out
 
 
+def check_workspace(value) -> tuple[float, float]:
+    """A workspace scene option as ``(size_x, size_y)`` metres; ``ValueError`` unless two
+    positive finite numbers."""
+    try:
+        sx, sy = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"workspace must be [size_x, size_y] in metres, got {value!r}") from None
+    if not all(v > 0 and math.isfinite(v) for v in (sx, sy)):
+        raise ValueError(f"workspace sides must be positive finite metres, got {value!r}")
+    return sx, sy
+
+
+def env_options(scene: dict) -> dict:
+    """The ``EnvConfig`` fields of a scene (all but its workspace)."""
+    return {k: v for k, v in scene.items() if k != WORKSPACE}
+
+
+def workspace_grid(model, scene: dict):
+    """The grid of ``scene``: the model's, or its workspace at the model's resolution and
+    centre (``ValueError`` if a side is not a whole number of pixels or the model cannot run
+    on it, ``model_on_grid``)."""
+    if WORKSPACE not in scene:
+        return model.grid
+    g = model.grid
+    grid = Grid.rect(*check_workspace(scene[WORKSPACE]), g.resolution, g.center)
+    model_on_grid(model, grid)
+    return grid
+
+
+def for_model(config: RolloutConfig, model) -> RolloutConfig:
+    """``config`` checked against ``model``: its workspace must fit the model's pixels, and a
+    workspace that is the model's own grid is dropped, so those trials keep the keys of the
+    trials run without one."""
+    grid = workspace_grid(model, config.scene)
+    if WORKSPACE in config.scene and grid == model.grid:
+        return replace(config, scene=env_options(config.scene))
+    return config
+
+
 def scene_label(scene: dict) -> str:
-    """The scene options that differ from ``EnvConfig``'s defaults, ``name=value,...`` ('' if none)."""
+    """The scene options that differ from ``EnvConfig``'s defaults, ``name=value,...`` ('' if
+    none); a workspace whenever given, as ``workspace=XxY`` metres."""
     base = EnvConfig()
-    changed = {k: v for k, v in sorted(scene.items()) if getattr(base, k) != v}
-    return ",".join(
-        f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in changed.items()
-    )
+    changed = {k: v for k, v in sorted(scene.items()) if k == WORKSPACE or getattr(base, k) != v}
+
+    def text(k: str, v) -> str:
+        if k == WORKSPACE:
+            return f"{k}={'x'.join(f'{float(s):g}' for s in v)}"
+        return f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+
+    return ",".join(text(k, v) for k, v in changed.items())
 
 
 def run_key(
@@ -192,14 +252,16 @@ def scene_model(model, scene: dict):
     if "pusher_length" in scene:  # a longer blade is a different input, not a different model
         model = copy.copy(model)
         model.pusher_length = float(scene["pusher_length"])
-    return model, {k: v for k, v in scene.items() if k != "pusher_length"}
+    return model, {k: v for k, v in env_options(scene).items() if k != "pusher_length"}
 
 
 def scene_model_and_env(model, scene: dict):
-    """The env of ``scene`` (``EnvConfig`` overrides) on the model's grid, and the model
-    rendering the blade that env pushes with (``scene_model``)."""
+    """The env of ``scene`` (``EnvConfig`` overrides) on its workspace (``workspace_grid``),
+    and the model rendering the blade that env pushes with (``scene_model``) on that grid."""
+    grid = workspace_grid(model, scene)
     model, rest = scene_model(model, scene)
-    return model, env_for_model(model, **rest)
+    model = model_on_grid(model, grid)
+    return model, env_for_model(model, grid=grid, **rest)
 
 
 @dataclass(frozen=True)
@@ -235,7 +297,7 @@ def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -
     seed = seeds.scene_seed(config.split, t.trial)
     rec = run_episode(
         env, model, kind, t.cfg, seed, config.pushes, obstacle, weights=config.weights,
-        min_goal_distance=far * env.grid.size,
+        min_goal_distance=far_distance(env.grid, far),
     )  # fmt: skip
     rec.update(
         key=t.key,
@@ -276,6 +338,7 @@ def run_rollouts(
     env); ``progress`` shows a bar over the missing trials."""
     from tqdm import tqdm
 
+    config = for_model(config, model)  # before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # one entry a scene, so the runs of a preset sharing OUT each keep their settings
