@@ -148,3 +148,54 @@ def test_geodesic_distance_is_near_euclidean_in_the_open_and_longer_behind_a_wal
     assert float(exact[i, j]) < 0.18 < 0.22 < float(around[i, j])
     with pytest.raises(ValueError, match="empty"):
         geodesic_distance_field(torch.zeros_like(goal), wall, GRID)
+
+
+# ---- rectangular grids --------------------------------------------------------------------
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    density=st.sampled_from([1e-3, 0.01, 0.1, 0.5]),
+    shape=st.sampled_from([(2, 9), (9, 2), (20, 48), (48, 20), (80, 160), (160, 80)]),
+)
+def test_rectangle_distance_matches_scipy_exactly(seed, density, shape):
+    h, w = shape
+    grid = Grid.rect(h * 0.00625, w * 0.00625, 0.00625)
+    assert grid.shape == (h, w)
+    rng = np.random.default_rng(seed)
+    masks = rng.random((3, h, w)) < density
+    masks[:, rng.integers(h), rng.integers(w)] = True  # no empty mask
+    d = distance_field(torch.from_numpy(masks), grid, dtype=torch.float64)
+    assert d.shape == (3, h, w)
+    np.testing.assert_allclose(d.numpy(), scipy_edt(masks, grid.resolution), rtol=1e-14, atol=1e-15)
+
+
+def test_rectangle_distance_reaches_along_the_long_side():
+    # one region pixel in the first column: the far column is W - 1 pixels away along y
+    grid = Grid(size=(0.5, 1.0), n=(80, 160))
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[40, 0] = True
+    d = distance_field(mask, grid, torch.float64)
+    assert float(d[40, 159]) == pytest.approx(159 * grid.resolution)
+    assert float(d[0, 0]) == pytest.approx(40 * grid.resolution)
+    labels = voronoi_labels(torch.stack([mask, torch.flip(mask, [1])]), grid)
+    # each half of the long side belongs to the region at its end
+    assert labels.shape == (80, 160)
+    assert bool((labels[:, :80] == 0).all()) and bool((labels[:, 80:] == 1).all())
+
+
+@pytest.mark.parametrize("shape", [(12, 30), (30, 12)])
+def test_rectangle_geodesic_distance_matches_dijkstra(shape):
+    from nfd_taichi.fields.distance import geodesic_distance_dijkstra, geodesic_distance_field
+
+    grid = Grid.rect(shape[0] * 0.01, shape[1] * 0.01, 0.01)
+    rng = np.random.default_rng(sum(shape))
+    region = np.zeros(grid.shape, bool)
+    region[rng.integers(shape[0]), rng.integers(shape[1])] = True
+    blocked = (rng.random(grid.shape) < 0.2) & ~region
+    ref = geodesic_distance_dijkstra(region, blocked)
+    got = geodesic_distance_field(torch.from_numpy(region), torch.from_numpy(blocked), grid)
+    assert got.shape == shape
+    reached = np.isfinite(ref)
+    np.testing.assert_allclose(got.numpy()[reached] / grid.resolution, ref[reached], rtol=1e-12)

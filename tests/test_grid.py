@@ -94,3 +94,111 @@ def test_pixel_centres_map_to_their_own_indices(grid):
         (float(X[k, grid.n - 1 - k]), float(Y[k, grid.n - 1 - k])), (0.1 * grid.resolution,) * 2
     )
     assert box.sum() == 1 and box[k, grid.n - 1 - k]
+
+
+# -- rectangles -------------------------------------------------------------------------------
+
+RECT = Grid(size=(0.5, 1.0), n=(80, 160), center=(0.5, 0.0))
+
+
+def test_rectangle_shape_resolution_and_extent():
+    assert RECT.shape == (80, 160) and not RECT.is_square
+    assert RECT.resolution == pytest.approx(0.00625)
+    assert (RECT.size_x, RECT.size_y) == RECT.sides == (0.5, 1.0)
+    assert RECT.extent == pytest.approx((0.25, 0.75, -0.5, 0.5))
+    X, Y = RECT.pixel_centers(torch.float64)
+    assert X.shape == Y.shape == (80, 160)
+    # rows run along x, columns along y, both one resolution apart
+    assert X[1, 0] - X[0, 0] == pytest.approx(RECT.resolution) and X[0, 1] == X[0, 0]
+    assert Y[0, 1] - Y[0, 0] == pytest.approx(RECT.resolution) and Y[1, 0] == Y[0, 0]
+    assert float(X[-1, 0]) == pytest.approx(0.75 - 0.003125)
+    assert float(Y[0, -1]) == pytest.approx(0.5 - 0.003125)
+    assert RECT.box_mask((0.5, 0.4), (0.01, 0.01)).shape == (80, 160)
+    RECT.check_field(torch.zeros(2, 80, 160))
+    with pytest.raises(ValueError, match="grid shape"):
+        RECT.check_field(torch.zeros(160, 80))  # the transpose is not this grid's field
+
+
+def test_rect_constructor_and_equal_forms():
+    assert Grid.rect(0.5, 1.0, 0.00625) == RECT
+    # a square built from pairs is the plain square: equal, same hash, same dict
+    sq = Grid(size=(0.4, 0.4), n=(64, 64))
+    assert sq == Grid() and hash(sq) == hash(Grid()) and sq.is_square
+    assert sq.to_dict() == Grid().to_dict() == {"size": 0.4, "n": 64, "center": [0.5, 0.0]}
+    assert Grid.rect(0.6, 0.6, 0.00625) == Grid(size=0.6, n=96)
+    assert Grid.rect(0.6, 0.6, 0.00625).shape == (96, 96)
+
+
+def test_rectangle_dicts_round_trip_and_old_square_dicts_load():
+    d = RECT.to_dict()
+    assert d == {"size": [0.5, 1.0], "n": [80, 160], "center": [0.5, 0.0]}
+    assert Grid.from_dict(d) == RECT
+    import json
+
+    assert Grid.from_dict(json.loads(json.dumps(d))) == RECT  # as records store it
+    old = {"size": 0.4, "n": 64, "center": [0.5, 0.0]}  # checkpoints, trial records, reports
+    assert Grid.from_dict(old) == Grid() and Grid.from_dict(old).to_dict() == old
+
+
+def test_rectangle_world_pixel_round_trip_and_contains():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([0.25, -0.5], [0.75, 0.5], (50, 2))
+    ij = RECT.world_to_pixel(xy)
+    assert ij[:, 0].max() <= 80 and ij[:, 1].max() <= 160 and ij[:, 1].max() > 80
+    np.testing.assert_allclose(RECT.pixel_to_world(ij), xy, atol=1e-12)
+    assert RECT.world_to_pixel(np.array([0.5, 0.0])) == pytest.approx([40.0, 80.0])
+    assert RECT.contains(xy).all()
+    # inside the long side but outside the training square, and outside the short side
+    assert bool(RECT.contains(np.array([0.5, 0.45])))
+    assert not bool(Grid().contains(np.array([0.5, 0.45])))
+    assert not bool(RECT.contains(np.array([0.8, 0.0])))
+    assert not bool(RECT.contains(np.array([0.5, 0.45]), margin=0.06))
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"size": (0.5, 1.0), "n": (80, 80)}, "pixels must be square"),
+        ({"size": 0.4, "n": (64, 32)}, "pixels must be square"),
+        ({"size": (0.5, 1.0, 2.0), "n": 64}, "pair"),
+        ({"size": (0.5, -1.0), "n": (80, 160)}, "size"),
+        ({"size": (0.5, 1.0), "n": (80, 1)}, "n must be"),
+    ],
+)
+def test_bad_rectangles_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Grid(**kwargs)
+
+
+def test_rect_rejects_sides_that_are_not_whole_pixels():
+    with pytest.raises(ValueError, match="size_y 1.001 m is not a whole number"):
+        Grid.rect(0.5, 1.001, 0.00625)
+    with pytest.raises(ValueError, match="resolution"):
+        Grid.rect(0.5, 1.0, 0.0)
+    with pytest.raises(ValueError, match="size_x"):
+        Grid.rect(-0.5, 1.0, 0.00625)
+
+
+RECTS = st.builds(
+    Grid.rect,
+    size_x=st.integers(2, 96).map(lambda k: k * 0.005),
+    size_y=st.integers(2, 96).map(lambda k: k * 0.005),
+    resolution=st.just(0.005),
+    center=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(grid=RECTS)
+def test_rectangle_pixel_centres_map_to_their_own_indices(grid):
+    h, w = grid.shape
+    assert (h, w) == (round(grid.size_x / 0.005), round(grid.size_y / 0.005))
+    X, Y = grid.pixel_centers(torch.float64)
+    ij = grid.world_to_pixel(torch.stack([X, Y], -1))
+    i, j = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    torch.testing.assert_close(ij, torch.stack([i, j], -1).double() + 0.5)
+    assert bool(grid.contains(torch.stack([X, Y], -1)).all())
+    corner = (float(X[h - 1, 0]), float(Y[h - 1, 0]))
+    box = grid.box_mask(corner, (0.1 * grid.resolution,) * 2)
+    assert box.sum() == 1 and box[h - 1, 0]
+    assert Grid.from_dict(grid.to_dict()) == grid

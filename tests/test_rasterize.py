@@ -225,3 +225,39 @@ def test_benchmark_medians_interleave_and_warm_up():
     )
     assert calls == ["a", "b"] * 4  # one untimed warm-up each, then alternating rounds
     assert set(medians) == {"a", "b"}
+
+
+# ---- rectangular grids --------------------------------------------------------------------
+
+# the training square's pixels are this rectangle's first 64 columns: same x rows, same y_min
+WIDE = Grid.rect(0.4, 0.8, GRID.resolution, center=(0.5, 0.2))
+
+
+def test_rectangle_rendering_equals_the_square_where_they_overlap():
+    assert WIDE.shape == (64, 128) and WIDE.y_min == pytest.approx(GRID.y_min)
+    poses = random_poses(3, (40,), spill=0.0)  # over the square, some across its y_max side
+    poses.requires_grad_(True)
+    square = render_pusher(poses, GRID)
+    wide = render_pusher(poses, WIDE)
+    assert wide.shape == (40, 64, 128)
+    torch.testing.assert_close(wide[..., :64], square, rtol=0, atol=1e-12)
+    # the rest of the rectangle is the blade beyond the square's side: the dense formula
+    torch.testing.assert_close(wide, render_pusher_dense(poses, WIDE), rtol=0, atol=1e-12)
+    weight = torch.rand(64, 128, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    (g_wide,) = torch.autograd.grad((wide * weight).sum(), poses)
+    (g_dense,) = torch.autograd.grad((render_pusher_dense(poses, WIDE) * weight).sum(), poses)
+    torch.testing.assert_close(g_wide, g_dense, rtol=1e-9, atol=1e-9)
+
+
+def test_rectangle_rendering_is_translation_consistent():
+    # a blade moved by whole pixels along each axis moves its image by as many pixels
+    tall = Grid.rect(0.8, 0.4, GRID.resolution, center=(0.6, 0.0))
+    pose = torch.tensor([0.45, -0.05, 0.7], dtype=torch.float64)
+    shift = torch.tensor([37 * GRID.resolution, 0.0, 0.0], dtype=torch.float64)
+    a = render_pusher(pose, tall)
+    b = render_pusher(pose + shift, tall)
+    assert a.shape == (128, 64) and a.sum() > 1
+    torch.testing.assert_close(b[37:], a[:-37], rtol=0, atol=1e-12)
+    side = torch.tensor([0.0, 11 * GRID.resolution, 0.0], dtype=torch.float64)
+    c = render_pusher(pose + side, tall)
+    torch.testing.assert_close(c[:, 11:], a[:, :-11], rtol=0, atol=1e-12)

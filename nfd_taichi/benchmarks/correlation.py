@@ -35,7 +35,7 @@ def synthetic_changes(n: int, grid: Grid, seed: int = 0) -> tuple[np.ndarray, np
     x1[:, 1] += 0.01 * np.sin(x0[:, 2])
     r = render_pusher(torch.from_numpy(np.stack([x0, x1], 1)), grid).numpy()
     ahead = x1[:, :2] + 0.02 * np.stack([np.cos(x0[:, 2]), np.sin(x0[:, 2])], 1)
-    centre = np.clip(grid.world_to_pixel(ahead).astype(int), 6, grid.n - 6)
+    centre = np.clip(grid.world_to_pixel(ahead).astype(int), 6, np.array(grid.shape) - 6)
     s = np.zeros_like(r[:, 0])
     for t, (i, j) in enumerate(centre):
         window = rng.normal(size=(12, 12)) * (rng.random((12, 12)) < 0.4)

@@ -53,7 +53,7 @@ def benchmark_poses(n: int, grid: Grid, seed: int = 0) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     u = torch.rand(n, 3, generator=gen)
     lo = torch.tensor([grid.x_min, grid.y_min, -math.pi])
-    span = torch.tensor([grid.size, grid.size, 2 * math.pi])
+    span = torch.tensor([grid.size_x, grid.size_y, 2 * math.pi])
     return lo + u * span
 
 
@@ -62,7 +62,7 @@ def benchmark_masks(n: int, grid: Grid, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     masks = rng.random((n, *grid.shape)) < 2e-3
     for k in range(n):
-        i, j = rng.integers(0, grid.n - 8, size=2)
+        i, j = rng.integers(0, np.array(grid.shape) - 8)
         hi, hj = rng.integers(1, 20, size=2)
         masks[k, i : i + hi, j : j + hj] = True
     return masks
@@ -102,7 +102,7 @@ def run(quick: bool = False) -> dict:
         "max_abs_diff": max_diff,
     }
     print(
-        f"render_pusher fwd+bwd, B={n_poses} at {grid.n}x{grid.n} (float32): "
+        f"render_pusher fwd+bwd, B={n_poses} at {grid.shape[0]}x{grid.shape[1]} (float32): "
         f"taichi {t_taichi * 1e3:.1f} ms, dense torch {t_dense * 1e3:.1f} ms, "
         f"ratio {t_dense / t_taichi:.1f}x (max |diff| {max_diff:.1e})",
         flush=True,
@@ -131,7 +131,7 @@ def run(quick: bool = False) -> dict:
         "max_abs_diff_m": max_diff,
     }
     print(
-        f"distance_field, {n_masks} masks at {grid.n}x{grid.n}: taichi {t_taichi * 1e3:.1f} ms, "
+        f"distance_field, {n_masks} masks at {grid.shape[0]}x{grid.shape[1]}: taichi {t_taichi * 1e3:.1f} ms, "
         f"scipy {t_scipy * 1e3:.1f} ms, ratio {t_scipy / t_taichi:.1f}x "
         f"(max |diff| {max_diff:.1e} m)",
         flush=True,
@@ -164,7 +164,7 @@ def geodesic_benchmark(grid: Grid, repeats: int) -> dict:
         3 * repeats,
     )
     print(
-        f"geodesic_distance_field at {grid.n}x{grid.n}: taichi {t['taichi'] * 1e3:.1f} ms, "
+        f"geodesic_distance_field at {grid.shape[0]}x{grid.shape[1]}: taichi {t['taichi'] * 1e3:.1f} ms, "
         f"scipy dijkstra (graph prebuilt) {t['scipy'] * 1e3:.1f} ms, ratio "
         f"{t['scipy'] / t['taichi']:.2f}x (max |diff| {max_diff:.1e} px)",
         flush=True,

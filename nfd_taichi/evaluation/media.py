@@ -14,6 +14,13 @@ from ..atomic_io import atomic_write
 from ..grid import Grid
 
 
+def panel_inches(grid: Grid, longer: float = 4.2) -> tuple[float, float]:
+    """Width and height (inches) of a panel showing ``grid`` with x across and y up: the
+    workspace's aspect, its longer side ``longer`` inches."""
+    sx, sy = grid.sides
+    return longer * sx / max(sx, sy), longer * sy / max(sx, sy)
+
+
 def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> None:
     """Initial and final field with the goal zones, obstacles and every executed push."""
     import matplotlib
@@ -23,7 +30,8 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
     from matplotlib.patches import Circle, Rectangle
 
     frames = record.get("frames")
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.6))
+    w, h = panel_inches(grid)
+    fig, axes = plt.subplots(1, 2, figsize=(2 * w + 0.6, h + 0.4))  # 9 × 4.6 for a square
     titles = ("start", f"after {len(record['pushes'])} pushes")
     for ax, title, idx in zip(axes, titles, (0, -1), strict=True):
         if frames:
@@ -80,7 +88,8 @@ def save_plan_figure(
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    fig, ax = plt.subplots(figsize=(4.8, 4.6))
+    w, h = panel_inches(grid)
+    fig, ax = plt.subplots(figsize=(w + 0.6, h + 0.4))  # 4.8 × 4.6 for a square
     ax.imshow(np.asarray(field).T, origin="lower", extent=grid.extent, cmap="Greys", vmin=0,
               vmax=1)  # fmt: skip
     for g in goals:
