@@ -4,6 +4,7 @@ convention (a ``ValueError`` is bad input: one line on stderr, exit status 2).""
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -45,6 +46,34 @@ def optional_int(text: str) -> int | None:
     if text.strip().lower() == "none":
         return None
     return positive_int(text)
+
+
+WORKSPACE_HELP = (
+    "workspace in metres at the model's resolution and centre: a square side (0.6) or x by y "
+    "(0.5x1.0); None: the model's own grid"
+)
+
+
+def workspace_sides(text: str) -> tuple[float, float]:
+    """``--workspace`` as ``(size_x, size_y)`` metres: ``SIDE`` or ``XxY``; ``ValueError`` (one
+    line, status 2) otherwise. Parsed in the command's body rather than by argparse, whose
+    errors print the usage too."""
+    parts = text.lower().replace("×", "x").split("x")
+    try:
+        sides = tuple(float(p) for p in parts)
+    except ValueError:
+        sides = ()
+    if len(sides) == 1:
+        sides = sides * 2
+    if len(sides) != 2 or not all(v > 0 and math.isfinite(v) for v in sides):
+        raise ValueError(
+            f"--workspace {text!r}: expected a side or XxY in positive metres, like 0.6 or 0.5x1.0"
+        )
+    return sides
+
+
+def add_workspace_argument(parser) -> None:
+    parser.add_argument("--workspace", metavar="SIDE|XxY", help=WORKSPACE_HELP)
 
 
 def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
@@ -238,10 +267,12 @@ __all__ = [
     "backend_from_args",
     "add_planner_arguments",
     "add_threads_argument",
+    "add_workspace_argument",
     "comma_list",
     "make_parser",
     "planner_options",
     "positive_int",
     "entry_point",
     "set_threads",
+    "workspace_sides",
 ]

@@ -18,7 +18,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, RolloutConfig
+from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, WORKSPACE, RolloutConfig
 from ..evaluation.seeds import SPLITS
 from ..models import MODELS
 from ..planning import PLANNERS, PlannerConfig
@@ -29,6 +29,7 @@ from .common import (
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
+    add_workspace_argument,
     backend_from_args,
     comma_list,
     entry_point,
@@ -37,6 +38,7 @@ from .common import (
     planning_model,
     positive_int,
     set_threads,
+    workspace_sides,
 )
 
 
@@ -92,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--observation", choices=OBSERVATIONS, default=e.observation,
                    help="the planner's field: the segmentation render, or the one perceived "
                    "in the RGB-D camera's image (costs and success stay true)")  # fmt: skip
+    add_workspace_argument(g)
     g.add_argument("--preset", choices=sorted(PRESETS),
                    help="run each scene of a preset instead: " + "; ".join(
                        f"{k}: {', '.join(v)}" for k, v in PRESETS.items()))  # fmt: skip
@@ -188,11 +191,13 @@ def _dispatch(args, command: str) -> int:
 
 
 def _rollout(args, command: str) -> int:
-    from ..evaluation.rollout import parse_weights, run_rollouts
+    from ..evaluation.rollout import for_model, parse_weights, run_rollouts
 
     base = EnvConfig()
     given = {k: getattr(args, k) for k in SCENE_OPTIONS if getattr(args, k) is not None}
     scene = {k: v for k, v in given.items() if v != getattr(base, k)}
+    if args.workspace is not None:
+        scene[WORKSPACE] = list(workspace_sides(args.workspace))
     scenes = list(PRESETS[args.preset].values()) if args.preset else [scene]
     if args.preset and scene:
         raise ValueError(f"--preset {args.preset} sets the scene; drop {sorted(scene)}")
@@ -221,6 +226,8 @@ def _rollout(args, command: str) -> int:
     set_threads(args.threads)
     model = planning_model(args.checkpoint, args.device)
     try:
+        # each workspace at the model's resolution, checked before any trial runs
+        configs = [for_model(config, model) for config in configs]
         for config in configs:
             run_rollouts(config, model, args.out, command,
                          on_trial=lambda r: tqdm.write(trial_line(r)), backend=backend,

@@ -3,6 +3,7 @@
     nfd-plan                                      # one gather episode, the shipped model
     nfd-plan --task split --planner curve --obstacles --episodes 3
     nfd-plan --observation camera                 # plan on the simulated camera's field
+    nfd-plan --workspace 0.5x1.0                  # the same model on a larger table
     nfd-plan --observation image --image photo.png --calibration calib.json --goal 0.6 0.1
 
 Prints per push the normalized cost, success and planning time; writes OUT/episode_K.png
@@ -33,6 +34,7 @@ from .common import (
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
+    add_workspace_argument,
     cpu_count,
     entry_point,
     make_parser,
@@ -40,6 +42,7 @@ from .common import (
     planning_model,
     positive_int,
     set_threads,
+    workspace_sides,
 )
 
 
@@ -81,6 +84,7 @@ def build_parser():
         help="goal zone centre in metres (repeat for split; None: random)",
     )
     p.add_argument("--goal-size", type=float, default=2 * GOAL_HALF_SIZE, help="goal zone side, m")
+    add_workspace_argument(p)
     p.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     p.add_argument("--out", default="plan_out", help="output folder")
     p.add_argument(
@@ -142,10 +146,12 @@ def _main(args, command: str) -> int:
     import numpy as np
 
     from ..atomic_io import atomic_write_json
-    from ..planning import Task, config_for_model
+    from ..evaluation.rollout import WORKSPACE, workspace_grid
+    from ..planning import Task, config_for_model, model_on_grid
     from ..scene import check_goal
 
     _check_observation_options(args)
+    sides = None if args.workspace is None else workspace_sides(args.workspace)
     set_threads(args.threads)
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
     model = planning_model(args.checkpoint, args.device)
@@ -154,6 +160,8 @@ def _main(args, command: str) -> int:
         if not args.pusher_length > 0:
             raise ValueError(f"--pusher-length must be positive, got {args.pusher_length}")
         model.pusher_length = float(args.pusher_length)  # render the new blade (paper §4.4)
+    # the workspace at the model's resolution; the model runs on it (a fully convolutional net)
+    model = model_on_grid(model, workspace_grid(model, {} if sides is None else {WORKSPACE: sides}))
     goals = None
     if args.goal:
         h = args.goal_size / 2
