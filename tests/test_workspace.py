@@ -107,6 +107,25 @@ def test_env_on_a_rectangle_resets_and_steps():
     assert table_half_extents((0.3, 0.3)) == (1.0, 1.0, 0.05)
 
 
+def test_camera_perceives_the_whole_rectangle():
+    from nfd_taichi.sim.env import EnvConfig, PileEnv
+
+    env = PileEnv(EnvConfig(grid=RECT, num_objects=3, observation="camera"))
+    try:
+        corners = env.rgbd.calibration().pixel_corners  # every corner inside the image
+        assert corners.min() >= 0 and corners[:, 0].max() < 640 and corners[:, 1].max() < 480
+        q = [0.0, 0.0, 0.0, 1.0]
+        xy = [(0.3, -0.45), (0.7, 0.45), (0.5, 0.0)]  # two far corners and the centre
+        obs, info = env.reset(options={"object_states": [[x, y, 0.005, *q] for x, y in xy]})
+    finally:
+        env.close()
+    assert obs.shape == info["true_field"].shape == (80, 160)
+    assert obs.sum() == pytest.approx(info["true_field"].sum(), rel=0.3)
+    for x, y in xy:
+        i, j = (int(v) for v in RECT.world_to_pixel(np.array([x, y])))
+        assert obs[i - 3 : i + 4, j - 3 : j + 4].sum() > 1.0  # a cube covers 2.6 pixels
+
+
 # ---- the model on another grid ------------------------------------------------------------
 
 
