@@ -65,7 +65,7 @@ class Grid:
             )
         if sx == sy and h == w:
             # a square keeps plain numbers (as given): equal to, and the same dict as,
-            # Grid(size, n), so stored grids and run keys do not change
+            # Grid(size, n), the form stored in checkpoints, records and run keys
             if isinstance(self.size, (list, tuple, np.ndarray)):
                 object.__setattr__(self, "size", sx)
             if isinstance(self.n, (list, tuple, np.ndarray)):
