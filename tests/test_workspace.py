@@ -290,3 +290,12 @@ def test_rollout_and_plan_on_a_larger_table(tmp_path, capsys):
     assert config["env"]["grid"] == ep["grid"]
     assert (out / "episode_0.png").stat().st_size > 1000
     capsys.readouterr()
+
+
+def test_training_on_a_rectangle_refuses_the_square_symmetries(tmp_path):
+    from nfd_taichi.models import NFDModel
+    from nfd_taichi.training.loop import TrainConfig, train_model
+
+    with pytest.raises(ValueError, match="8 symmetries of a square"):
+        train_model(NFDModel(RECT), None, None, TrainConfig(augment=True), tmp_path / "run")
+    assert not (tmp_path / "run").exists()

@@ -150,6 +150,11 @@ def train_model(
 
     torch.manual_seed(config.seed)
     grid = model.grid
+    if config.augment and not grid.is_square:  # a 90° turn maps a rectangle onto another
+        raise ValueError(
+            f"augment applies the 8 symmetries of a square; the {grid.shape[0]}×{grid.shape[1]} "
+            "grid is not one: train it without augment"
+        )
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history: list[dict] = []
     start_epoch, global_step, best_val = 0, 0, math.inf
