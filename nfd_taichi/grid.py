@@ -102,6 +102,12 @@ class Grid:
             counts.append(int(round(k)))
         return cls(size=(float(size_x), float(size_y)), n=tuple(counts), center=center)
 
+    def with_sides(self, size_x: float, size_y: float) -> Grid:
+        """A ``size_x × size_y`` metre workspace of this grid's resolution and centre (a
+        model's training grid gives the tables it runs on); ``ValueError`` unless each side
+        is a whole number of its pixels."""
+        return Grid.rect(size_x, size_y, self.resolution, self.center)
+
     @property
     def is_square(self) -> bool:
         return not isinstance(self.n, tuple)

@@ -121,6 +121,10 @@ def test_rectangle_shape_resolution_and_extent():
 
 def test_rect_constructor_and_equal_forms():
     assert Grid.rect(0.5, 1.0, 0.00625) == RECT
+    assert Grid().with_sides(0.5, 1.0) == RECT  # the training grid's pixels and centre
+    assert Grid().with_sides(0.4, 0.4) == Grid()
+    with pytest.raises(ValueError, match="whole number"):
+        Grid().with_sides(0.5, 0.51)
     # a square built from pairs is the plain square: equal, same hash, same dict
     sq = Grid(size=(0.4, 0.4), n=(64, 64))
     assert sq == Grid() and hash(sq) == hash(Grid()) and sq.is_square

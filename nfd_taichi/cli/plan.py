@@ -146,7 +146,6 @@ def _main(args, command: str) -> int:
     import numpy as np
 
     from ..atomic_io import atomic_write_json
-    from ..evaluation.rollout import WORKSPACE, workspace_grid
     from ..planning import Task, config_for_model, model_on_grid
     from ..scene import check_goal
 
@@ -160,8 +159,8 @@ def _main(args, command: str) -> int:
         if not args.pusher_length > 0:
             raise ValueError(f"--pusher-length must be positive, got {args.pusher_length}")
         model.pusher_length = float(args.pusher_length)  # render the new blade (paper §4.4)
-    # the workspace at the model's resolution; the model runs on it (a fully convolutional net)
-    model = model_on_grid(model, workspace_grid(model, {} if sides is None else {WORKSPACE: sides}))
+    if sides is not None:  # the table at the model's resolution: a fully convolutional net
+        model = model_on_grid(model, model.grid.with_sides(*sides))
     goals = None
     if args.goal:
         h = args.goal_size / 2

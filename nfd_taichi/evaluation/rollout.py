@@ -18,7 +18,6 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from ..atomic_io import atomic_write_json
-from ..grid import Grid
 from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model, model_on_grid
 from ..reports import git_commit
 from ..scene import FAR_FRACTION, far_distance
@@ -176,8 +175,7 @@ def workspace_grid(model, scene: dict):
     on it, ``model_on_grid``)."""
     if WORKSPACE not in scene:
         return model.grid
-    g = model.grid
-    grid = Grid.rect(*check_workspace(scene[WORKSPACE]), g.resolution, g.center)
+    grid = model.grid.with_sides(*check_workspace(scene[WORKSPACE]))
     model_on_grid(model, grid)
     return grid
 
