@@ -45,7 +45,7 @@ class DVFModel(nn.Module):
             raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
         h, w = self.grid.shape
         if h % 8 or w % 8:
-            raise ValueError(f"DVFModel needs grid sides that are multiples of 8, got {h}×{w}")
+            raise ValueError(f"DVFModel needs each grid side a multiple of 8 pixels, got {h}×{w}")
         self.action = action
         self.pusher_length = float(pusher_length)
         self.pusher_thickness = float(pusher_thickness)
