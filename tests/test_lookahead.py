@@ -172,3 +172,55 @@ def test_horizon_options_are_checked():
     with pytest.raises(ValueError, match="horizon_weight"):
         PlannerConfig(horizon_weight=-1.0)
     assert math.isclose(PlannerConfig().horizon_weight, 0.0) and PlannerConfig().horizon == 1
+
+
+def test_the_value_term_charges_each_unit_of_mass_the_pushes_it_still_needs():
+    """Hand-worked: one pixel of mass 0.5 at a planning distance d from the goal costs
+    value_weight × reach (pixels) × ⌈d / reach⌉ more; none inside the goal; spread has no
+    distance to count pushes by."""
+    goal = {"center": (0.6, 0.0), "half_size": (0.04, 0.04)}
+    base = Task("gather", GRID, [goal])
+    weights = Weights(value_weight=0.5, value_reach=0.1)
+    task = Task("gather", GRID, [goal], weights=weights)
+    reach = 0.1 / GRID.resolution  # 16 pixels
+    d = base._task_distance
+    for i, j in [(10, 32), (40, 32), (50, 32), (60, 60)]:
+        s = torch.zeros(GRID.shape, dtype=torch.float64)
+        s[i, j] = 0.5
+        extra = float(task.terminal_cost(s[None]) - base.terminal_cost(s[None]))
+        expected = 0.5 * 0.5 * reach * math.ceil(float(d[i, j]) / reach - 1e-9)
+        assert extra == pytest.approx(expected, rel=1e-9, abs=1e-12), (i, j)
+    far, near = (10, 32), (50, 32)
+    assert math.ceil(float(d[far]) / reach) >= 2 and float(d[near]) < reach  # both bands seen
+    with pytest.raises(ValueError, match="value_weight"):
+        Task("spread", GRID, [], weights=weights)
+    with pytest.raises(ValueError, match="value_weight"):
+        Weights(value_weight=-1.0)
+
+
+def test_horizon_and_value_reach_the_rollout_records(tmp_path):
+    """``evaluate.py rollout --horizon 2 --weight value_weight=1``: the options are in the
+    run key and the record, and the planned second push is stored with the first."""
+    import importlib.util
+
+    from nfd_taichi.evaluation.store import read_records
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "evaluate.py"
+    spec = importlib.util.spec_from_file_location("evaluate_script", script)
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+    out = tmp_path / "h2"
+    argv = ["rollout", "--split", "dev", "--trials", "1", "--pushes", "1", "--settings", "gather",
+            "--planners", "opt", "--samples", "8", "--refine", "4", "--iters", "1",
+            "--num-objects", "6", "--horizon", "2", "--weight", "value_weight=1",
+            "--out", str(out)]  # fmt: skip
+    assert evaluate.main(argv) == 0
+    (rec,) = read_records(out / "trials.jsonl")
+    assert "+h2" in rec["key"] and "+value_weight=1" in rec["key"]
+    assert rec["planner"]["horizon"] == 2 and rec["weights"]["value_weight"] == 1.0
+    (push,) = rec["pushes"]
+    assert len(push["later"]) <= 1 and all(np.isfinite(w).all() for w in push["later"])
+    bad = ["rollout", "--trials", "1", "--horizon", "0", "--out", str(tmp_path / "bad")]
+    with pytest.raises(SystemExit) as e:
+        evaluate.main(bad)
+    assert e.value.code == 2 and not (tmp_path / "bad").exists()

@@ -8,8 +8,9 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import fields, replace
 
-from ..planning import PLANNERS, PlannerConfig
+from ..planning import PLANNERS, PlannerConfig, Weights
 from ..reports import command_line
 
 
@@ -33,6 +34,13 @@ def non_negative_int(text: str) -> int:
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be non-negative, got {value}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
     return value
 
 
@@ -98,6 +106,8 @@ PLANNER_OPTIONS = (
     "edge_margin",
     "crop",
     "crop_margin",
+    "horizon",
+    "horizon_weight",
 )
 
 
@@ -147,6 +157,18 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.crop_margin,
         help="pixels of each window's inner sides not written back",
     )
+    g.add_argument(
+        "--horizon",
+        type=positive_int,
+        default=d.horizon,
+        help="pushes planned jointly, the first executed (1: the paper's one-push planner)",
+    )
+    g.add_argument(
+        "--horizon-weight",
+        type=non_negative_float,
+        default=d.horizon_weight,
+        help="weight of the task cost after each push before a sequence's last",
+    )
 
 
 def planner_options(args: argparse.Namespace) -> dict:
@@ -158,6 +180,31 @@ def planner_options(args: argparse.Namespace) -> dict:
         for name in PLANNER_OPTIONS
         if not (name in unset and getattr(args, name) is None)
     }
+
+
+def parse_weights(items: list[str]) -> Weights:
+    """``Weights`` with ``NAME=VALUE`` overrides of its number and on/off fields."""
+    kinds = {f.name: f.type for f in fields(Weights)}
+    out = Weights()
+    for item in items:
+        name, sep, value = item.partition("=")
+        kind = kinds.get(name.strip())
+        if not sep or kind not in ("float", "bool"):
+            choices = sorted(k for k, t in kinds.items() if t in ("float", "bool"))
+            raise ValueError(f"weight {item!r}: expected NAME=VALUE with NAME in {choices}")
+        try:
+            v = float(value) if kind == "float" else bool(int(value))
+        except ValueError as e:
+            raise ValueError(f"weight {item!r}: {value!r} is not a {kind}") from e
+        out = replace(out, **{name.strip(): v})
+    return out
+
+
+def add_weight_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--weight", action="append", default=[], metavar="NAME=VALUE",
+        help="override a planning cost weight (repeatable), e.g. alpha3=5 or value_weight=1",
+    )  # fmt: skip
 
 
 def add_threads_argument(parser: argparse.ArgumentParser, default: int | None) -> None:

@@ -29,11 +29,13 @@ from .common import (
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
+    add_weight_argument,
     add_workspace_argument,
     backend_from_args,
     comma_list,
     entry_point,
     make_parser,
+    parse_weights,
     planner_options,
     planning_model,
     positive_int,
@@ -99,8 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run each scene of a preset instead: " + "; ".join(
                        f"{k}: {', '.join(v)}" for k, v in PRESETS.items()))  # fmt: skip
     add_planner_arguments(r)
-    r.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a planning cost weight (repeatable), e.g. alpha3=5")  # fmt: skip
+    add_weight_argument(r)
     r.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     r.add_argument("--out", required=True, help="folder of trials.jsonl, config.json, report")
     add_threads_argument(r, 1)
@@ -191,7 +192,7 @@ def _dispatch(args, command: str) -> int:
 
 
 def _rollout(args, command: str) -> int:
-    from ..evaluation.rollout import for_model, parse_weights, run_rollouts
+    from ..evaluation.rollout import for_model, run_rollouts
 
     base = EnvConfig()
     given = {k: getattr(args, k) for k in SCENE_OPTIONS if getattr(args, k) is not None}

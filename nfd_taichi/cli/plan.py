@@ -34,10 +34,12 @@ from .common import (
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
+    add_weight_argument,
     add_workspace_argument,
     cpu_count,
     entry_point,
     make_parser,
+    parse_weights,
     planner_options,
     planning_model,
     positive_int,
@@ -124,6 +126,7 @@ def build_parser():
         help="warp the plane this high above the table (the objects' tops), m; needs "
         "intrinsics and table plane in the calibration",
     )
+    add_weight_argument(p)
     add_threads_argument(p, cpu_count())
     add_device_argument(p)
     return p
@@ -155,6 +158,7 @@ def _main(args, command: str) -> int:
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
     model = planning_model(args.checkpoint, args.device)
     cfg = config_for_model(model, planner=args.planner, **planner_options(args), seed=args.seed)
+    weights = parse_weights(args.weight)
     if args.pusher_length is not None:
         if not args.pusher_length > 0:
             raise ValueError(f"--pusher-length must be positive, got {args.pusher_length}")
@@ -167,9 +171,9 @@ def _main(args, command: str) -> int:
         goals = [
             check_goal({"center": tuple(c), "half_size": (h, h)}, model.grid) for c in args.goal
         ]
-        Task(args.task, model.grid, goals)  # the right number of zones for the task
+        Task(args.task, model.grid, goals, weights=weights)  # the zones fit the task
     if args.observation == "image":
-        return _plan_from_image(args, command, model, cfg, goals or [])
+        return _plan_from_image(args, command, model, cfg, goals or [], weights)
 
     from ..evaluation.episode import env_for_model, run_episode
     from ..evaluation.media import save_episode_figure, save_episode_gif
@@ -199,7 +203,7 @@ def _main(args, command: str) -> int:
                 )
             rec = run_episode(
                 env, model, args.task, plan_cfg, seed, args.pushes, args.obstacles,
-                keep_frames=True, goals=goals,
+                keep_frames=True, goals=goals, weights=weights,
             )  # fmt: skip
             print(f"episode {e} (seed {seed}, {args.task}, {args.planner}):", flush=True)
             for p in rec["pushes"]:
@@ -238,7 +242,7 @@ def _main(args, command: str) -> int:
     return 0
 
 
-def _plan_from_image(args, command: str, model, cfg, goals: list[dict]) -> int:
+def _plan_from_image(args, command: str, model, cfg, goals: list[dict], weights) -> int:
     """One push planned on the field of a photo, written for a robot controller."""
     import torch
 
@@ -261,7 +265,7 @@ def _plan_from_image(args, command: str, model, cfg, goals: list[dict]) -> int:
         min_height=args.min_height,
         plane_height=args.plane_height,
     )
-    task = Task(args.task, model.grid, goals)
+    task = Task(args.task, model.grid, goals, weights=weights)
     plan = plan_push(model, field, task, cfg, seed=args.seed)
     cost0 = float(task.eval_cost(torch.from_numpy(field).double()))
     doc = push_file(

@@ -99,6 +99,8 @@ def run_episode(
                 "initial_predicted_cost": plan.initial_cost,
                 "feasible": plan.feasible,
                 "waypoints": plan.waypoints.tolist(),
+                # the pushes planned to follow (a horizon of more than one push)
+                "later": [w.tolist() for w in plan.later],
                 "reached": np.asarray(info["reached"]).tolist(),
                 "blocked": bool(info["blocked"]),
                 "cost": cost,

@@ -134,24 +134,6 @@ def weight_changes(weights: Weights) -> dict[str, object]:
     }
 
 
-def parse_weights(items: list[str]) -> Weights:
-    """``Weights`` with ``NAME=VALUE`` overrides of its number and on/off fields."""
-    kinds = {f.name: f.type for f in fields(Weights)}
-    out = Weights()
-    for item in items:
-        name, sep, value = item.partition("=")
-        kind = kinds.get(name.strip())
-        if not sep or kind not in ("float", "bool"):
-            choices = sorted(k for k, t in kinds.items() if t in ("float", "bool"))
-            raise ValueError(f"weight {item!r}: expected NAME=VALUE with NAME in {choices}")
-        try:
-            v = float(value) if kind == "float" else bool(int(value))
-        except ValueError as e:
-            raise ValueError(f"weight {item!r}: {value!r} is not a {kind}") from e
-        out = replace(out, **{name.strip(): v})
-    return out
-
-
 def check_workspace(value) -> tuple[float, float]:
     """A workspace scene option as ``(size_x, size_y)`` metres; ``ValueError`` unless two
     positive finite numbers."""
@@ -220,6 +202,8 @@ def run_key(
     budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}p{cfg.num_points}"
     if cfg.crop is not None:
         budget += f"c{cfg.crop}m{cfg.crop_margin}"
+    if cfg.horizon > 1:
+        budget += f"+h{cfg.horizon}" + (f"w{cfg.horizon_weight:g}" if cfg.horizon_weight else "")
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
     return f"{split}/{setting}{where}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
@@ -239,6 +223,10 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
         label += f", edge {cfg.edge_margin:g} m"
     if cfg.crop is not None:
         label += f", crop {cfg.crop} px (margin {cfg.crop_margin})"
+    if cfg.horizon > 1:
+        label += f", horizon {cfg.horizon}"
+        if cfg.horizon_weight:
+            label += f" (intermediate costs × {cfg.horizon_weight:g})"
     for k, v in weight_changes(weights or Weights()).items():
         label += f", {k} {v}"
     return label

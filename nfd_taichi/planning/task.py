@@ -126,6 +126,10 @@ class Task:
         # of the inset goals
         self._task_distance = self.plan_distance
         self._seed_cache = None
+        if self.goals and self._task_distance is None:
+            self._task_distance = costs.goal_distance_pixels(
+                self.plan_goal_masks, self.grid, torch.float64
+            )[0]
         # pixels × pushes still needed per unit of mass (None: no value term)
         self._value_map = None
         if self.weights.value_weight > 0:
@@ -133,10 +137,6 @@ class Task:
                 raise ValueError(f"value_weight needs goal zones; task {self.kind!r} has none")
             reach = self.weights.value_reach / self.grid.resolution
             self._value_map = reach * torch.ceil(self._task_distance / reach - 1e-9).clamp(min=0)
-        if self.goals and self._task_distance is None:
-            self._task_distance = costs.goal_distance_pixels(
-                self.plan_goal_masks, self.grid, torch.float64
-            )[0]
 
     @classmethod
     def from_info(cls, kind: str, info: dict, grid: Grid, weights: Weights | None = None) -> Task:
