@@ -184,6 +184,7 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     rows = report["rows"]
     assert {(r["setting"], r["trials"]) for r in rows} == {("gather", 2), ("spread", 2)}
     assert all(len(r["mean_success_by_push"]) == 1 for r in rows)  # one push a trial
+    assert all(len(r["se_success_by_push"]) == 1 for r in rows)
     assert report["provenance"]["seeds"]["splits"][0]["scene_seeds"] == [1000, 1001]
     md = (out / "report.md").read_text()
     assert (
@@ -200,6 +201,8 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     argv_summary = ["summarize", str(out), "--report", str(stem), "--paired", str(out)]
     assert evaluate.main([*argv_summary, "--archive", str(archive)]) == 0
     assert json.loads(stem.with_suffix(".json").read_text())["rows"] == rows
+    assert "## Success after each push" in stem.with_suffix(".md").read_text()
+    assert (tmp_path / "summary_by_push.png").stat().st_size > 1000
     assert read_records(archive) == read_records(out / "trials.jsonl")  # the archive reads back
     again = tmp_path / "again"
     assert evaluate.main(["summarize", str(archive), "--report", str(again)]) == 0

@@ -60,6 +60,19 @@ def rollout_table(rows: list[dict]) -> str:
     return markdown_table(headers, body)
 
 
+def by_push_table(rows: list[dict]) -> str:
+    """Success after each push (mean ± standard error over trials) of every row."""
+    pushes = max(len(r["mean_success_by_push"]) for r in rows)
+    headers = ["split", "setting", "scene", "model", "planner", "budget", "trials"]
+    headers += [f"push {k + 1}" for k in range(pushes)]
+    body = []
+    for r in rows:
+        means, ses = r["mean_success_by_push"], r.get("se_success_by_push") or []
+        cells = [_pm(m, ses[k] if k < len(ses) else float("nan")) for k, m in enumerate(means)]
+        body.append([*_group_cells(r), *cells, *["–"] * (pushes - len(means))])
+    return markdown_table(headers, body)
+
+
 def paired_table(rows: list[dict]) -> str:
     """Paired success differences of ``summary.paired_comparison``."""
     headers = [

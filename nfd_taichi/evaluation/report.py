@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..atomic_io import atomic_write
 from ..reports import provenance, write_report
 from . import seeds
-from .render import rollout_table
+from .render import by_push_table, rollout_table
 from .summary import summarize
 
 
@@ -20,13 +21,50 @@ def seeds_of(records: list[dict]) -> dict:
 
 
 def write_rollout_report(stem: str | Path, records: list[dict], command: str) -> list[dict]:
-    """Summarize ``records`` into the report ``STEM.{md,json}``; returns the summary rows."""
+    """Summarize ``records`` into the report ``STEM.{md,json}`` and the figure
+    ``STEM_by_push.png`` (success after each push); returns the summary rows."""
     rows = summarize(records)
     commits = sorted({r.get("commit", "unknown") for r in records})
+    figure = Path(f"{stem}_by_push.png")
+    save_by_push_figure(rows, figure)
     body = rollout_table(rows) + (
         "\nMeans over trials of the last push; ± is the standard error of the mean. Trials "
-        f"from commit(s) {', '.join(commits)}.\n"
+        f"from commit(s) {', '.join(commits)}.\n\n## Success after each push\n\n"
+        + by_push_table(rows)
+        + f"\n![success after each push]({figure.name})\n"
     )
     prov = provenance(command, seeds_of(records))
     write_report(stem, "Closed-loop rollout evaluation", body, {"rows": rows}, prov)
     return rows
+
+
+def save_by_push_figure(rows: list[dict], path: Path) -> None:
+    """Success after each push, one line per row with its standard-error band."""
+    import re
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    for r in rows:
+        mean = np.asarray(r["mean_success_by_push"])
+        se = np.nan_to_num(np.asarray(r.get("se_success_by_push") or np.zeros_like(mean)))
+        k = np.arange(1, len(mean) + 1)
+        label = f"{r['split']} {r['setting']} {r['planner']}"
+        label += f" [{r['scene']}]" if r.get("scene") else ""
+        # what sets rows of one planner apart: the horizon and changed weights
+        for pattern in (r"horizon \d+", r"value_weight [\d.]+"):
+            label += "".join(f", {m}" for m in re.findall(pattern, r["budget"]))
+        (line,) = ax.plot(k, mean, marker="o", ms=3, label=label)
+        ax.fill_between(k, mean - se, mean + se, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("push")
+    ax.set_ylabel("success (fraction of objects in the goal)")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"), ".png")
+    plt.close(fig)

@@ -69,6 +69,7 @@ def summarize(records: list[dict]) -> list[dict]:
         paper_cost, paper_success = paper_numbers(setting, planner, scene)
         left = [record_leftovers(r) for r in rs if r["goals"]]
         shortest = min(len(r["pushes"]) for r in rs)  # by-push means over pushes all trials have
+        by_push = np.array([[p["success"] for p in r["pushes"][:shortest]] for r in rs])
         cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
         success, success_se = mean_and_se([p["success"] for p in last])
         rows.append(
@@ -79,9 +80,8 @@ def summarize(records: list[dict]) -> list[dict]:
                 "se_normalized_cost": cost_se,
                 "mean_success": success,
                 "se_success": success_se,
-                "mean_success_by_push": np.mean(
-                    [[p["success"] for p in r["pushes"][:shortest]] for r in rs], axis=0
-                ).tolist(),
+                "mean_success_by_push": by_push.mean(0).tolist(),
+                "se_success_by_push": [mean_and_se(c)[1] for c in by_push.T],
                 "median_planning_time": float(np.median(times)),
                 "p90_planning_time": float(np.percentile(times, 90)),
                 "max_planning_time": float(np.max(times)),
