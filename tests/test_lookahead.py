@@ -224,3 +224,19 @@ def test_horizon_and_value_reach_the_rollout_records(tmp_path):
     with pytest.raises(SystemExit) as e:
         evaluate.main(bad)
     assert e.value.code == 2 and not (tmp_path / "bad").exists()
+
+
+def test_record_filters_pick_rows_by_dotted_fields_with_defaults_for_newer_fields():
+    from nfd_taichi.evaluation.store import record_filter
+
+    old = {"setting": "far", "planner": {"planner": "opt"}, "weights": {}}  # before horizons
+    new = {"setting": "far", "planner": {"planner": "opt", "horizon": 2}, "weights": {}}
+    gather = {"setting": "gather", "planner": {"planner": "rs", "horizon": 1}, "weights": {}}
+    one = record_filter(["planner.horizon=1"])
+    assert [one(r) for r in (old, new, gather)] == [True, False, True]
+    both = record_filter(["setting=far|gather", "planner.planner=opt"])
+    assert [both(r) for r in (old, new, gather)] == [True, True, False]
+    assert record_filter(["weights.value_weight=0"])(old)  # the default, 0.0, as a number
+    assert not record_filter(["nope.deeper=1"])(old)
+    with pytest.raises(ValueError, match="FIELD=VALUE"):
+        record_filter(["setting"])

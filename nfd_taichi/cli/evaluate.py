@@ -123,6 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="base rollout folders or record files to pair the trials with")  # fmt: skip
     s.add_argument("--archive", metavar="FILE.jsonl.gz",
                    help="also write every record, gzipped, for later pairing and resuming")  # fmt: skip
+    s.add_argument("--where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
+                   help="keep the records whose field (a dotted path, e.g. setting=far|gather, "
+                   "planner.horizon=1) has one of the values; repeatable, all must hold")  # fmt: skip
+    s.add_argument("--base-where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
+                   help="the same for the --paired base records")  # fmt: skip
 
     w = sub.add_parser(
         "sweep",
@@ -253,12 +258,17 @@ def trial_line(rec: dict) -> str:
 def _summarize(args, command: str) -> int:
     from ..evaluation.render import paired_table
     from ..evaluation.report import seeds_of, write_rollout_report
-    from ..evaluation.store import records_of, write_archive
+    from ..evaluation.store import record_filter, records_of, write_archive
     from ..evaluation.summary import paired_comparison
     from ..reports import provenance, write_report
 
-    records = [r for source in args.dirs for r in records_of(source)]
-    base = [r for source in args.paired for r in records_of(source)] if args.paired else None
+    keep, keep_base = record_filter(args.where), record_filter(args.base_where)
+    records = [r for source in args.dirs for r in records_of(source) if keep(r)]
+    if not records:
+        raise ValueError(f"no trial records in {args.dirs} match {args.where}")
+    base = None
+    if args.paired:
+        base = [r for source in args.paired for r in records_of(source) if keep_base(r)]
     write_rollout_report(args.report, records, command)
     if args.archive:
         write_archive(args.archive, records)

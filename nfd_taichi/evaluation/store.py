@@ -58,3 +58,49 @@ def records_of(source: str | os.PathLike) -> list[dict]:
     if not found:
         raise ValueError(f"no trial records in {source}")
     return found
+
+
+def _defaults() -> dict:
+    from dataclasses import asdict
+
+    from ..planning import PlannerConfig, Weights
+
+    return {"planner": asdict(PlannerConfig()), "weights": asdict(Weights())}
+
+
+DEFAULTS = _defaults()
+
+
+def record_filter(conditions: list[str]):
+    """A predicate on records from ``FIELD=VALUE[|VALUE...]`` conditions (all must hold):
+    ``FIELD`` a dotted path into the record (``setting``, ``planner.horizon``,
+    ``weights.value_weight``), numbers compared as numbers; a planner or weight field the
+    record predates reads as its default; ``ValueError`` for a malformed condition."""
+    parsed = []
+    for c in conditions:
+        name, sep, values = c.partition("=")
+        if not sep or not name.strip() or not values:
+            raise ValueError(f"condition {c!r}: expected FIELD=VALUE[|VALUE...]")
+        parsed.append((name.strip().split("."), values.split("|")))
+
+    def same(have, want: str) -> bool:
+        if isinstance(have, bool) or not isinstance(have, int | float):
+            return str(have) == want
+        try:
+            return float(have) == float(want)
+        except ValueError:
+            return False
+
+    def lookup(record: dict, path: list[str]):
+        have = record
+        for part in path:
+            if not isinstance(have, dict) or part not in have:
+                # a planner or weight field newer than the record: it ran at the default
+                return DEFAULTS.get(path[0], {}).get(path[-1]) if len(path) == 2 else None
+            have = have[part]
+        return have
+
+    def matches(record: dict) -> bool:
+        return all(any(same(lookup(record, p), v) for v in values) for p, values in parsed)
+
+    return matches
