@@ -449,3 +449,29 @@ def test_a_model_the_planner_cannot_score_is_refused_with_a_clear_error():
         plan_push(bare, s, task, config_for_model(bare, samples=4, refine=1, iters=1))
     with pytest.raises(ValueError, match="drift_correction=False"):
         plan_push(bare, s, task, config_for_model(bare, samples=4, refine=1, iters=1, crop=None))
+
+
+def test_uniform_draws_ignore_the_mass_and_cover_the_workspace(model):
+    """The paper's random shooting: the same draws whatever the field, starts spread over
+    the whole workspace, lengths in range; the mass-seeded draws start near the pile."""
+    task = Task("gather", GRID, [GOAL])
+    cfg = config_for_model(model, planner="opt", samples=512, sampler="uniform")
+    margin = cfg.edge_margin
+    a = initial_controls(blob(), task, cfg, model, margin, torch.Generator().manual_seed(0))
+    b = initial_controls(blob((0.35, 0.1)), task, cfg, model, margin,
+                         torch.Generator().manual_seed(0))  # fmt: skip
+    assert torch.equal(a, b)
+    start = a[:, 0].double()
+    assert GRID.contains(start, margin=margin - 1e-6).all()
+    for axis, lo, hi in ((0, GRID.x_min, GRID.x_max), (1, GRID.y_min, GRID.y_max)):
+        q = torch.quantile(start[:, axis], torch.tensor([0.1, 0.9], dtype=torch.float64))
+        assert q[0] < lo + 0.25 * (hi - lo) and q[1] > lo + 0.75 * (hi - lo)
+    length = path_length(curve_basis(cfg).points(a))
+    assert float(length.min()) >= cfg.min_length - 1e-4
+    assert float(length.max()) <= cfg.max_length + 1e-4
+    seeded = initial_controls(blob(), task, replace(cfg, sampler="mass"), model, margin,
+                              torch.Generator().manual_seed(0))  # fmt: skip
+    near = (seeded[:, 0] - torch.tensor([0.45, -0.06])).norm(dim=-1) < 0.12
+    assert float(near.float().mean()) > 0.9
+    with pytest.raises(ValueError, match="sampler"):
+        PlannerConfig(sampler="grid")

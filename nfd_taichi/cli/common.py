@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import fields, replace
 
 from ..planning import PLANNERS, PlannerConfig, Weights
+from ..planning.config import SAMPLERS
 from ..reports import command_line
 
 
@@ -108,6 +109,7 @@ PLANNER_OPTIONS = (
     "crop_margin",
     "horizon",
     "horizon_weight",
+    "sampler",
 )
 
 
@@ -156,6 +158,12 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         type=non_negative_int,
         default=d.crop_margin,
         help="pixels of each window's inner sides not written back",
+    )
+    g.add_argument(
+        "--sampler",
+        choices=SAMPLERS,
+        default=d.sampler,
+        help="draws behind mass aimed at the goal, or uniform over the workspace (the paper's)",
     )
     g.add_argument(
         "--horizon",

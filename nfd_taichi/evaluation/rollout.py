@@ -204,6 +204,8 @@ def run_key(
         budget += f"c{cfg.crop}m{cfg.crop_margin}"
     if cfg.horizon > 1:
         budget += f"+h{cfg.horizon}" + (f"w{cfg.horizon_weight:g}" if cfg.horizon_weight else "")
+    if cfg.sampler != "mass":
+        budget += f"+{cfg.sampler}"
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
     return f"{split}/{setting}{where}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
@@ -223,6 +225,8 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
         label += f", edge {cfg.edge_margin:g} m"
     if cfg.crop is not None:
         label += f", crop {cfg.crop} px (margin {cfg.crop_margin})"
+    if cfg.sampler != "mass":
+        label += f", {cfg.sampler} draws"
     if cfg.horizon > 1:
         label += f", horizon {cfg.horizon}"
         if cfg.horizon_weight:

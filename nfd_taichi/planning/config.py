@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from .trajectory import DEFAULT_SPACING, CurveBasis, bezier_basis
 
 PLANNERS = ("rs", "opt", "curve")
+SAMPLERS = ("mass", "uniform")
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,10 @@ class PlannerConfig:
     horizon: int = 1
     # weight of the task cost after each push before the last in a sequence's objective
     horizon_weight: float = 0.0
+    # where the draws start: "mass" behind mass still to move, aimed at the goal
+    # (``sampling.initial_controls``); "uniform" anywhere in the workspace, any direction
+    # and length in range (the paper's random shooting)
+    sampler: str = "mass"
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -69,6 +74,8 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.iters must be a non-negative integer, got {self.iters}"
             )
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {self.sampler!r}: expected one of {SAMPLERS}")
         if int(self.horizon) != self.horizon or self.horizon < 1:
             raise ValueError(f"PlannerConfig.horizon must be an integer >= 1, got {self.horizon}")
         if not self.horizon_weight >= 0:

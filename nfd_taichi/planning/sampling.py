@@ -80,6 +80,8 @@ def initial_controls(
     1 cm steps (1–8 cm) until the blade can be lowered onto bare table, as in the training
     pushes.
     """
+    if cfg.sampler == "uniform":
+        return uniform_controls(task, cfg, margin, g)
     grid = task.grid
     s2 = field_.detach().float().clamp(min=0)
     w = task.seed_weights(s2).double().flatten()
@@ -121,6 +123,32 @@ def initial_controls(
         :, None
     ]
     end = start + length * d
+    return _controls(start, end, d, length, task, cfg, margin, g)
+
+
+def uniform_controls(
+    task: Task, cfg: PlannerConfig, margin: float, g: torch.Generator
+) -> torch.Tensor:
+    """Random control points ``[samples, M, 2]`` of the paper's random shooting: start and
+    end uniform over the workspace (inside ``margin``), kept where the push length lies in
+    ``[min_length, max_length]`` (of 16 candidate pairs a draw); blind to where the mass is."""
+    grid, n = task.grid, cfg.samples
+    lo = torch.tensor([grid.x_min + margin, grid.y_min + margin], dtype=torch.float64)
+    hi = torch.tensor([grid.x_max - margin, grid.y_max - margin], dtype=torch.float64)
+    pairs = lo + (hi - lo) * torch.rand(16 * n, 2, 2, generator=g, dtype=torch.float64)
+    length = (pairs[:, 1] - pairs[:, 0]).norm(dim=-1)
+    fits = (length >= cfg.min_length) & (length <= cfg.max_length)
+    # the fitting pairs first, in draw order; any shortfall is scaled into range by project
+    order = torch.argsort((~fits).to(torch.int8), stable=True)[:n]
+    start, end = pairs[order, 0], pairs[order, 1]
+    length = (end - start).norm(dim=-1, keepdim=True).clamp(min=1e-9)
+    return _controls(start, end, (end - start) / length, length, task, cfg, margin, g)
+
+
+def _controls(start, end, d, length, task: Task, cfg: PlannerConfig, margin: float, g):
+    """Control points from start to end (straight for rs/opt; for curves the interior points
+    bent sideways at random), projected into the workspace and the length range."""
+    n = start.shape[0]
     m = 2 if cfg.planner in ("rs", "opt") else cfg.degree + 1
     u = torch.linspace(0, 1, m, dtype=torch.float64)[None, :, None]
     ctrl = start[:, None] + u * (end - start)[:, None]
