@@ -85,3 +85,20 @@ def test_success_counts_centres_for_every_object_kind():
     assert metrics.success("gather", [[0.55, 0.0]], goal, Grid()) == 1.0
     # one just outside does not, however much of it overlaps the zone
     assert metrics.success("gather", [[0.5605, 0.0]], goal, Grid()) == 0.0
+
+
+def test_split_gaps_pair_dev_and_test_rows_with_the_se_of_a_difference():
+    from nfd_taichi.evaluation.summary import split_gaps
+
+    def row(split, success, se, cost=0.01, cost_se=0.001, trials=20, setting="gather"):
+        return {"split": split, "setting": setting, "scene": "", "model": "m", "planner": "opt",
+                "budget": "b", "trials": trials, "mean_success": success, "se_success": se,
+                "mean_normalized_cost": cost, "se_normalized_cost": cost_se}  # fmt: skip
+
+    rows = [row("dev", 0.98, 0.003, trials=10), row("test", 0.95, 0.004),
+            row("test", 0.9, 0.01, setting="split")]  # fmt: skip
+    (g,) = split_gaps(rows)  # split has no dev row: no gap
+    assert g["setting"] == "gather" and g["trials"] == [10, 20]
+    assert g["success"]["gap"] == pytest.approx(0.03)
+    assert g["success"]["se"] == pytest.approx(0.005)  # √(0.003² + 0.004²), a 3-4-5 triangle
+    assert g["normalized_cost"]["gap"] == pytest.approx(0.0)

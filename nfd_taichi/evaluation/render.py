@@ -73,6 +73,23 @@ def by_push_table(rows: list[dict]) -> str:
     return markdown_table(headers, body)
 
 
+def split_gap_table(gaps: list[dict]) -> str:
+    """Dev against test of ``summary.split_gaps``."""
+    headers = ["setting", "scene", "model", "planner", "budget", "trials dev / test",
+               "success dev", "success test", "gap dev − test ± s.e.", "norm. cost dev",
+               "norm. cost test"]  # fmt: skip
+    body = []
+    for g in gaps:
+        s, c = g["success"], g["normalized_cost"]
+        gap = f"{s['gap']:+.3f} ± {s['se']:.3f}" if np.isfinite(s["se"]) else f"{s['gap']:+.3f}"
+        body.append(
+            [g["setting"], g.get("scene") or "training", g.get("model") or "–", g["planner"],
+             g["budget"], f"{g['trials'][0]} / {g['trials'][1]}", f"{s['dev']:.3f}",
+             f"{s['test']:.3f}", gap, f"{c['dev']:.4f}", f"{c['test']:.4f}"]
+        )  # fmt: skip
+    return markdown_table(headers, body)
+
+
 def paired_table(rows: list[dict]) -> str:
     """Paired success differences of ``summary.paired_comparison``."""
     headers = [

@@ -7,8 +7,8 @@ from pathlib import Path
 from ..atomic_io import atomic_write
 from ..reports import provenance, write_report
 from . import seeds
-from .render import by_push_table, rollout_table
-from .summary import summarize
+from .render import by_push_table, rollout_table, split_gap_table
+from .summary import split_gaps, summarize
 
 
 def seeds_of(records: list[dict]) -> dict:
@@ -33,8 +33,17 @@ def write_rollout_report(stem: str | Path, records: list[dict], command: str) ->
         + by_push_table(rows)
         + f"\n![success after each push]({figure.name})\n"
     )
+    gaps = split_gaps(rows)
+    if gaps:
+        body += (
+            "\n## Dev against test\n\nThe same rows on the dev split (where defaults were "
+            "chosen) and the test split; the gap is how much the choices fit their trials "
+            "(± is the standard error of the difference of two independent means).\n\n"
+            + split_gap_table(gaps)
+        )
     prov = provenance(command, seeds_of(records))
-    write_report(stem, "Closed-loop rollout evaluation", body, {"rows": rows}, prov)
+    data = {"rows": rows, **({"dev_against_test": gaps} if gaps else {})}
+    write_report(stem, "Closed-loop rollout evaluation", body, data, prov)
     return rows
 
 

@@ -95,6 +95,28 @@ def summarize(records: list[dict]) -> list[dict]:
     return rows
 
 
+def split_gaps(rows: list[dict]) -> list[dict]:
+    """Per (setting, scene, model, planner, budget) run on both the dev and the test split:
+    final success and cost on each and dev − test with its standard error (independent
+    trials: √(se_dev² + se_test²)) — how much the choices made on dev fit its trials."""
+    by = {(r["split"], *(r[k] for k in GROUP_FIELDS[1:])): r for r in rows}
+    out = []
+    for key, dev in sorted(by.items()):
+        if key[0] != "dev" or ("test", *key[1:]) not in by:
+            continue
+        test = by[("test", *key[1:])]
+        gap = {}
+        for name in ("success", "normalized_cost"):
+            d, t = dev[f"mean_{name}"], test[f"mean_{name}"]
+            se = float(np.hypot(dev[f"se_{name}"], test[f"se_{name}"]))
+            gap[name] = {"dev": d, "test": t, "gap": d - t, "se": se}
+        out.append(
+            {**dict(zip(GROUP_FIELDS[1:], key[1:], strict=True)),
+             "trials": [dev["trials"], test["trials"]], **gap}
+        )  # fmt: skip
+    return out
+
+
 def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
     setting, scene, planner and trial number (any budget), over the trials both have — the mean of
