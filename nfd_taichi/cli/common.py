@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import fields, replace
 
-from ..planning import PLANNERS, PlannerConfig, Weights
+from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig, Weights
 from ..reports import command_line
 
 
@@ -309,6 +309,7 @@ def entry_point(
 
 
 __all__ = [
+    "ALL_PLANNERS",
     "PLANNERS",
     "add_backend_arguments",
     "backend_from_args",

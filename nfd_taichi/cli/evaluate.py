@@ -21,7 +21,7 @@ from pathlib import Path
 from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, WORKSPACE, RolloutConfig
 from ..evaluation.seeds import SPLITS
 from ..models import MODELS
-from ..planning import PLANNERS, PlannerConfig
+from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
 from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
     HelpFormatter,
@@ -72,10 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--settings", type=comma_list(tuple(SETTINGS)), default=d.settings,
                    help=f"comma-separated subset of {','.join(SETTINGS)}")  # fmt: skip
-    r.add_argument("--planners", type=comma_list(PLANNERS), default=d.planners,
-                   help="planners for gather (with and without an obstacle)")  # fmt: skip
-    r.add_argument("--other-planners", type=comma_list(PLANNERS), default=d.other_planners,
-                   help="planners for split and spread")  # fmt: skip
+    r.add_argument("--planners", type=comma_list(ALL_PLANNERS), default=d.planners,
+                   help="planners for gather (with and without an obstacle); expert: scripted, "
+                   "from the true object positions")  # fmt: skip
+    r.add_argument("--other-planners", type=comma_list(ALL_PLANNERS), default=d.other_planners,
+                   help="planners for split and spread (expert: split only)")  # fmt: skip
     r.add_argument("--split", choices=sorted(SPLITS), default=d.split,
                    help="scene seeds: dev for tuning, test for reported tables")  # fmt: skip
     r.add_argument("--trials", type=positive_int, default=d.trials, help="trials 0..TRIALS-1")

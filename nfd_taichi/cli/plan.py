@@ -27,10 +27,10 @@ from pathlib import Path
 
 from ..evaluation.seeds import SPLITS, scene_seed
 from ..perception import MIN_HEIGHT, OBJECT_HSV
-from ..planning import PlannerConfig
+from ..planning import PLANNERS, PlannerConfig
 from ..scene import GOAL_HALF_SIZE, TASKS
 from .common import (
-    PLANNERS,
+    ALL_PLANNERS,
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
@@ -53,8 +53,10 @@ def build_parser():
     p.add_argument("--task", choices=TASKS, default="gather", help="what to do with the pile")
     p.add_argument("--obstacles", action="store_true", help="a cylinder between pile and goal")
     p.add_argument(
-        "--planner", choices=PLANNERS, default=PlannerConfig.planner, help="rs | opt | curve"
-    )
+        "--planner", choices=ALL_PLANNERS, default=PlannerConfig.planner,
+        help="rs | opt | curve through the model; expert: scripted, from the true object "
+        "positions (gather, split)",
+    )  # fmt: skip
     add_planner_arguments(p)
     p.add_argument(
         "--episodes", type=positive_int, default=1, help="episodes (seeds seed, seed+1, ...)"
@@ -141,6 +143,10 @@ def _check_observation_options(args) -> None:
         raise ValueError("--observation image needs --image and --calibration")
     if image and args.obstacles:
         raise ValueError("--obstacles places a simulated cylinder; a photo has its own scene")
+    if image and args.planner not in PLANNERS:
+        raise ValueError(
+            f"--planner {args.planner} needs the true object positions: a photo has none"
+        )
     if image and args.task != "spread" and not args.goal:
         raise ValueError(f"--observation image: give the {args.task} goal zone(s) with --goal X Y")
 
@@ -150,9 +156,11 @@ def _main(args, command: str) -> int:
 
     from ..atomic_io import atomic_write_json
     from ..planning import Task, config_for_model, model_on_grid
+    from ..policies import check_task
     from ..scene import check_goal
 
     _check_observation_options(args)
+    check_task(args.planner, args.task)
     sides = None if args.workspace is None else workspace_sides(args.workspace)
     set_threads(args.threads)
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)

@@ -9,8 +9,10 @@ import numpy as np
 import torch
 
 from ..grid import Grid
-from ..planning import PlannerConfig, Task, Weights, model_on_grid, plan_push
+from ..planning import PlannerConfig, Task, Weights, model_on_grid
+from ..policies import Observation, Planner, check_task, make_planner
 from ..scene import sample_scene
+from ..sim.bodies import footprint_radius
 from ..sim.env import EnvConfig, PileEnv
 
 
@@ -43,9 +45,14 @@ def run_episode(
     goals: list[dict] | None = None,
     weights: Weights | None = None,
     min_goal_distance: float = 0.0,
+    planner: Planner | None = None,
 ) -> dict:
     """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute), on the
     env's grid (the model runs on it, ``model_on_grid``).
+
+    ``planner`` plans each push from an ``Observation`` (the observed field, and the true
+    object poses that only a scripted expert reads); None: ``make_planner(cfg.planner,
+    model)``, so rs/opt/curve run ``plan_push`` on the observed field.
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
     executed and reached waypoints, the metrics after the push, and the final object poses.
@@ -55,6 +62,10 @@ def run_episode(
     A physics blow-up (NaN object poses) raises ``ValueError``.
     """
     model = model_on_grid(model, env.grid)  # fields, tasks and rollouts on the env's grid
+    if planner is None:
+        check_task(cfg.planner, kind)  # before the scene is built
+        planner = make_planner(cfg.planner, model)
+    radius = footprint_radius(env.config.objects, env.config.object_size)
     scene = sample_scene(
         kind, np.random.default_rng(seed), env.grid, obstacle, goals, min_goal_distance
     )
@@ -86,7 +97,8 @@ def run_episode(
     frames = [info["true_field"]] if keep_frames else None
     frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
     for k in range(pushes):
-        plan = plan_push(model, obs, task, cfg, seed=seed * 1000 + k)
+        view = Observation(obs, info["object_poses"], radius)
+        plan = planner.plan(view, task, cfg, seed=seed * 1000 + k)
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
         if not np.isfinite(info["object_poses"]).all():  # its field and success mean nothing
             raise ValueError(f"scene seed {seed}, push {k}: the physics blew up (NaN poses)")

@@ -18,7 +18,15 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from ..atomic_io import atomic_write_json
-from ..planning import PLANNERS, PlannerConfig, Weights, config_for_model, model_on_grid
+from ..planning import (
+    ALL_PLANNERS,
+    PLANNERS,
+    PlannerConfig,
+    Weights,
+    config_for_model,
+    model_on_grid,
+)
+from ..policies import check_task
 from ..reports import git_commit
 from ..scene import FAR_FRACTION, far_distance
 from ..sim.env import EnvConfig
@@ -92,9 +100,12 @@ class RolloutConfig:
         bad = [s for s in self.settings if s not in SETTINGS]
         if bad or not self.settings:
             raise ValueError(f"settings {list(self.settings)}: choose from {list(SETTINGS)}")
-        bad = [p for p in (*self.planners, *self.other_planners) if p not in PLANNERS]
+        bad = [p for p in (*self.planners, *self.other_planners) if p not in ALL_PLANNERS]
         if bad:
-            raise ValueError(f"unknown planners {bad}: choose from {list(PLANNERS)}")
+            raise ValueError(f"unknown planners {bad}: choose from {list(ALL_PLANNERS)}")
+        for setting in self.settings:  # e.g. the expert has no spread
+            for planner in self.planners_for(setting):
+                check_task(planner, SETTINGS[setting][0])
         if self.split not in seeds.SPLITS:
             raise ValueError(f"split {self.split!r}: choose from {sorted(seeds.SPLITS)}")
         if self.trials < 1 or self.pushes < 1:
@@ -196,13 +207,16 @@ def run_key(
     scene: dict | None = None,
 ) -> str:
     """The identity of one trial in the store: split, setting, planner, budget, push shape,
-    changed weights, changed scene options and trial number."""
+    changed weights, changed scene options and trial number. A planner without the model's
+    search (``POLICIES``) has no budget: its push shape alone (``p9+short4+edge0.008``)."""
     short = f"+short{cfg.short_points}" if cfg.short_points else ""
     edge = f"+edge{cfg.edge_margin:g}" if cfg.edge_margin is not None else ""
-    budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}p{cfg.num_points}"
-    if cfg.crop is not None:
+    budget = f"p{cfg.num_points}"
+    if planner in PLANNERS:
+        budget = f"s{cfg.samples}r{cfg.refine}i{cfg.iters}" + budget
+    if planner in PLANNERS and cfg.crop is not None:
         budget += f"c{cfg.crop}m{cfg.crop_margin}"
-    if cfg.horizon > 1:
+    if planner in PLANNERS and cfg.horizon > 1:
         budget += f"+h{cfg.horizon}" + (f"w{cfg.horizon_weight:g}" if cfg.horizon_weight else "")
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
@@ -215,15 +229,20 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
     def group(c) -> str:
         return f"{c.samples} fwd only" if planner == "rs" else f"{c.samples}/{c.refine}/{c.iters}"
 
-    label = group(cfg)
-    if (short := cfg.short_group()) is not None:
-        label += f" + short {group(short)}"
-    label += f", {cfg.num_points - 1} steps"
+    if planner in PLANNERS:
+        label = group(cfg)
+        if (short := cfg.short_group()) is not None:
+            label += f" + short {group(short)}"
+        label += f", {cfg.num_points - 1} steps"
+    else:  # a policy's pushes: the spacing and lengths of these groups, no search
+        label = f"no search, lengths of {cfg.num_points - 1} steps"
+        if cfg.short_points:
+            label += f" or {cfg.short_points - 1}"
     if cfg.edge_margin is not None:
         label += f", edge {cfg.edge_margin:g} m"
-    if cfg.crop is not None:
+    if planner in PLANNERS and cfg.crop is not None:
         label += f", crop {cfg.crop} px (margin {cfg.crop_margin})"
-    if cfg.horizon > 1:
+    if planner in PLANNERS and cfg.horizon > 1:
         label += f", horizon {cfg.horizon}"
         if cfg.horizon_weight:
             label += f" (intermediate costs × {cfg.horizon_weight:g})"

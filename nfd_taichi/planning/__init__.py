@@ -6,12 +6,14 @@ points to SE(2) waypoints), ``task`` (the gather/split/spread objective of Eq. 2
 here runs pybullet or parses a command line.
 """
 
-from .config import PLANNERS, PlannerConfig, config_for_model
+from .config import ALL_PLANNERS, PLANNERS, POLICIES, PlannerConfig, config_for_model
 from .search import Plan, model_on_grid, plan_push, predicted_cost
 from .task import Task, Weights
 
 __all__ = [
+    "ALL_PLANNERS",
     "PLANNERS",
+    "POLICIES",
     "Plan",
     "PlannerConfig",
     "Task",

@@ -8,12 +8,18 @@ from dataclasses import dataclass, replace
 
 from .trajectory import DEFAULT_SPACING, CurveBasis, bezier_basis
 
+# the planners that search through the learned model (``plan_push``)
 PLANNERS = ("rs", "opt", "curve")
+# planners without that search (``nfd_taichi.policies``): the same loop, push shape and seeds
+POLICIES = ("expert",)
+ALL_PLANNERS = PLANNERS + POLICIES
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Planner choice and budget. Lengths in metres; ``lr`` is Adam's step in metres.
+    """Planner choice and budget. Lengths in metres; ``lr`` is Adam's step in metres. A
+    policy (``POLICIES``) reads the push shape (waypoints, lengths, edge margin) and ignores
+    the search budget.
 
     Defaults (the decisions and their measured effect: ``docs/design.md``): the paper's
     budget — 256 draws (forward only for rs), every one refined for 10 Adam steps by opt and
@@ -59,8 +65,8 @@ class PlannerConfig:
     horizon_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.planner not in PLANNERS:
-            raise ValueError(f"unknown planner {self.planner!r}: expected one of {PLANNERS}")
+        if self.planner not in ALL_PLANNERS:
+            raise ValueError(f"unknown planner {self.planner!r}: expected one of {ALL_PLANNERS}")
         for name in ("samples", "refine", "num_points", "degree", "chunk"):
             v = getattr(self, name)
             if int(v) != v or v < 1:

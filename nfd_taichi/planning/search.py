@@ -30,19 +30,20 @@ import torch
 
 from ..fields import costs
 from ..grid import Grid
-from .config import PlannerConfig, curve_basis, model_spacing, planning_margin
+from .config import PLANNERS, PlannerConfig, curve_basis, model_spacing, planning_margin
 from .sampling import FEASIBLE_OVERLAP, initial_controls, project
 from .task import Task
 
 
 @dataclass
 class Plan:
-    """The chosen push and how the search went (costs are the model's predictions)."""
+    """The chosen push and how the search went (costs are the model's predictions; None for a
+    planner without a model, ``nfd_taichi.policies``)."""
 
     waypoints: torch.Tensor  # [T, 3]
     control_points: torch.Tensor  # [M, 2]
-    predicted_cost: float
-    initial_cost: float  # best predicted cost among the random draws
+    predicted_cost: float | None
+    initial_cost: float | None  # best predicted cost among the random draws
     history: list[float] = field(default_factory=list)  # best cost after each Adam step
     planning_time: float = 0.0
     feasible: bool = True  # clear of obstacles and mass at the start, and touches mass
@@ -78,6 +79,11 @@ def model_on_grid(model, grid: Grid):
 
 
 def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
+    if cfg.planner not in PLANNERS:
+        raise ValueError(
+            f"planner {cfg.planner!r} does not search through the model: run it with "
+            "nfd_taichi.policies.make_planner (plan_push runs rs, opt and curve)"
+        )
     s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)
     task.grid.check_field(s0, "field")
     if s0.dim() != 2:

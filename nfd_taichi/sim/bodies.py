@@ -115,6 +115,12 @@ def object_half_height(kind: str, size: float) -> float:
     return DISK_HEIGHT / 2 if kind == "disk" else size / 2
 
 
+def footprint_radius(kind: str, size: float) -> float:
+    """Radius (m) of the disc an object covers on the table seen from above, whatever its
+    yaw: half a cube's face diagonal, half an octahedron's tip-to-tip extent, the disk's."""
+    return size / np.sqrt(2.0) if kind == "cubes" else size / 2
+
+
 def object_top_height(kind: str, size: float) -> float:
     """Height of an object's top above the table when it rests flat: a cube's edge, the
     disk's thickness, an octahedron's face-to-face distance (size / √3)."""

@@ -1,0 +1,54 @@
+"""The planner interface of the closed loop: what a planner sees before a push
+(``Observation``), what it is (``Planner``), and the NFD planners behind it
+(``ModelPlanner``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from ..planning import Plan, PlannerConfig, Task, plan_push
+from ..scene import TASKS
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the loop hands a planner before each push.
+
+    ``field``: the observed density field ``[H, W]`` (what the NFD planners see).
+    ``object_poses``: the true object poses ``[K, 3]`` (x, y, yaw) and ``object_radius`` (m)
+    the radius of an object's footprint, privileged state for scripted experts (None where
+    nothing gives them, e.g. a photo). Goals and obstacles travel in the ``Task``."""
+
+    field: np.ndarray
+    object_poses: np.ndarray | None = None
+    object_radius: float | None = None
+
+
+class Planner(Protocol):
+    """One push from an observation: the NFD search, a scripted expert or a learned policy.
+
+    ``tasks``: the task kinds it plans (others raise ``ValueError``). ``plan`` returns a
+    ``Plan`` whose waypoints ``[T, 3]`` the env executes; deterministic for ``(cfg.seed,
+    seed)``."""
+
+    tasks: ClassVar[tuple[str, ...]]
+
+    def plan(
+        self, obs: Observation, task: Task, cfg: PlannerConfig, seed: int | None = None
+    ) -> Plan: ...
+
+
+@dataclass(frozen=True)
+class ModelPlanner:
+    """The NFD planners (rs, opt, curve): ``plan_push`` on the observed field alone."""
+
+    model: object
+    tasks: ClassVar[tuple[str, ...]] = TASKS
+
+    def plan(
+        self, obs: Observation, task: Task, cfg: PlannerConfig, seed: int | None = None
+    ) -> Plan:
+        return plan_push(self.model, obs.field, task, cfg, seed=seed)
