@@ -203,7 +203,7 @@ class ExpertPlanner:
         target, goal = pts[0], pts[-1]
         first = _unit(pts[1] - target)
         last = _unit(goal - pts[-2])
-        stop = goal if self.depth is None else scene.entry(pts[-2], zone, self.depth)
+        stop = goal if self.depth is None else scene.entry(pts[-2], goal, zone, self.depth)
         # the blade's front face stops where the target touching it reaches ``stop``
         end = stop - (self.pusher_thickness / 2 + scene.radius) * last
         if len(pts) > 2 and float((end - pts[-2]) @ last) <= 1e-3:
@@ -320,14 +320,19 @@ class _Scene:
     def inside(self, pts: np.ndarray) -> np.ndarray:
         return np.all((pts >= self.lo - 1e-12) & (pts <= self.hi + 1e-12), axis=-1)
 
-    def entry(self, a: np.ndarray, goal: int, depth: float) -> np.ndarray:
-        """The first point of the segment from ``a`` to the centre of zone ``goal`` that lies
-        ``depth`` inside the zone (its centre where the zone is no wider)."""
-        c = self.centers[goal]
-        inner = np.maximum(self.sizes[goal] - depth, 0.0)
-        e = np.abs(a - c)
-        t = max([0.0] + [1.0 - h / v for h, v in zip(inner, e, strict=True) if v > 1e-12])
-        return a + t * (c - a)
+    def entry(self, a: np.ndarray, b: np.ndarray, zone: int, depth: float) -> np.ndarray:
+        """The first point of the segment from ``a`` to ``b`` (a point of zone ``zone`` at
+        least ``depth`` inside it) that lies ``depth`` inside the zone; ``b`` where none is
+        nearer ``a``."""
+        c, inner = self.centers[zone], np.maximum(self.sizes[zone] - depth, 0.0)
+        if not np.all(np.abs(b - c) <= inner + 1e-9):
+            return b
+        f0, d = a - c, b - a
+        t = 0.0
+        for f, v, h in zip(f0, d, inner, strict=True):
+            if abs(f) > h and abs(v) > 1e-12:  # enters this axis's band at (±h - f) / v
+                t = max(t, (math.copysign(h, f) - f) / v)
+        return a + min(t, 1.0) * d
 
     def targets(self) -> Iterator[tuple[np.ndarray, int]]:
         """``(object centre, its goal's index)`` of the objects outside every (inset) goal,
