@@ -13,9 +13,10 @@ it through the pile towards the goal centre.
   waypoints beside it, either side, growing offsets) and the L-shaped paths along the axes.
   The blade starts behind the object on bare table (backed off in 5 mm steps until its
   footprint clears every object and the obstacle) and stops once the target, touching its
-  front face, lies ``depth`` inside the zone on the way to its centre: driving every
-  straggler on to the centre shoves objects already gathered out of the far side (a dev
-  trial: 0.98 success after push 6, 0.90 after push 10).
+  front face, lies ``standoff`` short of the zone centre: driving every straggler on to the
+  centre shoves objects already gathered out of the far side (a dev trial: 0.98 success
+  after push 6, 0.90 after push 10), and a distance from the centre, unlike one from the
+  zone's sides, keeps the blade's ends inside the zone when it comes in at a corner.
 - Constraints of the NFD planners: waypoints inside the workspace less the edge margin
   (``planning_margin``), the blade (grown by ``clearance``) never over an obstacle pixel at
   any step the env interpolates, pushes cut to ``max_length`` and, where the table behind
@@ -59,14 +60,14 @@ def _wrap(a):
 class ExpertPlanner:
     """The scripted expert (module docstring). Lengths in metres: ``clearance`` kept between
     the blade and obstacle pixel centres (half a pixel of the mask plus 5 mm),
-    ``lift_clearance`` between the lowered blade and object footprints, ``depth`` how far
-    inside its zone's sides a target stops (None: at the centre)."""
+    ``lift_clearance`` between the lowered blade and object footprints, ``standoff`` how far
+    short of its zone's centre a target stops (0: at the centre)."""
 
     pusher_length: float = 0.05
     pusher_thickness: float = 0.01
     clearance: float = 0.008
     lift_clearance: float = 0.002
-    depth: float | None = 0.03
+    standoff: float = 0.03
     tasks: ClassVar[tuple[str, ...]] = ("gather", "split")
 
     @classmethod
@@ -203,7 +204,8 @@ class ExpertPlanner:
         target, goal = pts[0], pts[-1]
         first = _unit(pts[1] - target)
         last = _unit(goal - pts[-2])
-        stop = goal if self.depth is None else scene.entry(pts[-2], goal, zone, self.depth)
+        # short of the centre by ``standoff`` (never behind the last segment's start)
+        stop = goal - min(self.standoff, float(np.hypot(*(goal - pts[-2])))) * last
         # the blade's front face stops where the target touching it reaches ``stop``
         end = stop - (self.pusher_thickness / 2 + scene.radius) * last
         if len(pts) > 2 and float((end - pts[-2]) @ last) <= 1e-3:
@@ -319,20 +321,6 @@ class _Scene:
 
     def inside(self, pts: np.ndarray) -> np.ndarray:
         return np.all((pts >= self.lo - 1e-12) & (pts <= self.hi + 1e-12), axis=-1)
-
-    def entry(self, a: np.ndarray, b: np.ndarray, zone: int, depth: float) -> np.ndarray:
-        """The first point of the segment from ``a`` to ``b`` (a point of zone ``zone`` at
-        least ``depth`` inside it) that lies ``depth`` inside the zone; ``b`` where none is
-        nearer ``a``."""
-        c, inner = self.centers[zone], np.maximum(self.sizes[zone] - depth, 0.0)
-        if not np.all(np.abs(b - c) <= inner + 1e-9):
-            return b
-        f0, d = a - c, b - a
-        t = 0.0
-        for f, v, h in zip(f0, d, inner, strict=True):
-            if abs(f) > h and abs(v) > 1e-12:  # enters this axis's band at (±h - f) / v
-                t = max(t, (math.copysign(h, f) - f) / v)
-        return a + min(t, 1.0) * d
 
     def targets(self) -> Iterator[tuple[np.ndarray, int]]:
         """``(object centre, its goal's index)`` of the objects outside every (inset) goal,
