@@ -86,7 +86,7 @@ class ExpertPlanner:
         if obs.object_poses is None or obs.object_radius is None:
             raise ValueError("the expert needs the true object poses and footprint radius")
         xy = np.asarray(obs.object_poses, dtype=np.float64).reshape(-1, 3)[:, :2]
-        scene = _Scene.of(task, cfg, xy, float(obs.object_radius), planning_margin(self, cfg))
+        scene = _Scene.of(task, xy, float(obs.object_radius), planning_margin(self, cfg))
         found = None
         for target, zone in scene.targets():
             found = self._best_push(scene, target, zone, cfg)
@@ -153,13 +153,13 @@ class ExpertPlanner:
         """The push along the shortest route of ``target`` into ``zone`` that passes every
         check (straight where it does), or None."""
         goal = scene.centers[zone]
-        straight = self._push(scene, [target, goal], cfg, zone)
+        straight = self._push(scene, [target, goal], cfg)
         if straight is not None:
             return straight
         best, shortest = None, math.inf
         for route in self._routes(scene, target, goal):
             length = _length([np.asarray(v, dtype=np.float64) for v in route])
-            if length < shortest - 1e-9 and (push := self._push(scene, route, cfg, zone)):
+            if length < shortest - 1e-9 and (push := self._push(scene, route, cfg)):
                 best, shortest = push, length
         return best
 
@@ -190,9 +190,9 @@ class ExpertPlanner:
         for corner in (np.array([goal[0], target[1]]), np.array([target[0], goal[1]])):
             yield [target, corner, goal]
 
-    def _push(self, scene: _Scene, route: list, cfg: PlannerConfig, zone: int):
-        """``(vertices [M, 2], waypoints [T, 3])`` of the blade pushing along ``route`` into
-        goal zone ``zone``, or None where it breaks a constraint."""
+    def _push(self, scene: _Scene, route: list, cfg: PlannerConfig):
+        """``(vertices [M, 2], waypoints [T, 3])`` of the blade pushing a target along
+        ``route`` (ending at its zone's centre), or None where it breaks a constraint."""
         route = [np.asarray(v, dtype=np.float64) for v in route]
         # drop vertices a step or less from the last kept one: their direction is noise
         pts = [route[0]]
@@ -298,14 +298,13 @@ class _Scene:
     radius: float
     obstacle: np.ndarray  # [P, 2]
     centers: np.ndarray  # [N, 2] goal centres
-    sizes: np.ndarray  # [N, 2] goal half sizes
     half: np.ndarray  # [N, 2] planning half sizes (inset)
     lo: np.ndarray
     hi: np.ndarray
     center: tuple[float, float]
 
     @classmethod
-    def of(cls, task: Task, cfg: PlannerConfig, xy: np.ndarray, radius: float, margin: float):
+    def of(cls, task: Task, xy: np.ndarray, radius: float, margin: float) -> _Scene:
         g = task.grid
         obstacle = np.zeros((0, 2))
         if task.obstacle_mask is not None:
@@ -317,7 +316,7 @@ class _Scene:
         half = np.maximum(sizes - task.weights.goal_inset, sizes / 2)  # as the planners aim
         lo = np.array([g.x_min + margin, g.y_min + margin])
         hi = np.array([g.x_max - margin, g.y_max - margin])
-        return cls(xy, radius, obstacle, centers, sizes, half, lo, hi, g.center)
+        return cls(xy, radius, obstacle, centers, half, lo, hi, g.center)
 
     def inside(self, pts: np.ndarray) -> np.ndarray:
         return np.all((pts >= self.lo - 1e-12) & (pts <= self.hi + 1e-12), axis=-1)
