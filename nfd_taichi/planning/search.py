@@ -42,7 +42,7 @@ class Plan:
 
     waypoints: torch.Tensor  # [T, 3]
     control_points: torch.Tensor  # [M, 2]
-    predicted_cost: float | None
+    predicted_cost: float | None  # of the planned sequence: this push and the `later` ones
     initial_cost: float | None  # best predicted cost among the random draws
     history: list[float] = field(default_factory=list)  # best cost after each Adam step
     planning_time: float = 0.0
