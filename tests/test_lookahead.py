@@ -171,6 +171,8 @@ def test_horizon_options_are_checked():
         PlannerConfig(horizon=0)
     with pytest.raises(ValueError, match="horizon_weight"):
         PlannerConfig(horizon_weight=-1.0)
+    with pytest.raises(ValueError, match="horizon_draws"):
+        PlannerConfig(horizon_draws=0)
     assert math.isclose(PlannerConfig().horizon_weight, 0.0) and PlannerConfig().horizon == 1
 
 

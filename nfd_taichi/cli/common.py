@@ -109,6 +109,7 @@ PLANNER_OPTIONS = (
     "crop_margin",
     "horizon",
     "horizon_weight",
+    "horizon_draws",
     "sampler",
 )
 
@@ -170,6 +171,12 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=d.horizon,
         help="pushes planned jointly, the first executed (1: the paper's one-push planner)",
+    )
+    g.add_argument(
+        "--horizon-draws",
+        type=optional_int,
+        default=d.horizon_draws,
+        help="draws a sequence for each later push (none: samples // the sequences refined)",
     )
     g.add_argument(
         "--horizon-weight",

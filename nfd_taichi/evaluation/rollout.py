@@ -218,6 +218,7 @@ def run_key(
         budget += f"c{cfg.crop}m{cfg.crop_margin}"
     if planner in PLANNERS and cfg.horizon > 1:
         budget += f"+h{cfg.horizon}" + (f"w{cfg.horizon_weight:g}" if cfg.horizon_weight else "")
+        budget += f"d{cfg.horizon_draws}" if cfg.horizon_draws else ""
     if planner in PLANNERS and cfg.sampler != "mass":
         budget += f"+{cfg.sampler}"
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
@@ -248,6 +249,8 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
         label += f", {cfg.sampler} draws"
     if planner in PLANNERS and cfg.horizon > 1:
         label += f", horizon {cfg.horizon}"
+        if cfg.horizon_draws:
+            label += f" ({cfg.horizon_draws} draws a later push)"
         if cfg.horizon_weight:
             label += f" (intermediate costs × {cfg.horizon_weight:g})"
     for k, v in weight_changes(weights or Weights()).items():

@@ -64,6 +64,9 @@ class PlannerConfig:
     horizon: int = 1
     # weight of the task cost after each push before the last in a sequence's objective
     horizon_weight: float = 0.0
+    # draws a sequence for each later push (None: samples // the sequences refined, the
+    # one-push budget's count)
+    horizon_draws: int | None = None
     # where the draws start: "mass" behind mass still to move, aimed at the goal
     # (``sampling.initial_controls``); "uniform" anywhere in the workspace, any direction
     # and length in range (the paper's random shooting)
@@ -84,6 +87,12 @@ class PlannerConfig:
             raise ValueError(f"unknown sampler {self.sampler!r}: expected one of {SAMPLERS}")
         if int(self.horizon) != self.horizon or self.horizon < 1:
             raise ValueError(f"PlannerConfig.horizon must be an integer >= 1, got {self.horizon}")
+        if self.horizon_draws is not None and (
+            int(self.horizon_draws) != self.horizon_draws or self.horizon_draws < 1
+        ):
+            raise ValueError(
+                f"PlannerConfig.horizon_draws must be None or >= 1, got {self.horizon_draws}"
+            )
         if not self.horizon_weight >= 0:
             raise ValueError(
                 f"PlannerConfig.horizon_weight must be >= 0, got {self.horizon_weight}"

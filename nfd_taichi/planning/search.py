@@ -265,11 +265,11 @@ def _pushes(basis, controls: torch.Tensor) -> list[torch.Tensor]:
 
 
 def _extend(model, scene, task, cfg, basis, margin, ctrl, g: torch.Generator):
-    """Each sequence of ``ctrl [B, k, M, 2]`` extended by one push: ``samples // B`` (at
-    least one) draws behind the mass its predicted end field still has to move, the one
+    """Each sequence of ``ctrl [B, k, M, 2]`` extended by one push: ``cfg.horizon_draws``
+    (None: ``samples // B``, at least one) draws behind the mass its predicted end field still has to move, the one
     that scores best kept. Returns ``[B, k+1, M, 2]``."""
     b = ctrl.shape[0]
-    per = max(1, cfg.samples // b)
+    per = cfg.horizon_draws or max(1, cfg.samples // b)
     with torch.no_grad():
         ends = []
         for i in range(0, b, cfg.chunk):
