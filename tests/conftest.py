@@ -17,6 +17,18 @@ def taichi_runtime():
     yield
 
 
+@pytest.fixture(scope="module")
+def model():
+    """The shipped checkpoint, frozen as the planners use it: a missing or broken one fails
+    every test that uses it."""
+    from nfd_taichi.models import load_model
+
+    m = load_model()
+    for p in m.parameters():
+        p.requires_grad_(False)
+    return m
+
+
 @pytest.fixture(scope="session", autouse=True)
 def one_torch_thread():
     """One intra-op thread: on a shared 2-core machine two threads stall each other (measured

@@ -14,7 +14,6 @@ import torch
 from nfd_taichi.fields.rasterize import render_pusher
 from nfd_taichi.grid import Grid
 from nfd_taichi.metrics import objects_in_goals
-from nfd_taichi.models import load_model
 from nfd_taichi.planning import (
     ALL_PLANNERS,
     POLICIES,
@@ -39,14 +38,6 @@ from nfd_taichi.sim.env import EnvConfig, PileEnv
 CUBE = 0.01
 RADIUS = footprint_radius("cubes", CUBE)
 GOAL = (0.06, 0.06)
-
-
-@pytest.fixture(scope="module")
-def model():
-    m = load_model()
-    for p in m.parameters():
-        p.requires_grad_(False)
-    return m
 
 
 @pytest.fixture(scope="module")

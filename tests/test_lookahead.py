@@ -20,14 +20,6 @@ GRID = Grid()
 PLANS = Path(__file__).parent / "data" / "single_push_plans.json"
 
 
-@pytest.fixture(scope="module")
-def model():
-    m = load_model()
-    for p in m.parameters():
-        p.requires_grad_(False)
-    return m
-
-
 def _fixture_scenes():
     data = json.loads(PLANS.read_text())
     scenes = []

@@ -27,15 +27,6 @@ GRID = Grid()
 GOAL = {"center": (0.58, 0.08), "half_size": (0.06, 0.06)}
 
 
-@pytest.fixture(scope="module")
-def model():
-    """The shipped checkpoint: a missing or broken one fails every test that uses it."""
-    m = load_model()
-    for p in m.parameters():
-        p.requires_grad_(False)
-    return m
-
-
 def blob(center=(0.45, -0.06), radius=0.03) -> torch.Tensor:
     return GRID.disk_mask(center, radius).float() * 0.8
 
@@ -184,8 +175,8 @@ def test_sample_scene_is_deterministic_and_valid(kind):
 def test_initial_pushes_start_on_bare_table_behind_mass_and_touch_it():
     s = blob()
     task = Task("gather", GRID, [GOAL])
-    cfg = config_for_model(model, planner="opt", samples=64)
-    renderer = NFDModel()
+    renderer = NFDModel()  # untrained: the data's waypoint spacing
+    cfg = config_for_model(renderer, planner="opt", samples=64)
     ctrl = initial_controls(s, task, cfg, renderer, 0.03, torch.Generator().manual_seed(0))
     poses = curve_basis(cfg).poses(ctrl)
     r = renderer.render(poses)

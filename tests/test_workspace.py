@@ -10,22 +10,13 @@ import pytest
 import torch
 
 from nfd_taichi import Grid
-from nfd_taichi.models import DEFAULT_CHECKPOINT, load_model
+from nfd_taichi.models import DEFAULT_CHECKPOINT
 from nfd_taichi.planning import Task, config_for_model, model_on_grid, plan_push
 from nfd_taichi.scene import FAR_FRACTION, TASKS, check_goal, far_distance, sample_scene
 
 RES = Grid().resolution
 RECT = Grid.rect(0.5, 1.0, RES)  # 80 × 160 at the training grid's centre
 WIDE = Grid.rect(0.4, 0.8, RES, center=(0.5, 0.2))  # the training square, then 64 columns more
-
-
-@pytest.fixture(scope="module")
-def model():
-    """The shipped checkpoint, frozen as the planners use it."""
-    m = load_model()
-    for p in m.parameters():
-        p.requires_grad_(False)
-    return m
 
 
 # ---- scenes -------------------------------------------------------------------------------
