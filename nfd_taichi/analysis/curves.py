@@ -12,8 +12,8 @@ value at ``d = 0`` and fitted with ``exp(-d/ξ)``:
   makes ȧ positive at its front and negative at its back and ṡ negative where it clears the
   pile and positive where the pile is heaped, so signed products cancel when binned by
   |distance|; magnitudes give the positive, decaying curve the paper plots.
-- **Model** ``Ĉ(d)``: the mean over pairs at distance ``d`` of ``|∂ŝ_{t+1,i} / ∂ȧ_j|``. We
-  perturb ȧ holding ``r(x_t)`` fixed, so ``∂/∂ȧ = ∂/∂r(x_{t+1})`` (``wrt="r_t"`` takes the
+- **Model** ``Ĉ(d)``: the mean over pairs at distance ``d`` of ``|∂ŝ_{t+1,i} / ∂ȧ_j|``. ȧ is
+  perturbed holding ``r(x_t)`` fixed, so ``∂/∂ȧ = ∂/∂r(x_{t+1})`` (``wrt="r_t"`` takes the
   appendix's literal ``∂f/∂r(x_t)`` instead). One vector-Jacobian
   product per random output pixel ``i`` gives the whole row ``j``; rows are sampled at random.
   Absolute values again: at random weights the signed mean is zero for every model.
