@@ -47,6 +47,47 @@ def test_prediction_is_translation_invariant_and_batched_equals_looped():
     assert torch.allclose(looped, out, atol=1e-12)
 
 
+def _dense_reference(m: DPIModel, objects, x_t, x_t1):
+    """DPI's step written over every (receiver, sender) pair at once, each message the MLP
+    of the concatenated [relation, receiver, sender], the pairs beyond the radius masked."""
+    c = m.config
+    b, k = objects.shape[:2]
+    blade = m.blade_particles(x_t)
+    motion = (m.blade_particles(x_t1) - blade) / c.scale
+    n = k + blade.shape[1]
+    pos = torch.cat([objects, blade], 1)
+    kind = torch.zeros(b, n, 2, dtype=objects.dtype)
+    kind[:, :k, 0], kind[:, k:, 1] = 1.0, 1.0
+    senders = torch.cat([kind, torch.cat([torch.zeros_like(objects), motion], 1)], -1)
+    offset = (pos[:, None] - objects[:, :, None]) / c.radius  # [B, K, N, 2]
+    dist2 = (offset**2).sum(-1, keepdim=True)
+    near = (dist2 < 1.0) & ~torch.eye(k, n, dtype=torch.bool)[None, :, :, None]
+    dist = torch.sqrt(dist2.clamp_min(1e-12))
+    rel = m.edge_encoder(torch.cat([offset, dist, senders[:, None].expand(b, k, n, 4)], -1))
+    h = m.node_encoder(senders)
+    for _ in range(c.steps):
+        pair = torch.cat([rel, h[:, :k, None].expand(b, k, n, -1),
+                          h[:, None].expand(b, k, n, -1)], -1)  # fmt: skip
+        total = (m.message(pair) * near).sum(2)
+        obj = h[:, :k] + m.update(torch.cat([h[:, :k], total], -1))
+        h = torch.cat([obj, h[:, k:]], 1)
+    touched = near.any(2).to(objects.dtype)
+    return objects + m.decoder(h[:, :k]) * c.scale * touched
+
+
+def test_the_sparse_relations_match_a_dense_reference():
+    m = _model(torch.float64)
+    g = torch.Generator().manual_seed(3)
+    objects = torch.tensor([0.5, 0.0], dtype=torch.float64) + 0.03 * torch.randn(
+        2, 25, 2, generator=g, dtype=torch.float64
+    )
+    x_t = torch.tensor([[0.47, 0.0, 0.2], [0.5, -0.03, 1.4]], dtype=torch.float64)
+    x_t1 = x_t + torch.tensor([0.015, 0.004, 0.03], dtype=torch.float64)
+    out = m.step_particles(objects, x_t, x_t1)
+    assert not torch.equal(out, objects)
+    assert torch.allclose(out, _dense_reference(m, objects, x_t, x_t1), atol=1e-12)
+
+
 def test_gradients_wrt_the_pusher_poses_match_finite_differences():
     m = _model(torch.float64, hidden=8, steps=2)
     objects = torch.tensor([[[0.512, 0.004], [0.52, -0.012], [0.531, 0.0]]], dtype=torch.float64)

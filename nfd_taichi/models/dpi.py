@@ -142,8 +142,16 @@ class DPIModel(nn.Module):
         rel = self.edge_encoder(torch.cat([off, dist, senders[bi, si]], -1))  # [E, h]
         h = self.node_encoder(senders)  # [B, N, h]
         receiver_index = bi * k + ri  # into the objects flattened [B·K]
+        sender_index = bi * (k + p) + si  # into all particles flattened [B·N]
+        # the message's first layer on [relation, receiver, sender] is the sum of its three
+        # column blocks applied apart: the node blocks once a node, not once a relation
+        first, rest = self.message[0], self.message[1:]
+        w_rel, w_receiver, w_sender = first.weight.split(c.hidden, 1)
+        rel_in = nn.functional.linear(rel, w_rel, first.bias)
         for _ in range(c.steps):
-            msg = self.message(torch.cat([rel, h[bi, ri], h[bi, si]], -1))
+            to_receiver = nn.functional.linear(h[:, :k], w_receiver).reshape(b * k, -1)
+            to_sender = nn.functional.linear(h, w_sender).reshape(b * (k + p), -1)
+            msg = rest(rel_in + to_receiver[receiver_index] + to_sender[sender_index])
             total = msg.new_zeros(b * k, msg.shape[-1]).index_add_(0, receiver_index, msg)
             obj = h[:, :k]
             obj = obj + self.update(torch.cat([obj, total.view(b, k, -1)], -1))
