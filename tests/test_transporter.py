@@ -299,6 +299,9 @@ def test_seeded_search_keeps_its_budget_and_keys(checkpoint, model):
     key = run_key("test", "gather", "opt", seeded_cfg, 0)
     assert "+inittransporter4tp" in key and key != run_key("test", "gather", "opt", cfg, 0)
     assert "4 draws from transporter" in budget_label("opt", seeded_cfg)
+    policy_cfg = config_for_model(model, planner="transporter", policy_checkpoint=checkpoint)
+    label = budget_label("transporter", policy_cfg)
+    assert label.startswith("no search") and ", policy " in label and "none" not in label
     planner = make_planner("opt", model, seeded_cfg)
     assert planner.init is not None
     plan = planner.plan(obs, task, seeded_cfg, seed=1)

@@ -270,8 +270,11 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
     if planner == "transporter" or (planner in PLANNERS and cfg.init != "none"):
         from ..policies.transporter import checkpoint_tag
 
-        what = "policy" if planner == "transporter" else f"{cfg.init_proposals} draws from"
-        label += f", {what} {cfg.init} {checkpoint_tag(cfg.policy_checkpoint)}"
+        tag = checkpoint_tag(cfg.policy_checkpoint)
+        if planner == "transporter":
+            label += f", policy {tag}"
+        else:
+            label += f", {cfg.init_proposals} draws from {cfg.init} {tag}"
     if cfg.edge_margin is not None:
         label += f", edge {cfg.edge_margin:g} m"
     if planner in PLANNERS and cfg.crop is not None:
