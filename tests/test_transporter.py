@@ -264,6 +264,38 @@ def test_policy_pushes_keep_the_expert_constraints(checkpoint, model, obstacle):
         planner.plan(obs, Task("spread", g, []), cfg)
 
 
+def test_where_the_best_pushes_fail_the_checks_the_scored_set_widens(
+    checkpoint, model, monkeypatch
+):
+    """The policy executes its best push among those that pass: where every push of the
+    first starts × ends fails (a straight push across an obstacle), more are scored."""
+    import dataclasses
+
+    from nfd_taichi.policies.transporter import WIDENING
+
+    cfg = config_for_model(model, planner="transporter", policy_checkpoint=checkpoint)
+    planner = dataclasses.replace(make_planner("transporter", model, cfg), starts=1, ends=2)
+    obs, task = _scene(False)
+    first, _ = planner.candidates(obs, task, cfg)
+    blocked = {(*s.tolist(), *e.tolist()) for _, s, e in first}
+    real = TransporterPlanner._straight
+
+    def checks(self, scene, start, end, cfg):
+        if (*start.tolist(), *end.tolist()) in blocked:
+            return None
+        return real(self, scene, start, end, cfg)
+
+    monkeypatch.setattr(TransporterPlanner, "_straight", checks)
+    plan = planner.plan(obs, task, cfg)
+    assert plan.feasible
+    wider, scene = planner.candidates(obs, task, cfg, WIDENING[1], 2 * WIDENING[1])
+    best = next(p for _, s, e in wider if (p := checks(planner, scene, s, e, cfg)) is not None)
+    torch.testing.assert_close(plan.waypoints, torch.as_tensor(best[1], dtype=torch.float32))
+    # nothing passes anywhere: the fallback push, marked infeasible
+    monkeypatch.setattr(TransporterPlanner, "_straight", lambda *a: None)
+    assert not planner.plan(obs, task, cfg).feasible
+
+
 def _other_goal(task):
     cx, cy = task.grid.center
     c = task.goals[0]["center"]

@@ -594,6 +594,9 @@ def checkpoint_tag(path) -> str:
 # ---- the planner ---------------------------------------------------------------------------
 
 
+WIDENING = (1, 4, 16)  # the starts and ends scored, × the planner's, until k pushes pass
+
+
 @dataclass(frozen=True)
 class TransporterPlanner:
     """The learned push policy behind the planner interface (module docstring). Lengths in
@@ -621,9 +624,15 @@ class TransporterPlanner:
         """The expert's blade geometry and push helpers for this blade."""
         return ExpertPlanner(self.pusher_length, self.pusher_thickness)
 
-    def candidates(self, obs: Observation, task: Task, cfg: PlannerConfig):
-        """Every scored push ``(log-probability, start xy, end xy)``, best first, and the
-        scene the checks run on."""
+    def candidates(
+        self, obs: Observation, task: Task, cfg: PlannerConfig, starts: int | None = None,
+        ends: int | None = None,
+    ):  # fmt: skip
+        """The pushes of the ``starts`` best start pixels × the ``ends`` best end pixels of
+        each (default: the planner's), scored ``(log-probability, start xy, end xy)``, best
+        first, and the scene the checks run on."""
+        starts = self.starts if starts is None else int(starts)
+        ends = self.ends if ends is None else int(ends)
         if task.kind not in self.tasks:
             raise ValueError(
                 f"the transporter policy plans {', '.join(self.tasks)} only, not {task.kind!r}"
@@ -643,13 +652,13 @@ class TransporterPlanner:
             if task.obstacle_mask is not None:
                 ok &= ~task.obstacle_mask.flatten()
             att = att.masked_fill(~ok, -math.inf)
-            top = torch.topk(att, min(self.starts, int(ok.sum()) or 1))
+            top = torch.topk(att, min(starts, int(ok.sum()) or 1))
             ij = torch.stack([top.indices // w, top.indices % w], 1).to(torch.float32) + 0.5
             tr = self.net.transport_many(x, ij)  # [S, R, H, W]
             tr = torch.log_softmax(tr.flatten(1), 1).view(len(ij), -1, h * w)
             # p(end | start): summed over the rotations (the push's heading is its chord's)
             tr = torch.logsumexp(tr, 1)
-            best = torch.topk(tr, min(self.ends, tr.shape[1]), dim=1)
+            best = torch.topk(tr, min(ends, tr.shape[1]), dim=1)
         out = []
         for si in range(len(top.indices)):
             s_xy = xy[top.indices[si]].numpy()
@@ -689,14 +698,20 @@ class TransporterPlanner:
     def pushes(self, obs: Observation, task: Task, cfg: PlannerConfig, k: int) -> list:
         """The ``k`` best pushes that pass the checks: ``(log-probability, vertices,
         waypoints)``, best first (fewer where fewer pass)."""
-        found = []
-        cands, scene = self.candidates(obs, task, cfg)
-        for score, s, e in cands:
-            push = self._straight(scene, s, e, cfg)
-            if push is not None:
-                found.append((score, *push))
-                if len(found) >= k:
-                    break
+        checked: dict = {}  # (start, end) -> the push, or None where it fails the checks
+        # where too few of the best pushes pass (a straight push round an obstacle), widen
+        # the starts and ends scored: the policy's best pushes among those that pass
+        for widen in WIDENING:
+            found = []
+            cands, scene = self.candidates(obs, task, cfg, self.starts * widen, self.ends * widen)
+            for score, s, e in cands:
+                key = (*s.tolist(), *e.tolist())
+                if key not in checked:
+                    checked[key] = self._straight(scene, s, e, cfg)
+                if checked[key] is not None:
+                    found.append((score, *checked[key]))
+                    if len(found) >= k:
+                        return found
         return found
 
     def proposals(self, obs: Observation, task: Task, cfg: PlannerConfig, k: int) -> torch.Tensor:
