@@ -340,6 +340,27 @@ def test_seeded_search_keeps_its_budget_and_keys(checkpoint, model):
     assert plan.waypoints.shape[1] == 3 and plan.initial_cost is not None
 
 
+def test_compute_benchmark_times_seeded_against_unseeded_search(checkpoint, capsys):
+    from nfd_taichi.benchmarks import models
+    from nfd_taichi.cli import benchmark
+
+    result = models.run(quick=True, policy_checkpoint=checkpoint)
+    by = {(r["model"], r["planner"]): r for r in result["rows"]}
+    for p in ("opt", "curve"):
+        seeded, plain = by[(models.SEEDED, p)], by[("NFD (shipped)", p)]
+        assert seeded["time_vs_shipped_nfd"] == pytest.approx(
+            seeded["median_s"] / plain["median_s"]
+        )
+        assert (
+            seeded["label"].endswith("seeded by the policy") and seeded["params"] == plain["params"]
+        )
+    assert ("DPI", "opt") in by and "seeded by the policy" in models.report_body(result)
+    missing = ["--only", "models", "--quick", "--policy-checkpoint", "no/such/policy.pt"]
+    assert benchmark.main(missing) == 2
+    assert benchmark.main(["--only", "kernels", "--policy-checkpoint", checkpoint]) == 2
+    assert "add --only models" in capsys.readouterr().err
+
+
 def test_one_trial_of_each_from_the_command_line(checkpoint, tmp_path):
     from nfd_taichi.cli import evaluate, plan
 

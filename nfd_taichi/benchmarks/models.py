@@ -1,6 +1,7 @@
 """Compute of every dynamics model the planners run (the paper's Table 3): parameters,
 GFLOP of one prediction with 50 and 200 objects, and seconds a planned push at the paper's
-budget, RS and Opt, all in one run on the same scenes.
+budget, RS and Opt (and the shipped NFD's Curve, unseeded and, given a policy checkpoint,
+seeded by the learned policy), all in one run on the same scenes.
 
 - models: the shipped NFD, the classic 6/12/24 NFD U-Net, DVF and DVF-improved (conv width
   8, 256 latent units, the trained baselines' size), the DPI-Net-style particle model
@@ -83,24 +84,38 @@ def time_push(planner, cases, cfg) -> list[float]:
     return times
 
 
-def run(quick: bool = False) -> dict:
+SEEDED = "NFD (shipped), seeded by the policy"
+
+
+def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
+    """Every model's rows; with ``policy_checkpoint`` (a ``train.py transporter`` policy)
+    also NFD-Opt and NFD-Curve seeded by it (``--init transporter``), against the same
+    searches unseeded in the same run."""
     budget = QUICK_BUDGET if quick else BUDGET
     built = models()
     shipped = built["NFD (shipped)"]
     cases = scene_observations(shipped, 2 if quick else 4)
     rows = []
-    entries = [(name, m, p) for name, m in built.items() for p in ("rs", "opt")]
-    entries += [("OC (analytic)", shipped, "oc-rs")]
-    for name, model, planner_name in entries:
-        cfg = config_for_model(model, planner=planner_name, **budget)
+    entries = [(name, m, p, {}) for name, m in built.items() for p in ("rs", "opt")]
+    entries.insert(2, ("NFD (shipped)", shipped, "curve", {}))
+    if policy_checkpoint is not None:
+        seeded = {"init": "transporter", "policy_checkpoint": str(policy_checkpoint)}
+        entries[3:3] = [(SEEDED, shipped, p, seeded) for p in ("opt", "curve")]
+    entries += [("OC (analytic)", shipped, "oc-rs", {})]
+    for name, model, planner_name, extra in entries:
+        cfg = config_for_model(model, planner=planner_name, **budget, **extra)
         planner = make_planner(planner_name, model, cfg)
-        warm = config_for_model(model, planner=planner_name, **QUICK_BUDGET)
+        warm = config_for_model(model, planner=planner_name, **QUICK_BUDGET, **extra)
         planner.plan(*cases[0], warm, seed=0)  # compile the kernels, size the allocator
         times = time_push(planner, cases, cfg)
         own = planner_name != "oc-rs"
         row = {
             "model": name,
-            "label": getattr(model, "label", name) if own else "OC (analytic)",
+            "label": (
+                getattr(model, "label", name) + (", seeded by the policy" if extra else "")
+                if own
+                else "OC (analytic)"
+            ),  # fmt: skip
             "planner": planner_name,
             "params": int(sum(p.numel() for p in model.parameters())) if own else 0,
             "gflop_per_prediction": prediction_gflop(model) if own else None,
@@ -109,7 +124,7 @@ def run(quick: bool = False) -> dict:
         }
         rows.append(row)
         print(f"{name} {planner_name}: median {row['median_s']:.2f} s a push", flush=True)
-    base = {r["planner"]: r["median_s"] for r in rows if r["model"] == "NFD (shipped)"}
+    base = {r["planner"]: r["median_s"] for r in rows if r["model"] == "NFD (shipped)"}  # unseeded
     for r in rows:
         ref = base.get(r["planner"], base["rs"])
         r["time_vs_shipped_nfd"] = r["median_s"] / ref
@@ -134,7 +149,7 @@ def report_body(results: dict) -> str:
         f"{results['threads']} torch threads, budget {results['budget']} plus the short-push "
         "group. Field models roll out 32-px windows where they can (NFD), else the whole "
         "field; the particle models plan on the true object positions, rendered into fields. "
-        "OC's time ratio is against NFD-RS. The paper's Table 3: DPI 3.91e5 params, 0.753 / "
+        "Each time ratio is against the unseeded shipped NFD's same search; OC's against NFD-RS. The paper's Table 3: DPI 3.91e5 params, 0.753 / "
         "8.43 GFLOP at 50 / 200 particles; DVF 6.95e7, 0.162 / 0.162; NFD 1.53e4, 7.36e-3 / "
         "7.36e-3.\n"
     )

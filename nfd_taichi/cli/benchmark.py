@@ -4,6 +4,7 @@
     nfd-benchmark --only kernels --out docs/results/benchmark_kernels
     nfd-benchmark --only planner --out docs/results/benchmark_planner
     nfd-benchmark --only models --out docs/results/compute
+    nfd-benchmark --only models --policy-checkpoint runs/transporter_1k.pt --out OUT
 
 Each section lives in ``nfd_taichi.benchmarks.<name>`` and exposes ``run(quick) -> dict``;
 with --out the results are written as a report (STEM.md and STEM.json).
@@ -25,6 +26,10 @@ def build_parser():
     p.add_argument("--only", choices=SECTIONS, action="append", help="run only these sections")
     p.add_argument("--quick", action="store_true", help="smaller sizes, for a smoke run")
     p.add_argument("--out", help="report stem: writes STEM.md and STEM.json")
+    p.add_argument(
+        "--policy-checkpoint",
+        help="models: also NFD-Opt and NFD-Curve seeded by this learned policy (train.py transporter)",
+    )
     return p
 
 
@@ -39,13 +44,20 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
 
 
 def _main(args, command: str) -> int:
+    from ..policies.transporter import load_policy
     from ..reports import markdown_table, provenance, write_report
 
+    sections = args.only or SECTIONS
+    if args.policy_checkpoint is not None:
+        if "models" not in sections:
+            raise ValueError("--policy-checkpoint seeds the models section: add --only models")
+        load_policy(args.policy_checkpoint)  # a missing or damaged checkpoint fails first
     results, bodies = {}, {}
-    for name in args.only or SECTIONS:
+    for name in sections:
         module = importlib.import_module(f"nfd_taichi.benchmarks.{name}")
         print(f"== {name} ==", flush=True)
-        results[name] = module.run(quick=args.quick)
+        extra = {"policy_checkpoint": args.policy_checkpoint} if name == "models" else {}
+        results[name] = module.run(quick=args.quick, **extra)
         # a section may render its own table; else one row a measure
         render = getattr(module, "report_body", None)
         bodies[name] = (
