@@ -96,11 +96,12 @@ def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
     shipped = built["NFD (shipped)"]
     cases = scene_observations(shipped, 2 if quick else 4)
     rows = []
-    entries = [(name, m, p, {}) for name, m in built.items() for p in ("rs", "opt")]
-    entries.insert(2, ("NFD (shipped)", shipped, "curve", {}))
+    entries = [("NFD (shipped)", shipped, p, {}) for p in ("rs", "opt", "curve")]
     if policy_checkpoint is not None:
         seeded = {"init": "transporter", "policy_checkpoint": str(policy_checkpoint)}
-        entries[3:3] = [(SEEDED, shipped, p, seeded) for p in ("opt", "curve")]
+        entries += [(SEEDED, shipped, p, seeded) for p in ("opt", "curve")]
+    entries += [(name, m, p, {}) for name, m in built.items() if m is not shipped
+                for p in ("rs", "opt")]  # fmt: skip
     entries += [("OC (analytic)", shipped, "oc-rs", {})]
     for name, model, planner_name, extra in entries:
         cfg = config_for_model(model, planner=planner_name, **budget, **extra)
@@ -112,7 +113,7 @@ def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
         row = {
             "model": name,
             "label": (
-                getattr(model, "label", name) + (", seeded by the policy" if extra else "")
+                getattr(model, "label", name) + (", seeded by the policy" if name == SEEDED else "")
                 if own
                 else "OC (analytic)"
             ),  # fmt: skip

@@ -597,6 +597,40 @@ def checkpoint_tag(path) -> str:
 WIDENING = (1, 4, 16)  # the starts and ends scored, × the planner's, until k pushes pass
 
 
+class _Scores:
+    """One scene's policy scores: log p(start) over the allowed start pixels, and each
+    start's log p(end | start) computed the first time a set of pairs includes it."""
+
+    def __init__(self, net, x, xy, att, allowed: int, width: int) -> None:
+        self.net, self.x, self.xy, self.att = net, x, xy, att
+        self.allowed, self.width = allowed, width
+        self.ends_of: dict[int, torch.Tensor] = {}  # start pixel -> log p(end | start) [H·W]
+
+    def pairs(self, starts: int, ends: int) -> list:
+        """``(log-probability, start xy, end xy)`` of the ``starts`` best start pixels × the
+        ``ends`` best end pixels of each, best first."""
+        w = self.width
+        with torch.no_grad():
+            top = torch.topk(self.att, min(starts, self.allowed or 1))
+            new = [i for i in top.indices.tolist() if i not in self.ends_of]
+            if new:
+                idx = torch.tensor(new)
+                ij = torch.stack([idx // w, idx % w], 1).to(torch.float32) + 0.5
+                tr = self.net.transport_many(self.x, ij)  # [S, R, H, W]
+                tr = torch.log_softmax(tr.flatten(1), 1).view(len(new), tr.shape[1], -1)
+                # p(end | start): summed over the rotations (the push's heading is its chord's)
+                self.ends_of.update(zip(new, torch.logsumexp(tr, 1), strict=True))
+            tr = torch.stack([self.ends_of[i] for i in top.indices.tolist()])
+            best = torch.topk(tr, min(ends, tr.shape[1]), dim=1)
+        out = []
+        for si, start in enumerate(top.indices.tolist()):
+            s_xy = self.xy[start].numpy()
+            for v, idx in zip(best.values[si].tolist(), best.indices[si].tolist(), strict=True):
+                out.append((float(top.values[si]) + v, s_xy, self.xy[idx].numpy()))
+        out.sort(key=lambda c: -c[0])
+        return out
+
+
 @dataclass(frozen=True)
 class TransporterPlanner:
     """The learned push policy behind the planner interface (module docstring). Lengths in
@@ -624,15 +658,9 @@ class TransporterPlanner:
         """The expert's blade geometry and push helpers for this blade."""
         return ExpertPlanner(self.pusher_length, self.pusher_thickness)
 
-    def candidates(
-        self, obs: Observation, task: Task, cfg: PlannerConfig, starts: int | None = None,
-        ends: int | None = None,
-    ):  # fmt: skip
-        """The pushes of the ``starts`` best start pixels × the ``ends`` best end pixels of
-        each (default: the planner's), scored ``(log-probability, start xy, end xy)``, best
-        first, and the scene the checks run on."""
-        starts = self.starts if starts is None else int(starts)
-        ends = self.ends if ends is None else int(ends)
+    def scores(self, obs: Observation, task: Task, cfg: PlannerConfig):
+        """The policy's scores of one scene (``_Scores``: the attention computed here, each
+        start's end scores when first asked for) and the scene the checks run on."""
         if task.kind not in self.tasks:
             raise ValueError(
                 f"the transporter policy plans {', '.join(self.tasks)} only, not {task.kind!r}"
@@ -652,20 +680,18 @@ class TransporterPlanner:
             if task.obstacle_mask is not None:
                 ok &= ~task.obstacle_mask.flatten()
             att = att.masked_fill(~ok, -math.inf)
-            top = torch.topk(att, min(starts, int(ok.sum()) or 1))
-            ij = torch.stack([top.indices // w, top.indices % w], 1).to(torch.float32) + 0.5
-            tr = self.net.transport_many(x, ij)  # [S, R, H, W]
-            tr = torch.log_softmax(tr.flatten(1), 1).view(len(ij), -1, h * w)
-            # p(end | start): summed over the rotations (the push's heading is its chord's)
-            tr = torch.logsumexp(tr, 1)
-            best = torch.topk(tr, min(ends, tr.shape[1]), dim=1)
-        out = []
-        for si in range(len(top.indices)):
-            s_xy = xy[top.indices[si]].numpy()
-            for v, idx in zip(best.values[si].tolist(), best.indices[si].tolist(), strict=True):
-                out.append((float(top.values[si]) + v, s_xy, xy[idx].numpy()))
-        out.sort(key=lambda c: -c[0])
-        return out, scene
+        return _Scores(self.net, x, xy, att, int(ok.sum()), w), scene
+
+    def candidates(
+        self, obs: Observation, task: Task, cfg: PlannerConfig, starts: int | None = None,
+        ends: int | None = None,
+    ):  # fmt: skip
+        """The pushes of the ``starts`` best start pixels × the ``ends`` best end pixels of
+        each (default: the planner's), scored ``(log-probability, start xy, end xy)``, best
+        first, and the scene the checks run on."""
+        scores, scene = self.scores(obs, task, cfg)
+        return scores.pairs(self.starts if starts is None else int(starts),
+                            self.ends if ends is None else int(ends)), scene  # fmt: skip
 
     def _straight(self, scene: _Scene, start: np.ndarray, end: np.ndarray, cfg: PlannerConfig):
         """``(vertices [2, 2], waypoints [T, 3])`` of the straight push from ``start`` towards
@@ -699,12 +725,12 @@ class TransporterPlanner:
         """The ``k`` best pushes that pass the checks: ``(log-probability, vertices,
         waypoints)``, best first (fewer where fewer pass)."""
         checked: dict = {}  # (start, end) -> the push, or None where it fails the checks
+        scores, scene = self.scores(obs, task, cfg)
         # where too few of the best pushes pass (a straight push round an obstacle), widen
         # the starts and ends scored: the policy's best pushes among those that pass
         for widen in WIDENING:
             found = []
-            cands, scene = self.candidates(obs, task, cfg, self.starts * widen, self.ends * widen)
-            for score, s, e in cands:
+            for score, s, e in scores.pairs(self.starts * widen, self.ends * widen):
                 key = (*s.tolist(), *e.tolist())
                 if key not in checked:
                     checked[key] = self._straight(scene, s, e, cfg)
