@@ -546,6 +546,13 @@ def test_train_cli_trains_a_dvf_baseline_with_early_stopping(tiny_data, tmp_path
     from nfd_taichi.models import load_model
 
     assert load_model(tmp_path / "e.pt").action == "vector"
+    # its learning curve as a report, read back from what the run wrote
+    assert main(["curves", str(out), "--report", str(tmp_path / "curves")]) == 0
+    report = json.loads((tmp_path / "curves.json").read_text())
+    (run,) = report["runs"]
+    assert run["status"] == "early-stopped" and run["epochs"] == list(range(1, len(history) + 1))
+    assert run["best"] == min(r["val_mse"] for r in history)
+    assert (tmp_path / "curves.png").stat().st_size > 0
 
 
 def test_the_particle_model_trains_on_the_object_centres(tiny_data, tmp_path):

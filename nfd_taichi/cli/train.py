@@ -12,6 +12,10 @@ OUT/best.pt on the best validation MSE and OUT/history.json; --export copies bes
 at the end (atomically).
 
     nfd-train transporter --data data/expert_1k.h5 --out runs/transporter_1k.pt
+
+With ``curves`` first, the learning curves of finished or running runs as a report:
+
+    nfd-train curves runs/dvf runs/dpi runs/transporter_1k.pt --report docs/results/curves
 """
 
 from __future__ import annotations
@@ -175,6 +179,29 @@ def _transporter(args, command: str) -> int:
     return 0
 
 
+CURVES_DOC = """The learning curves of training runs (run folders, or policy checkpoints) as a
+report: best epoch and score, the change over the last epochs, whether early stopping ended
+the run, and a figure.
+
+    nfd-train curves runs/dvf_8_256 runs/dpi runs/transporter_1k.pt --report docs/results/curves
+"""
+
+
+def build_curves_parser():
+    p = make_parser(CURVES_DOC)
+    p.prog = f"{p.prog} curves"
+    p.add_argument("runs", nargs="+", help="run folders (train.py --out) or policy checkpoints")
+    p.add_argument("--report", required=True, help="report stem: STEM.md, STEM.json, STEM.png")
+    return p
+
+
+def _curves(args, command: str) -> int:
+    from ..training.curves import write_curves_report
+
+    print(f"wrote {write_curves_report(args.runs, args.report, command)}")
+    return 0
+
+
 def _main(args, command: str) -> int:
     from pathlib import Path
 
@@ -225,13 +252,17 @@ def _main(args, command: str) -> int:
 
 _nfd_main = entry_point(build_parser, _main, "train.py")
 _transporter_main = entry_point(build_transporter_parser, _transporter, "train.py transporter")
+_curves_main = entry_point(build_curves_parser, _curves, "train.py curves")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The NFD model, or with ``transporter`` first the learned push policy."""
+    """The NFD model; with ``transporter`` first the learned push policy; with ``curves``
+    first the learning-curve report."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["transporter"]:
         return _transporter_main(argv[1:])
+    if argv[:1] == ["curves"]:
+        return _curves_main(argv[1:])
     return _nfd_main(argv)
 
 

@@ -1,0 +1,205 @@
+"""Learning curves of training runs, read back from what training wrote: a dynamics run's
+folder (``history.json`` and ``config.json``, written by ``train_dynamics``) or a policy
+checkpoint's record (``train.py transporter`` writes ``OUT`` with ``.json`` for its suffix).
+
+A curve is the validation score training keeps (the unrolled MSE where the run trains on
+rollouts, else the single-step MSE; the policy's cross-entropy) against the epoch. Whether a
+run has converged is read from its own early-stopping rule: it stopped because ``patience``
+epochs brought no better validation score.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..atomic_io import atomic_write
+
+# the stretch of a curve its tail change is measured over (epochs)
+TAIL = 10
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One run's learning curve and the rule it stopped by."""
+
+    name: str
+    model: str
+    score: str  # the validation score's name
+    epochs: list[int]
+    val: list[float]
+    train: list[float]
+    seconds: float  # training time, all epochs
+    max_epochs: int | None
+    patience: int | None
+
+    @property
+    def best_epoch(self) -> int:
+        return self.epochs[self.val.index(min(self.val))]
+
+    @property
+    def best(self) -> float:
+        return min(self.val)
+
+    @property
+    def status(self) -> str:
+        """``early-stopped`` (patience ran out), ``all epochs`` or ``running``."""
+        since = len(self.val) - 1 - self.val.index(min(self.val))
+        if self.patience is not None and since >= self.patience:
+            return "early-stopped"
+        if self.max_epochs is not None and len(self.epochs) >= self.max_epochs:
+            return "all epochs"
+        return "running"
+
+    def tail_change(self, window: int = TAIL) -> float | None:
+        """Relative change of the best validation score over the last ``window`` epochs
+        (best of all epochs against best of those before them; negative: still improving);
+        None for a curve no longer than the window."""
+        if len(self.val) <= window:
+            return None
+        before = min(self.val[:-window])
+        return min(self.val) / before - 1.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "model": self.model, "score": self.score,
+            "epochs": self.epochs, "val": self.val, "train": self.train,
+            "seconds": self.seconds, "max_epochs": self.max_epochs, "patience": self.patience,
+            "best_epoch": self.best_epoch, "best": self.best, "status": self.status,
+            "tail_change": self.tail_change(),
+        }  # fmt: skip
+
+
+def _finite(values: list) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+def read_curve(path: str | Path) -> Curve:
+    """The learning curve of a dynamics run folder or of a policy checkpoint (its ``.json``
+    record, or the ``.pt`` beside it); ``ValueError`` naming what is missing."""
+    path = Path(path)
+    if path.is_dir():
+        hist, conf = path / "history.json", path / "config.json"
+        for f in (hist, conf):
+            if not f.is_file():
+                raise ValueError(f"{path}: no {f.name} (not a train.py run folder)")
+        history = json.loads(hist.read_text())
+        config = json.loads(conf.read_text())
+        train = config.get("train", {})
+        unrolled = bool(history) and "val_unrolled_mse" in history[0]
+        key = "val_unrolled_mse" if unrolled else "val_mse"
+        return _curve(
+            path.name,
+            config.get("model_name", "nfd"),
+            key,
+            history,
+            key,
+            "train_loss",
+            sum(r["seconds"] for r in history),
+            train.get("epochs"),
+            train.get("patience"),
+        )
+    record_path = path.with_suffix(".json")
+    if not record_path.is_file():
+        raise ValueError(f"{path}: neither a run folder nor a policy record ({record_path})")
+    record = json.loads(record_path.read_text())
+    history, train = record.get("history", []), record.get("train", {})
+    return _curve(
+        path.stem,
+        "transporter",
+        "val_loss",
+        history,
+        "val_loss",
+        "train_loss",
+        history[-1]["seconds"] if history else 0.0,  # the policy's record is cumulative
+        train.get("epochs"),
+        train.get("patience"),
+    )
+
+
+def _curve(name, model, score, history, val_key, train_key, seconds, max_epochs, patience):
+    if not history:
+        raise ValueError(f"{name}: the learning curve is empty (no epoch finished)")
+    try:
+        val = [float(r[val_key]) for r in history]
+        train = [float(r[train_key]) for r in history]
+        # the policy counts epochs from 0, dynamics runs from 1: shown from 1 for both
+        first = 1 - int(history[0]["epoch"])
+        epochs = [int(r["epoch"]) + first for r in history]
+    except KeyError as e:
+        raise ValueError(f"{name}: an epoch record lacks {e}") from e
+    if not _finite(val):
+        raise ValueError(f"{name}: the validation score is not finite at every epoch")
+    return Curve(name, model, score, epochs, val, train, float(seconds), max_epochs, patience)
+
+
+def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
+    """Headers and rows of the learning-curve table."""
+    headers = [
+        "run", "model", "validation score", "epochs (of max)", "best epoch", "best",
+        f"change over the last {TAIL} epochs", "stopped", "training time",
+    ]  # fmt: skip
+    rows = []
+    for c in curves:
+        tail = c.tail_change()
+        rows.append([
+            c.name, c.model, c.score,
+            f"{len(c.epochs)} ({c.max_epochs if c.max_epochs is not None else '–'})",
+            c.best_epoch, f"{c.best:.4g}", "–" if tail is None else f"{100 * tail:+.2f} %",
+            c.status, f"{c.seconds / 3600:.2f} h",
+        ])  # fmt: skip
+    return headers, rows
+
+
+def save_curves_figure(curves: list[Curve], path: str | Path) -> None:
+    """Validation (solid) and training (dashed) score against epoch, one panel per score,
+    log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scores = sorted({c.score for c in curves})
+    fig, axes = plt.subplots(1, len(scores), figsize=(6 * len(scores), 4.2), squeeze=False)
+    for ax, score in zip(axes[0], scores, strict=True):
+        for c in (c for c in curves if c.score == score):
+            (line,) = ax.plot(c.epochs, c.val, label=c.name)
+            ax.plot(c.epochs, c.train, "--", color=line.get_color(), alpha=0.5)
+            ax.plot([c.best_epoch], [c.best], "o", color=line.get_color())
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(f"{score} (solid), train loss (dashed)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
+    plt.close(fig)
+
+
+def write_curves_report(paths: list[str | Path], stem: str | Path, command: str) -> Path:
+    """``STEM.md`` / ``STEM.json`` (the table and every curve) and ``STEM.png``; returns the
+    markdown's path."""
+    from ..reports import markdown_table, provenance, write_report
+
+    curves = [read_curve(p) for p in paths]
+    stem = Path(stem)
+    figure = stem.with_name(stem.name + ".png")
+    save_curves_figure(curves, figure)
+    headers, rows = curves_table(curves)
+    body = (
+        markdown_table(headers, rows)
+        + f"\n- validation score: what the run keeps its best weights by (MSE on held-out "
+        f"episodes; the policy's cross-entropy on held-out scenes).\n"
+        f"- change over the last {TAIL} epochs: the best score of the whole run against the "
+        f"best before those epochs (negative: still improving).\n"
+        f"- stopped: `early-stopped` where `patience` epochs brought no better score (the "
+        f"run converged by its own rule), `all epochs` where it ran its maximum, `running` "
+        f"where it has done neither yet.\n\n![learning curves]({figure.name})\n"
+    )
+    md, _ = write_report(
+        stem, "Learning curves", body, {"runs": [c.to_dict() for c in curves]},
+        provenance(command),
+    )  # fmt: skip
+    return md
