@@ -507,16 +507,19 @@ def train_transporter(
 
 def policy_costs(paths) -> list[dict]:
     """What each policy checkpoint cost to make: its tag (``checkpoint_tag``), the expert
-    pushes it trained and validated on, parameters, epochs, best epoch and loss, seconds."""
+    pushes it trained and validated on, parameters, epochs, best epoch (counted from 1, as
+    the dynamics runs count theirs) and loss, seconds."""
     out = []
     for path in paths:
         _, rec = load_policy(path)
         history = rec.get("history", [])
+        best = rec.get("best_epoch")
         out.append({
             "path": str(path), "tag": checkpoint_tag(path),
             "train_pushes": rec["train_pushes"], "val_pushes": rec["val_pushes"],
             "parameters": rec["parameters"], "epochs": len(history),
-            "best_epoch": rec.get("best_epoch"), "best_val_loss": rec.get("best_val_loss"),
+            "best_epoch": None if best is None else best + 1,
+            "best_val_loss": rec.get("best_val_loss"),
             "seconds": history[-1]["seconds"] if history else 0.0,
         })  # fmt: skip
     return out

@@ -148,7 +148,7 @@ def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
         rows.append([
             c.name, c.model, c.score,
             f"{len(c.epochs)} ({c.max_epochs if c.max_epochs is not None else '–'})",
-            c.best_epoch, f"{c.best:.4g}", "–" if tail is None else f"{100 * tail:+.2f} %",
+            c.best_epoch, f"{c.best:.4g}" if c.best < 1 else f"{c.best:.3f}", "–" if tail is None else f"{100 * tail:+.2f} %",
             c.status, f"{c.seconds / 3600:.2f} h",
         ])  # fmt: skip
     return headers, rows
