@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..atomic_io import atomic_write
 
 # the stretch of a curve its tail change is measured over (epochs)
@@ -32,9 +34,14 @@ class Curve:
     epochs: list[int]
     val: list[float]
     train: list[float]
-    seconds: float  # training time, all epochs
+    epoch_seconds: list[float]  # training time of each epoch
     max_epochs: int | None
     patience: int | None
+
+    @property
+    def seconds(self) -> float:
+        """Training time, all epochs."""
+        return float(sum(self.epoch_seconds))
 
     @property
     def best_epoch(self) -> int:
@@ -67,7 +74,7 @@ class Curve:
         return {
             "name": self.name, "model": self.model, "score": self.score,
             "epochs": self.epochs, "val": self.val, "train": self.train,
-            "seconds": self.seconds, "max_epochs": self.max_epochs, "patience": self.patience,
+            "epoch_seconds": self.epoch_seconds, "seconds": self.seconds, "max_epochs": self.max_epochs, "patience": self.patience,
             "best_epoch": self.best_epoch, "best": self.best, "status": self.status,
             "tail_change": self.tail_change(),
         }  # fmt: skip
@@ -98,7 +105,7 @@ def read_curve(path: str | Path) -> Curve:
             history,
             key,
             "train_loss",
-            sum(r["seconds"] for r in history),
+            [float(r["seconds"]) for r in history],
             train.get("epochs"),
             train.get("patience"),
         )
@@ -114,13 +121,14 @@ def read_curve(path: str | Path) -> Curve:
         history,
         "val_loss",
         "train_loss",
-        history[-1]["seconds"] if history else 0.0,  # the policy's record is cumulative
+        # the policy's record counts seconds from the start of the run
+        np.diff([0.0] + [float(r["seconds"]) for r in history]).tolist(),
         train.get("epochs"),
         train.get("patience"),
     )
 
 
-def _curve(name, model, score, history, val_key, train_key, seconds, max_epochs, patience):
+def _curve(name, model, score, history, val_key, train_key, epoch_seconds, max_epochs, patience):
     if not history:
         raise ValueError(f"{name}: the learning curve is empty (no epoch finished)")
     try:
@@ -133,14 +141,14 @@ def _curve(name, model, score, history, val_key, train_key, seconds, max_epochs,
         raise ValueError(f"{name}: an epoch record lacks {e}") from e
     if not _finite(val):
         raise ValueError(f"{name}: the validation score is not finite at every epoch")
-    return Curve(name, model, score, epochs, val, train, float(seconds), max_epochs, patience)
+    return Curve(name, model, score, epochs, val, train, epoch_seconds, max_epochs, patience)
 
 
 def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
     """Headers and rows of the learning-curve table."""
     headers = [
         "run", "model", "validation score", "epochs (of max)", "best epoch", "best",
-        f"change over the last {TAIL} epochs", "stopped", "training time",
+        f"change over the last {TAIL} epochs", "stopped", "s / epoch (median)", "training time",
     ]  # fmt: skip
     rows = []
     for c in curves:
@@ -149,7 +157,7 @@ def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
             c.name, c.model, c.score,
             f"{len(c.epochs)} ({c.max_epochs if c.max_epochs is not None else '–'})",
             c.best_epoch, f"{c.best:.4g}" if c.best < 1 else f"{c.best:.3f}", "–" if tail is None else f"{100 * tail:+.2f} %",
-            c.status, f"{c.seconds / 3600:.2f} h",
+            c.status, f"{np.median(c.epoch_seconds):.0f}", f"{c.seconds / 3600:.2f} h",
         ])  # fmt: skip
     return headers, rows
 
