@@ -26,7 +26,7 @@ def test_a_curve_reads_its_stopping_rule_and_tail_change(tmp_path):
     assert (c.best_epoch, c.best, c.seconds) == (9, 6.0, 120.0)
     assert c.tail_change() == pytest.approx(6.0 / 8.0 - 1.0)  # -25 %
     assert c.status == "early-stopped"  # three epochs after the best brought nothing better
-    assert read_curve(_run(tmp_path / "b", vals, patience=4)).status == "running"
+    assert read_curve(_run(tmp_path / "b", vals, patience=4)).status == "unfinished"
     assert read_curve(_run(tmp_path / "c", vals, epochs=12, patience=None)).status == "all epochs"
     assert read_curve(_run(tmp_path / "d", vals[:5])).tail_change() is None
 

@@ -53,13 +53,14 @@ class Curve:
 
     @property
     def status(self) -> str:
-        """``early-stopped`` (patience ran out), ``all epochs`` or ``running``."""
+        """``early-stopped`` (patience ran out), ``all epochs``, or ``unfinished`` (still running,
+        or stopped before either)."""
         since = len(self.val) - 1 - self.val.index(min(self.val))
         if self.patience is not None and since >= self.patience:
             return "early-stopped"
         if self.max_epochs is not None and len(self.epochs) >= self.max_epochs:
             return "all epochs"
-        return "running"
+        return "unfinished"
 
     def tail_change(self, window: int = TAIL) -> float | None:
         """Relative change of the best validation score over the last ``window`` epochs
@@ -203,8 +204,9 @@ def write_curves_report(paths: list[str | Path], stem: str | Path, command: str)
         f"- change over the last {TAIL} epochs: the best score of the whole run against the "
         f"best before those epochs (negative: still improving).\n"
         f"- stopped: `early-stopped` where `patience` epochs brought no better score (the "
-        f"run converged by its own rule), `all epochs` where it ran its maximum, `running` "
-        f"where it has done neither yet.\n\n![learning curves]({figure.name})\n"
+        f"run converged by its own rule), `all epochs` where it ran its maximum, `unfinished` "
+        f"where it has done neither (still running, or stopped by hand).\n\n"
+        f"![learning curves]({figure.name})\n"
     )
     md, _ = write_report(
         stem, "Learning curves", body, {"runs": [c.to_dict() for c in curves]},
