@@ -641,3 +641,15 @@ def test_the_prediction_sweep_trains_each_model_to_convergence_and_resumes(tiny_
     again = prediction_sweep(ds, [40], ["nfd", "dvf"], cfg, state, log=seen.append,
                              architectures=archs)  # fmt: skip
     assert again["results"] == json.loads(json.dumps(res)) and "resuming" in seen[0]
+    # a training cut off after its first epoch continues from its run folder: the curve is
+    # the uninterrupted one
+    cut = tmp_path / "cut.json"
+    prediction_sweep(ds, [40], ["nfd"], replace(cfg, epochs=1), cut, log=lambda _: None)
+    assert (tmp_path / "cut_runs" / "nfd@40" / "last.pt").exists()
+    whole = prediction_sweep(ds, [40], ["nfd"], cfg, cut, log=lambda _: None)["results"]
+
+    def losses(r):
+        return [(e["epoch"], e["train_loss"], e["val_mse"]) for e in r["nfd@40"]["learning_curve"]]
+
+    assert len(losses(whole)) > 1 and losses(whole) == losses(res)
+    assert whole["nfd@40"]["seq_mse"] == res["nfd@40"]["seq_mse"]

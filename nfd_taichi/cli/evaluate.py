@@ -179,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train each model to convergence instead: stop once this many epochs "
                    "bring no better loss on a tenth of its data held back")  # fmt: skip
     p.add_argument("--epochs", type=positive_int, default=300, help="with --patience: at most")
+    p.add_argument("--augment", action="store_true",
+                   help="train every model with the 8 symmetries of the square (train.py --augment)")  # fmt: skip
     p.add_argument("--dvf-width", type=positive_int, default=8, help="DVF conv width")
     p.add_argument("--dvf-latent", type=positive_int, default=256, help="DVF bottleneck units")
     p.add_argument("--batch-size", type=positive_int, default=32, help="batch size")
@@ -358,7 +360,8 @@ def _prediction(args, command: str) -> int:
     converge = args.patience is not None
     train = TrainConfig(epochs=args.epochs if converge else 10**6, batch_size=args.batch_size,
                         lr=args.lr, seed=args.seed, max_steps=None if converge else args.steps,
-                        val_fraction=args.val_fraction, patience=args.patience)  # fmt: skip
+                        val_fraction=args.val_fraction, patience=args.patience,
+                        augment=args.augment)  # fmt: skip
     dvf = {"width": args.dvf_width, "latent": args.dvf_latent}
     archs = {"dvf": dvf, "dvf_improved": dvf}
     result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"),

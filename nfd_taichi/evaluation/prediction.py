@@ -5,9 +5,10 @@ every held-out push rolled out from its first field along its recorded poses, ev
 field compared with the simulated one (mean over all steps and pixels).
 
 The comparison trains each model on the first ``size`` training transitions (whole episodes,
-nested subsets) for the same fixed number of gradient steps, batch and learning rate; results
-are written to the result file as they finish, and a rerun with the same settings skips
-finished entries (resumable).
+nested subsets) for the same fixed number of gradient steps, batch and learning rate, or each
+to convergence; results are written to the result file as they finish, and a rerun with the
+same settings skips finished entries. A model trained to convergence checkpoints every epoch
+in a run folder beside the result file, so a rerun also resumes a training that was cut off.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -223,7 +223,9 @@ def prediction_sweep(
     curve. ``architectures``: the ``build_model`` config of each model name.
 
     With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
-    atomically after each model) and a rerun with the same settings resumes."""
+    atomically after each model) and a rerun with the same settings resumes; a model trained
+    to convergence checkpoints each epoch in ``STATE_runs/MODEL@SIZE`` (``state_path``'s stem)
+    and a rerun continues its training from there."""
     bad = [m for m in models if m not in MODELS]
     if bad or any(n < 1 for n in sizes):
         raise ValueError(f"models must be among {MODELS} and sizes positive, got {models}, {sizes}")
@@ -237,6 +239,7 @@ def prediction_sweep(
         "seed": train.seed,
         "val_fraction": train.val_fraction,
         **({"patience": train.patience, "epochs": train.epochs} if train.patience else {}),
+        **({"augment": True} if train.augment else {}),
         **({"architectures": architectures} if architectures else {}),
     }
     results: dict = {}
@@ -257,19 +260,21 @@ def prediction_sweep(
                 continue
             torch.manual_seed(train.seed)
             model = build_model(name, dataset.grid, dataset.pusher, (architectures or {}).get(name))
-            t0 = time.perf_counter()
             curve = None
             if train.patience:
-                model, curve = _train_to_convergence(model, dataset, rows, train)
+                run = None if state is None else state.with_name(f"{state.stem}_runs") / key
+                model, curve = _train_to_convergence(model, dataset, rows, train, run)
+                seconds = sum(r["seconds"] for r in curve)  # every epoch, across reruns
             else:
-                train_model(model, data, None, train, progress=False)
+                seconds = sum(r["seconds"] for r in train_model(
+                    model, data, None, train, progress=False)["history"])  # fmt: skip
             res = evaluate_model(model, dataset, val_idx, val)
             if curve is not None:
                 res["learning_curve"] = curve
             res.update(
                 train_transitions=len(data),
                 params=int(model.num_parameters()),
-                train_seconds=round(time.perf_counter() - t0, 1),
+                train_seconds=round(seconds, 1),
             )
             results[key] = res
             log(f"{key} {json.dumps(res)}")
@@ -278,9 +283,12 @@ def prediction_sweep(
     return {"settings": settings, "results": results}
 
 
-def _train_to_convergence(model, dataset, rows: np.ndarray, train: TrainConfig):
+def _train_to_convergence(
+    model, dataset, rows: np.ndarray, train: TrainConfig, run: Path | None = None
+):
     """``model`` trained on ``rows`` less a tenth of their episodes, early-stopped on that
-    tenth (``train.patience``); the best epoch's weights and the learning curve."""
+    tenth (``train.patience``); the best epoch's weights and the learning curve. With
+    ``run``, the training checkpoints there each epoch and continues from its ``last.pt``."""
     import tempfile
 
     from ..models import load_model
@@ -291,7 +299,9 @@ def _train_to_convergence(model, dataset, rows: np.ndarray, train: TrainConfig):
     fit = load_transitions(dataset, np.sort(rows)[~stop])
     check = load_transitions(dataset, np.sort(rows)[stop])
     with tempfile.TemporaryDirectory() as tmp:
-        result = train_model(model, fit, check, train, tmp, progress=False)
-        best = load_model(Path(tmp) / "best.pt", dataset.grid)
-    curve = [{k: r[k] for k in ("epoch", "train_loss", "val_mse")} for r in result["history"]]
-    return best, curve
+        folder = Path(tmp) if run is None else Path(run)
+        resume = (folder / "last.pt").exists()
+        result = train_model(model, fit, check, train, folder, resume, progress=False)
+        best = load_model(folder / "best.pt", dataset.grid)
+    keep = ("epoch", "train_loss", "val_mse", "seconds")
+    return best, [{k: r[k] for k in keep} for r in result["history"]]
