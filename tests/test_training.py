@@ -644,9 +644,10 @@ def test_the_prediction_sweep_trains_each_model_to_convergence_and_resumes(tiny_
     # a training cut off after its first epoch continues from its run folder: the curve is
     # the uninterrupted one
     cut = tmp_path / "cut.json"
-    prediction_sweep(ds, [40], ["nfd"], replace(cfg, epochs=1), cut, log=lambda _: None)
-    assert (tmp_path / "cut_runs" / "nfd@40" / "last.pt").exists()
-    whole = prediction_sweep(ds, [40], ["nfd"], cfg, cut, log=lambda _: None)["results"]
+    runs = tmp_path / "runs"
+    prediction_sweep(ds, [40], ["nfd"], replace(cfg, epochs=1), cut, lambda _: None, runs=runs)
+    assert (runs / "nfd@40" / "last.pt").exists() and (tmp_path / "sweep_runs").is_dir()
+    whole = prediction_sweep(ds, [40], ["nfd"], cfg, cut, lambda _: None, runs=runs)["results"]
 
     def losses(r):
         return [(e["epoch"], e["train_loss"], e["val_mse"]) for e in r["nfd@40"]["learning_curve"]]

@@ -188,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="split, subset and init seed")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out episodes")
     p.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
+    p.add_argument("--runs", help="with --patience: the models' checkpoints, from which a rerun "
+                   "continues a cut-off training (default: STEM_runs beside the report)")  # fmt: skip
     add_threads_argument(p, None)
 
     c = sub.add_parser(
@@ -365,7 +367,7 @@ def _prediction(args, command: str) -> int:
     dvf = {"width": args.dvf_width, "latent": args.dvf_latent}
     archs = {"dvf": dvf, "dvf_improved": dvf}
     result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"),
-                              architectures=archs)  # fmt: skip
+                              architectures=archs, runs=args.runs)  # fmt: skip
     body = prediction_table(result["results"], args.sizes, args.models)
     write_report(stem, "Prediction accuracy: NFD vs DVF", body, result, prov)
     print(body)

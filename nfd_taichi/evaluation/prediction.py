@@ -215,6 +215,7 @@ def prediction_sweep(
     state_path: str | Path | None = None,
     log: Callable[[str], None] = print,
     architectures: dict | None = None,
+    runs: str | Path | None = None,
 ) -> dict:
     """Train every model of ``models`` on the first ``size`` training transitions (nested
     subsets) and evaluate it on the held-out episodes: ``train.max_steps`` Adam steps each,
@@ -224,8 +225,8 @@ def prediction_sweep(
 
     With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
     atomically after each model) and a rerun with the same settings resumes; a model trained
-    to convergence checkpoints each epoch in ``STATE_runs/MODEL@SIZE`` (``state_path``'s stem)
-    and a rerun continues its training from there."""
+    to convergence checkpoints each epoch in ``RUNS/MODEL@SIZE`` (``runs``; default
+    ``STATE_runs`` beside ``state_path``) and a rerun continues its training from there."""
     bad = [m for m in models if m not in MODELS]
     if bad or any(n < 1 for n in sizes):
         raise ValueError(f"models must be among {MODELS} and sizes positive, got {models}, {sizes}")
@@ -249,6 +250,9 @@ def prediction_sweep(
         if old.get("settings") == settings:
             results = old["results"]
             log(f"resuming: {sorted(results)} already done")
+    run_root = Path(runs) if runs is not None else None
+    if run_root is None and state is not None:
+        run_root = state.with_name(f"{state.stem}_runs")
     if "identity" not in results:
         results["identity"] = identity_baseline(dataset, val_idx, val)
     for size in sizes:
@@ -262,7 +266,7 @@ def prediction_sweep(
             model = build_model(name, dataset.grid, dataset.pusher, (architectures or {}).get(name))
             curve = None
             if train.patience:
-                run = None if state is None else state.with_name(f"{state.stem}_runs") / key
+                run = None if run_root is None else run_root / key
                 model, curve = _train_to_convergence(model, dataset, rows, train, run)
                 seconds = sum(r["seconds"] for r in curve)  # every epoch, across reruns
             else:
