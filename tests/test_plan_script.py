@@ -263,6 +263,29 @@ def test_paired_comparison_matches_trials_by_setting_planner_and_number():
     assert again == row
 
 
+def test_success_by_distance_halves_a_row_at_its_median_pile_goal_distance():
+    from nfd_taichi.evaluation.summary import by_distance, pile_goal_distance
+
+    goal = [{"center": [0.5, 0.0], "half_size": [0.06, 0.06]}]
+
+    def rec(trial, dx, success, goals=goal):
+        return {"setting": "gather", "planner_name": "opt", "budget": "b", "trial": trial,
+                "scene": {"pile_center": [0.5 + dx, 0.0], "goals": goals},
+                "pushes": [{"success": success}]}  # fmt: skip
+
+    # distances 0.1, 0.2, 0.3, 0.4 m (given out of order): nearer half 1.0 and 0.8
+    rs = [rec(0, 0.3, 0.4), rec(1, 0.1, 1.0), rec(2, 0.4, 0.2), rec(3, 0.2, 0.8)]
+    assert pile_goal_distance(rs[0]) == pytest.approx(0.3)
+    (row,) = by_distance(rs)
+    assert row["median_distance"] == pytest.approx(0.25)
+    assert row["distance_range"] == pytest.approx([0.1, 0.4])
+    assert row["near"]["mean"] == pytest.approx(0.9) and row["far"]["mean"] == pytest.approx(0.3)
+    assert row["near"]["se"] == pytest.approx(0.1) and row["far"]["trials"] == 2
+    # a split scene has two goals: no distance to halve by
+    two = goal * 2
+    assert by_distance([rec(0, 0.1, 1.0, two), rec(1, 0.2, 1.0, two)]) == []
+
+
 def test_the_far_setting_reaches_the_scene(tmp_path, checkpoint):
     from nfd_taichi.evaluation.store import read_records
     from nfd_taichi.scene import FAR_FRACTION

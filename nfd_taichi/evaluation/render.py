@@ -90,6 +90,21 @@ def worst_trial_table(rows: list[dict], worst: list[tuple[dict, dict]], figures:
     return markdown_table(headers, body)
 
 
+def distance_table(rows: list[dict]) -> str:
+    """Success of the nearer and the farther half of each row's trials (``summary.by_distance``)."""
+    headers = ["split", "setting", "scene", "model", "planner", "budget", "trials",
+               "pile-goal distance: range / median (m)", "success, nearer half",
+               "success, farther half"]  # fmt: skip
+    body = []
+    for r in rows:
+        lo, hi = r["distance_range"]
+        body.append(
+            [*_group_cells(r), f"{lo:.2f}–{hi:.2f} / {r['median_distance']:.2f}",
+             _pm(r["near"]["mean"], r["near"]["se"]), _pm(r["far"]["mean"], r["far"]["se"])]
+        )  # fmt: skip
+    return markdown_table(headers, body)
+
+
 def split_gap_table(gaps: list[dict]) -> str:
     """Dev against test of ``summary.split_gaps``."""
     headers = ["setting", "scene", "model", "planner", "budget", "trials dev / test",

@@ -7,8 +7,14 @@ from pathlib import Path
 from ..atomic_io import atomic_write
 from ..reports import provenance, write_report
 from . import seeds
-from .render import by_push_table, rollout_table, split_gap_table, worst_trial_table
-from .summary import split_gaps, summarize, worst_trials
+from .render import (
+    by_push_table,
+    distance_table,
+    rollout_table,
+    split_gap_table,
+    worst_trial_table,
+)
+from .summary import by_distance, split_gaps, summarize, worst_trials
 
 
 def seeds_of(records: list[dict]) -> dict:
@@ -50,7 +56,17 @@ def write_rollout_report(
             "(± is the standard error of the difference of two independent means).\n\n"
             + split_gap_table(gaps)
         )
+    distances = by_distance(records)
+    if distances:
+        body += (
+            "\n## Success by the pile's distance from the goal\n\nEach row's trials halved "
+            "at the median distance from the pile's centre to the goal's: the final success "
+            "of the nearer and of the farther half (± standard error).\n\n"
+            + distance_table(distances)
+        )
     data = {"rows": rows, **({"dev_against_test": gaps} if gaps else {})}
+    if distances:
+        data["by_distance"] = distances
     if worst_figures:
         worst = worst_trials(records)
         figures = save_worst_figures(worst, Path(f"{stem}_worst"))

@@ -128,6 +128,43 @@ def summarize(records: list[dict]) -> list[dict]:
     return rows
 
 
+def pile_goal_distance(record: dict) -> float | None:
+    """The distance (m) from the scene's pile centre to its goal's centre; None for a scene
+    without a pile centre or without exactly one goal."""
+    scene = record.get("scene") or {}
+    goals = scene.get("goals") or []
+    if "pile_center" not in scene or len(goals) != 1:
+        return None
+    return float(np.hypot(*np.subtract(scene["pile_center"], goals[0]["center"])))
+
+
+def by_distance(records: list[dict]) -> list[dict]:
+    """Per row of ``summarize`` whose trials all have one pile and one goal: final success of
+    the trials whose pile starts nearer the goal than the row's median distance, and of the
+    rest (the median trial, for an odd count, with the farther half); rows in the same order,
+    those without distances left out."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault(_group(r), []).append(r)
+    out = []
+    for group, rs in sorted(groups.items()):
+        d = [pile_goal_distance(r) for r in rs]
+        if len(rs) < 2 or any(x is None for x in d):
+            continue
+        order = np.argsort(d, kind="stable")
+        half = len(rs) // 2
+        success = np.array([r["pushes"][-1]["success"] for r in rs])
+        near, far = success[order[:half]], success[order[half:]]
+        out.append({
+            **dict(zip(GROUP_FIELDS, group, strict=True)),
+            "trials": len(rs), "median_distance": float(np.median(d)),
+            "distance_range": [float(min(d)), float(max(d))],
+            "near": dict(zip(("mean", "se"), mean_and_se(near), strict=True), trials=len(near)),
+            "far": dict(zip(("mean", "se"), mean_and_se(far), strict=True), trials=len(far)),
+        })  # fmt: skip
+    return out
+
+
 def worst_trials(records: list[dict]) -> list[tuple[dict, dict]]:
     """Per row of ``summarize`` (same order): the row's trial with the lowest final success
     (ties: the higher final cost, then the lower trial number) and its leftovers — the
