@@ -258,9 +258,6 @@ def test_paired_comparison_matches_trials_by_setting_planner_and_number():
     # differences 0.5 and 0.0: sample std 0.3536, over sqrt(2) trials
     assert row["difference"] == 0.25 and row["standard_error"] == pytest.approx(0.25)
     assert (row["left_outside_before"], row["left_outside_after"]) == (1, 0)
-    # the base's own records among the compared ones are not paired with themselves
-    (again,) = paired_comparison(new + base[:1], base)
-    assert again == row
 
 
 def test_success_by_distance_halves_a_row_at_its_median_pile_goal_distance():

@@ -205,8 +205,7 @@ def split_gaps(rows: list[dict]) -> list[dict]:
 def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
     setting, scene, planner and trial number (any budget), over the trials both have — the mean of
-    each, the mean difference and its standard error, and the objects left outside. A record
-    found in the base too (the same trial record, read from both) is not paired with itself."""
+    each, the mean difference and its standard error, and the objects left outside."""
 
     def trial_of(r: dict) -> tuple:
         return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
@@ -216,7 +215,7 @@ def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
     groups: dict[tuple, list[tuple[dict, dict]]] = {}
     for r in records:
         b = by_trial.get(trial_of(r))
-        if b is not None and b != r:
+        if b is not None:
             groups.setdefault(_group(r), []).append((r, b))
     rows = []
     for group, pairs in sorted(groups.items()):
