@@ -110,13 +110,10 @@ def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
         planner.plan(*cases[0], warm, seed=0)  # compile the kernels, size the allocator
         times = time_push(planner, cases, cfg)
         own = planner_name != "oc-rs"
+        label = getattr(model, "label", name) if own else "OC (analytic)"
         row = {
             "model": name,
-            "label": (
-                getattr(model, "label", name) + (", seeded by the policy" if name == SEEDED else "")
-                if own
-                else "OC (analytic)"
-            ),  # fmt: skip
+            "label": label + (", seeded by the policy" if name == SEEDED else ""),
             "planner": planner_name,
             "params": int(sum(p.numel() for p in model.parameters())) if own else 0,
             "gflop_per_prediction": prediction_gflop(model) if own else None,

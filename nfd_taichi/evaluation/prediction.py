@@ -270,8 +270,8 @@ def prediction_sweep(
                 model, curve = _train_to_convergence(model, dataset, rows, train, run)
                 seconds = sum(r["seconds"] for r in curve)  # every epoch, across reruns
             else:
-                seconds = sum(r["seconds"] for r in train_model(
-                    model, data, None, train, progress=False)["history"])  # fmt: skip
+                history = train_model(model, data, None, train, progress=False)["history"]
+                seconds = sum(r["seconds"] for r in history)
             res = evaluate_model(model, dataset, val_idx, val)
             if curve is not None:
                 res["learning_curve"] = curve

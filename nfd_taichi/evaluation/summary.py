@@ -88,14 +88,19 @@ def _group(r: dict) -> tuple:
             r["planner_name"], r["budget"])  # fmt: skip
 
 
-def summarize(records: list[dict]) -> list[dict]:
-    """One row per (split, setting, planner, budget): means ± standard errors over trials of
-    the last push's metrics, planning-time percentiles, leftovers."""
+def _rows_of(records: list[dict]) -> list[tuple[tuple, list[dict]]]:
+    """The records grouped by report row (``_group``), in the rows' order."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
         groups.setdefault(_group(r), []).append(r)
+    return sorted(groups.items())
+
+
+def summarize(records: list[dict]) -> list[dict]:
+    """One row per (split, setting, planner, budget): means ± standard errors over trials of
+    the last push's metrics, planning-time percentiles, leftovers."""
     rows = []
-    for group, rs in sorted(groups.items()):
+    for group, rs in _rows_of(records):
         _, setting, scene, model, planner, _ = group
         last = [r["pushes"][-1] for r in rs]
         times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
@@ -143,11 +148,8 @@ def by_distance(records: list[dict]) -> list[dict]:
     the trials whose pile starts nearer the goal than the row's median distance, and of the
     rest (the median trial, for an odd count, with the farther half); rows in the same order,
     those without distances left out."""
-    groups: dict[tuple, list[dict]] = {}
-    for r in records:
-        groups.setdefault(_group(r), []).append(r)
     out = []
-    for group, rs in sorted(groups.items()):
+    for group, rs in _rows_of(records):
         d = [pile_goal_distance(r) for r in rs]
         if len(rs) < 2 or any(x is None for x in d):
             continue
@@ -169,11 +171,8 @@ def worst_trials(records: list[dict]) -> list[tuple[dict, dict]]:
     """Per row of ``summarize`` (same order): the row's trial with the lowest final success
     (ties: the higher final cost, then the lower trial number) and its leftovers — the
     episode to look at where a row falls short."""
-    groups: dict[tuple, list[dict]] = {}
-    for r in records:
-        groups.setdefault(_group(r), []).append(r)
     out = []
-    for _, rs in sorted(groups.items()):
+    for _, rs in _rows_of(records):
         worst = min(rs, key=lambda r: (r["pushes"][-1]["success"],
                                        -r["pushes"][-1]["normalized_cost"], r["trial"]))  # fmt: skip
         out.append((worst, record_leftovers(worst) if worst["goals"] else None))

@@ -75,14 +75,11 @@ class Curve:
         return {
             "name": self.name, "model": self.model, "score": self.score,
             "epochs": self.epochs, "val": self.val, "train": self.train,
-            "epoch_seconds": self.epoch_seconds, "seconds": self.seconds, "max_epochs": self.max_epochs, "patience": self.patience,
+            "epoch_seconds": self.epoch_seconds, "seconds": self.seconds,
+            "max_epochs": self.max_epochs, "patience": self.patience,
             "best_epoch": self.best_epoch, "best": self.best, "status": self.status,
             "tail_change": self.tail_change(),
         }  # fmt: skip
-
-
-def _finite(values: list) -> bool:
-    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
 def read_curve(path: str | Path) -> Curve:
@@ -140,7 +137,7 @@ def _curve(name, model, score, history, val_key, train_key, epoch_seconds, max_e
         epochs = [int(r["epoch"]) + first for r in history]
     except KeyError as e:
         raise ValueError(f"{name}: an epoch record lacks {e}") from e
-    if not _finite(val):
+    if not all(math.isfinite(v) for v in val):
         raise ValueError(f"{name}: the validation score is not finite at every epoch")
     return Curve(name, model, score, epochs, val, train, epoch_seconds, max_epochs, patience)
 
@@ -154,10 +151,11 @@ def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
     rows = []
     for c in curves:
         tail = c.tail_change()
+        best = f"{c.best:.4g}" if c.best < 1 else f"{c.best:.3f}"  # MSEs, or cross-entropies
         rows.append([
             c.name, c.model, c.score,
             f"{len(c.epochs)} ({c.max_epochs if c.max_epochs is not None else '–'})",
-            c.best_epoch, f"{c.best:.4g}" if c.best < 1 else f"{c.best:.3f}", "–" if tail is None else f"{100 * tail:+.2f} %",
+            c.best_epoch, best, "–" if tail is None else f"{100 * tail:+.2f} %",
             c.status, f"{np.median(c.epoch_seconds):.0f}", f"{c.seconds / 3600:.2f} h",
         ])  # fmt: skip
     return headers, rows
