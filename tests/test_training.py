@@ -493,6 +493,44 @@ def test_a_stride_two_model_plans_with_half_the_waypoints_and_is_scored_on_every
         sequential_mse(model, ds, va, every=1)
 
 
+@pytest.mark.parametrize("span", ["whole", "stride2"])
+def test_push_end_mse_rolls_each_push_to_its_last_recorded_field(tiny_data, tmp_path, span):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import evaluate_checkpoint, push_end_mse
+    from nfd_taichi.evaluation.render import checkpoint_table
+
+    extra = {"whole_push": True} if span == "whole" else {"stride": 2}
+    cfg = TrainConfig(epochs=1, batch_size=8, lr=1e-3, seed=0, val_fraction=0.25, **extra)
+    train_dynamics(tiny_data, cfg, ModelConfig((4, 8)), tmp_path, progress=False)
+    model = NFDModel.load(tmp_path / "best.pt")
+    ds = TransitionDataset(tiny_data)
+    _, va = ds.split_by_episode(0.25, 0)
+    pushes = ds.pushes(va)
+    assert span == "whole" or any(len(p) % 2 for p in pushes)  # a push ends on a short step
+    got = push_end_mse(model, ds, va, max_batch=2)
+    errs = []
+    with torch.no_grad():
+        for push in pushes:
+            ends = [push[-1]] if span == "whole" else [*push[1::2], *push[len(push) // 2 * 2 :]]
+            poses = [ds.x_t[push[0]], *(ds.x_t1[r] for r in ends)]
+            s = torch.from_numpy(ds.s_t[push[:1]])
+            for a, b in zip(poses[:-1], poses[1:], strict=True):  # fed back by hand
+                s = model.step(s, torch.from_numpy(a[None]), torch.from_numpy(b[None]))
+            errs.append(float(((s[0] - torch.from_numpy(ds.s_t1[push[-1]])) ** 2).mean()))
+    assert got["pushes"] == len(pushes)
+    assert got["end_mse"] == pytest.approx(np.mean(errs), rel=1e-5)
+    assert got["end_mse_se"] == pytest.approx(np.std(errs, ddof=1) / np.sqrt(len(errs)), rel=1e-4)
+    res = evaluate_checkpoint(model, ds, 0.25, 0, crops=[(32, 4)])
+    row = checkpoint_table({"ckpt": res}, [(32, 4)]).splitlines()[2]
+    if span == "whole":  # one prediction a push: no steps in between to score
+        assert "seq_mse" not in res and "crop32m4" not in res and res["stride"] == "push"
+        assert res["single_mse"] == pytest.approx(res["end_mse"], rel=1e-5)
+        assert row.split(" | ").count("–") == 2  # seq MSE and its crop
+    else:
+        assert res["seq_mse"] > 0 and res["stride"] == 2
+    assert res["identity"]["end_mse"] > 0
+
+
 def test_dvf_trains_saves_and_loads_like_nfd(tiny_data, tmp_path):
     from nfd_taichi.models import load_model
     from nfd_taichi.models.dvf import DVFModel

@@ -25,7 +25,7 @@ import torch
 from ..atomic_io import atomic_write_json
 from ..models import MODELS, build_model
 from ..models.checkpoint import model_stride
-from ..training.data import load_transitions, strided, subset_by_episode
+from ..training.data import load_transitions, strided, subset_by_episode, whole_pushes
 from ..training.loop import TrainConfig, train_model
 
 
@@ -114,15 +114,58 @@ def sequential_mse(
     return out
 
 
+def whole_push_model(model) -> bool:
+    """Whether one prediction of ``model`` spans a whole push (``TrainConfig.whole_push``,
+    the paper's "single prediction")."""
+    return bool(getattr(model, "training_info", {}).get("whole_push"))
+
+
+@torch.no_grad()
+def push_end_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> dict[str, float]:
+    """Every push among ``rows`` predicted from its first field to its last recorded one,
+    the comparison single-prediction and step models share: one prediction for a whole-push
+    model, else steps of the model's stride along the recorded poses (the last step shorter
+    where the push's length is not a multiple of it).
+
+    Returns ``{"end_mse", "end_mse_se", "pushes"}``: MSE per pixel of the last field, ± the
+    standard error over pushes."""
+    model.eval()
+    pushes = dataset.pushes(rows)
+    if not pushes:
+        raise ValueError("no pushes among the given rows")
+    k = model_stride(model)
+    by_len: dict[int, list[np.ndarray]] = {}
+    for p in pushes:
+        by_len.setdefault(len(p), []).append(p)
+    per_push: list[float] = []
+    for n, group in sorted(by_len.items()):
+        steps = [n - 1] if whole_push_model(model) else sorted({*range(k - 1, n, k), n - 1})
+        for a in range(0, len(group), max_batch):
+            rows_ = np.stack(group[a : a + max_batch])  # [B, n] rows in step order
+            s0 = torch.from_numpy(dataset.s_t[rows_[:, 0]].astype(np.float32))
+            poses = np.concatenate([dataset.x_t[rows_[:, :1]], dataset.x_t1[rows_[:, steps]]], 1)
+            pred = model.rollout(s0, torch.from_numpy(poses.astype(np.float32)))[:, -1]
+            target = torch.from_numpy(dataset.s_t1[rows_[:, -1]].astype(np.float32))
+            per_push += ((pred - target) ** 2).mean((-1, -2)).tolist()
+    se = float(np.std(per_push, ddof=1) / np.sqrt(len(per_push))) if len(per_push) > 1 else math.nan
+    return {"end_mse": float(np.mean(per_push)), "end_mse_se": se, "pushes": len(per_push)}
+
+
 def evaluate_model(
     model, dataset, val_rows: np.ndarray, val, every: int | None = None
 ) -> dict[str, float]:
-    """Single-step MSE (one prediction, over the model's stride) and sequential MSE (at
-    every ``every``-th step, see ``sequential_mse``) of ``model`` on the held-out rows."""
+    """Single-step MSE (one prediction, over the model's stride or, for a whole-push model,
+    over whole pushes), sequential MSE (at every ``every``-th step, see ``sequential_mse``;
+    none for a whole-push model, whose one prediction has no steps between) and the MSE of
+    each push's end field (``push_end_mse``) of ``model`` on the held-out rows."""
     from ..training.loop import single_step_mse
 
-    out = {"single_mse": single_step_mse(model, strided(val, model_stride(model)))}
-    out.update(sequential_mse(model, dataset, val_rows, every=every))
+    if whole_push_model(model):
+        out = {"single_mse": single_step_mse(model, whole_pushes(val))}
+    else:
+        out = {"single_mse": single_step_mse(model, strided(val, model_stride(model)))}
+        out.update(sequential_mse(model, dataset, val_rows, every=every))
+    out.update(push_end_mse(model, dataset, val_rows))
     return out
 
 
@@ -139,7 +182,9 @@ def identity_baseline(dataset, val_rows: np.ndarray, val, every: int = 1) -> dic
         err = (dataset.s_t1[ends] - s0[None]) ** 2
         total += float(err.sum())
         count += err.size
-    return {"single_mse": single, "seq_mse": total / count}
+    end = [float(((dataset.s_t1[p[-1]] - dataset.s_t[p[0]]) ** 2).mean())
+           for p in dataset.pushes(val_rows)]  # fmt: skip
+    return {"single_mse": single, "seq_mse": total / count, "end_mse": float(np.mean(end))}
 
 
 def held_out_rows(dataset, model, val_fraction: float, seed: int) -> np.ndarray:
@@ -175,12 +220,12 @@ def evaluate_checkpoint(
     crops: list[tuple[int, int]] = (),
     every: int | None = None,
 ) -> dict:
-    """Single-step and sequential MSE of a trained ``model`` and of "nothing moves" on the
-    held-out episodes (``held_out_rows``; every row with ``all_rows``, for a file the model
+    """Single-step, sequential and push-end MSE (``evaluate_model``) of a trained ``model``
+    and of "nothing moves" on the held-out episodes (``held_out_rows``; every row with ``all_rows``, for a file the model
     never saw), and the sequential MSE of each cropped rollout ``(size, margin)`` in
     ``crops`` (under ``"crop{size}m{margin}"``), on the fields of every ``every``-th step
-    (``sequential_mse``); a model made for another grid or pusher than the data's raises
-    ``ValueError``."""
+    (``sequential_mse``; none for a whole-push model); a model made for another grid or
+    pusher than the data's raises ``ValueError``."""
     check_model_fits_data(model, dataset)
     if all_rows:
         rows = np.arange(len(dataset))
@@ -189,12 +234,13 @@ def evaluate_checkpoint(
     val = load_transitions(dataset, rows)
     every = model_stride(model) if every is None else int(every)
     res = evaluate_model(model, dataset, rows, val, every)
-    for size, margin in crops:
+    for size, margin in [] if whole_push_model(model) else crops:
         res[f"crop{size}m{margin}"] = sequential_mse(
             model, dataset, rows, crop=(size, margin), every=every
         )
     res["identity"] = identity_baseline(dataset, rows, val, every)
-    res["stride"], res["every"] = model_stride(model), every
+    res["stride"] = "push" if whole_push_model(model) else model_stride(model)
+    res["every"] = every
     res["label"] = getattr(model, "label", type(model).__name__)
     if hasattr(model, "flops_per_prediction"):
         res["params"] = int(model.num_parameters())
