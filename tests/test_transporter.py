@@ -222,6 +222,17 @@ def test_checkpoint_record_training_determinism_and_loud_failures(
         check_task("transporter", "spread")
 
 
+def test_policy_training_flushes_denormals_to_zero(expert_file, tmp_path):
+    torch.set_flush_denormal(False)  # as a process starts (a Taichi kernel flushes them too)
+    tiny = torch.tensor([1e-40])  # a float32 denormal
+    assert float(tiny * 1.0) > 0.0
+    inside = []
+    train_transporter(ExpertDataset(expert_file), PolicyTrainConfig(epochs=1, batch_size=4),
+                      TINY, str(tmp_path / "p.pt"),
+                      log=lambda _: inside.append(float(tiny * 1.0)))  # fmt: skip
+    assert inside == [0.0]
+
+
 def _scene(obstacle: bool, seed: int = 3):
     env = PileEnv(EnvConfig(num_objects=8))
     scene = sample_scene("gather", np.random.default_rng(seed), env.grid, obstacle)
@@ -355,6 +366,9 @@ def test_compute_benchmark_times_seeded_against_unseeded_search(checkpoint, caps
             seeded["label"].endswith("seeded by the policy") and seeded["params"] == plain["params"]
         )
     assert ("DPI", "opt") in by and "seeded by the policy" in models.report_body(result)
+    step = result["policy_step"]
+    assert step["batch"] == 4 and step["kept_s"] > 0 and step["flushed_s"] > 0
+    assert "denormals kept" in models.report_body(result)
     missing = ["--only", "models", "--quick", "--policy-checkpoint", "no/such/policy.pt"]
     assert benchmark.main(missing) == 2
     assert benchmark.main(["--only", "kernels", "--policy-checkpoint", checkpoint]) == 2

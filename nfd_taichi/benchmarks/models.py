@@ -1,7 +1,8 @@
 """Compute of every dynamics model the planners run (the paper's Table 3): parameters,
 GFLOP of one prediction with 50 and 200 objects, and seconds a planned push at the paper's
 budget, RS and Opt (and the shipped NFD's Curve, unseeded and, given a policy checkpoint,
-seeded by the learned policy), all in one run on the same scenes.
+seeded by the learned policy, with a training step of the policy), all in one run on the
+same scenes.
 
 - models: the shipped NFD, the classic 6/12/24 NFD U-Net, DVF and DVF-improved (conv width
   8, 256 latent units, the trained baselines' size), the DPI-Net-style particle model
@@ -87,6 +88,57 @@ def time_push(planner, cases, cfg) -> list[float]:
 SEEDED = "NFD (shipped), seeded by the policy"
 
 
+def policy_step_seconds(policy_checkpoint: str, steps: int = 5) -> dict:
+    """Seconds of one imitation step of a trained policy (its batch size, the batch rotated
+    as in training, Adam), from its weights, with denormals kept and flushed to zero (as
+    ``train_transporter`` runs, and as Taichi's kernels leave the thread; left flushed);
+    median of ``steps`` after a warm-up, each mode from the same weights. The batch is the
+    first pushes of the expert file its record names."""
+    from ..data.expert import ExpertDataset
+    from ..policies.transporter import (
+        augment_angles,
+        batch_input,
+        dataset_tensors,
+        load_policy,
+        losses,
+        rotate_batch,
+    )
+
+    net, record = load_policy(policy_checkpoint)
+    data = dataset_tensors(ExpertDataset(record["data"]["path"]))
+    batch, train = record["train"]["batch_size"], record["train"]
+    rows = torch.arange(batch)
+    x, s, e, hd = (
+        batch_input(data, rows),
+        data["start"][rows],
+        data["end"][rows],
+        data["heading"][rows],
+    )
+    g = torch.Generator().manual_seed(0)
+    x, s, e, hd = rotate_batch(x, s, e, hd, augment_angles(s, e, x.shape[-2:], g))
+    weights = {k: v.clone() for k, v in net.state_dict().items()}
+    net.train().requires_grad_(True)
+
+    def median_step() -> float:
+        net.load_state_dict(weights)
+        opt = torch.optim.Adam(net.parameters(), lr=train["lr"], weight_decay=train["weight_decay"])
+        times = []
+        for _ in range(steps + 1):
+            t0 = time.perf_counter()
+            la, lt = losses(net, x, s, e, hd)
+            opt.zero_grad()
+            (la + lt).backward()
+            opt.step()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times[1:])
+
+    torch.set_flush_denormal(False)
+    kept = median_step()
+    torch.set_flush_denormal(True)
+    flushed = median_step()
+    return {"batch": batch, "kept_s": kept, "flushed_s": flushed, "kept_vs_flushed": kept / flushed}
+
+
 def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
     """Every model's rows; with ``policy_checkpoint`` (a ``train.py transporter`` policy)
     also NFD-Opt and NFD-Curve seeded by it (``--init transporter``), against the same
@@ -126,8 +178,11 @@ def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
     for r in rows:
         ref = base.get(r["planner"], base["rs"])
         r["time_vs_shipped_nfd"] = r["median_s"] / ref
-    return {"threads": torch.get_num_threads(), "scenes": len(cases), "budget": budget,
-            "rows": rows}  # fmt: skip
+    out = {"threads": torch.get_num_threads(), "scenes": len(cases), "budget": budget,
+           "rows": rows}  # fmt: skip
+    if policy_checkpoint is not None:
+        out["policy_step"] = policy_step_seconds(policy_checkpoint, 2 if quick else 5)
+    return out
 
 
 def report_body(results: dict) -> str:
@@ -151,4 +206,11 @@ def report_body(results: dict) -> str:
         "8.43 GFLOP at 50 / 200 particles; DVF 6.95e7, 0.162 / 0.162; NFD 1.53e4, 7.36e-3 / "
         "7.36e-3.\n"
     )
+    step = results.get("policy_step")
+    if step:
+        note += (
+            f"\nA training step of the policy (batch {step['batch']}) from its trained weights: "
+            f"{step['kept_s']:.2f} s with denormals kept, {step['flushed_s']:.2f} s flushed to "
+            f"zero ({step['kept_vs_flushed']:.1f}×); the policy trains flushed.\n"
+        )
     return markdown_table(headers, body) + note

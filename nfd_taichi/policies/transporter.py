@@ -381,7 +381,17 @@ def train_transporter(
     merged in, e.g. the command). ``out``: the checkpoint, rewritten (atomically) whenever
     the validation loss improves, and ``OUT.last`` after every epoch (weights, optimiser,
     shuffling state), from which ``resume`` continues a stopped run exactly; ``log(entry)``
-    after each epoch."""
+    after each epoch.
+
+    Denormals are flushed to zero from here on (``torch.set_flush_denormal``), as a Taichi
+    kernel leaves the thread that runs it: as the policy trains, its gradients fill with
+    floats below 1.2e-38, each a slow path for the CPU (a training step from trained
+    weights, both ways: ``benchmark.py --only models --policy-checkpoint``)."""
+    torch.set_flush_denormal(True)
+    return _train_transporter(ds, train, net_config, out, progress, log, extra, resume)
+
+
+def _train_transporter(ds, train, net_config, out, progress, log, extra, resume):
     from tqdm import tqdm
 
     train = train or PolicyTrainConfig()
