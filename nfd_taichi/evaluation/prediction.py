@@ -2,7 +2,9 @@
 
 Single-step MSE: every held-out transition predicted from its true ``s_t``. Sequential MSE:
 every held-out push rolled out from its first field along its recorded poses, every predicted
-field compared with the simulated one (mean over all steps and pixels).
+field compared with the simulated one (mean over all steps and pixels). Push-end MSE: the
+last field of each push, predicted from its first in one prediction or step by step, the
+comparison single-prediction and step models share.
 
 The comparison trains each model on the first ``size`` training transitions (whole episodes,
 nested subsets) for the same fixed number of gradient steps, batch and learning rate, or each
