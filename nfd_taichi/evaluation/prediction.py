@@ -223,11 +223,11 @@ def evaluate_checkpoint(
     every: int | None = None,
 ) -> dict:
     """Single-step, sequential and push-end MSE (``evaluate_model``) of a trained ``model``
-    and of "nothing moves" on the held-out episodes (``held_out_rows``; every row with ``all_rows``, for a file the model
-    never saw), and the sequential MSE of each cropped rollout ``(size, margin)`` in
-    ``crops`` (under ``"crop{size}m{margin}"``), on the fields of every ``every``-th step
-    (``sequential_mse``; none for a whole-push model); a model made for another grid or
-    pusher than the data's raises ``ValueError``."""
+    and of "nothing moves" on the held-out episodes (``held_out_rows``; every row with
+    ``all_rows``, for a file the model never saw), and the sequential MSE of each cropped
+    rollout ``(size, margin)`` in ``crops`` (under ``"crop{size}m{margin}"``), on the
+    fields of every ``every``-th step (``sequential_mse``; none for a whole-push model); a
+    model made for another grid or pusher than the data's raises ``ValueError``."""
     check_model_fits_data(model, dataset)
     if all_rows:
         rows = np.arange(len(dataset))
