@@ -95,27 +95,14 @@ def policy_step_seconds(policy_checkpoint: str, steps: int = 5) -> dict:
     median of ``steps`` after a warm-up, each mode from the same weights. The batch is the
     first pushes of the expert file its record names."""
     from ..data.expert import ExpertDataset
-    from ..policies.transporter import (
-        augment_angles,
-        batch_input,
-        dataset_tensors,
-        load_policy,
-        losses,
-        rotate_batch,
-    )
+    from ..policies.transporter import dataset_tensors, load_policy, losses, training_batch
 
     net, record = load_policy(policy_checkpoint)
     data = dataset_tensors(ExpertDataset(record["data"]["path"]))
-    batch, train = record["train"]["batch_size"], record["train"]
-    rows = torch.arange(batch)
-    x, s, e, hd = (
-        batch_input(data, rows),
-        data["start"][rows],
-        data["end"][rows],
-        data["heading"][rows],
-    )
+    train = record["train"]
+    batch = train["batch_size"]
     g = torch.Generator().manual_seed(0)
-    x, s, e, hd = rotate_batch(x, s, e, hd, augment_angles(s, e, x.shape[-2:], g))
+    x, s, e, hd = training_batch(data, torch.arange(batch), g)
     weights = {k: v.clone() for k, v in net.state_dict().items()}
     net.train().requires_grad_(True)
 

@@ -175,17 +175,16 @@ def identity_baseline(dataset, val_rows: np.ndarray, val, every: int = 1) -> dic
     """The "nothing moves" predictor (s_{t+1} = s_t), the floor any model must beat; its
     sequential MSE on the fields ``sequential_mse(..., every=every)`` compares."""
     single = float(((val.s_t - val.s_t1) ** 2).mean())
-    total, count = 0.0, 0
+    total, count, end = 0.0, 0, []
     for p in dataset.pushes(val_rows):
+        s0 = dataset.s_t[p[0]]
+        end.append(float(((dataset.s_t1[p[-1]] - s0) ** 2).mean()))
         ends = p[: len(p) // every * every][every - 1 :: every]
         if len(ends) == 0:
             continue
-        s0 = dataset.s_t[p[0]]
         err = (dataset.s_t1[ends] - s0[None]) ** 2
         total += float(err.sum())
         count += err.size
-    end = [float(((dataset.s_t1[p[-1]] - dataset.s_t[p[0]]) ** 2).mean())
-           for p in dataset.pushes(val_rows)]  # fmt: skip
     return {"single_mse": single, "seq_mse": total / count, "end_mse": float(np.mean(end))}
 
 

@@ -328,6 +328,20 @@ def batch_input(data: dict, rows: torch.Tensor) -> torch.Tensor:
     return torch.stack([f, g.to(f.dtype), o.to(f.dtype)], 1)
 
 
+def training_batch(data: dict, rows: torch.Tensor, g: torch.Generator | None = None):
+    """``(input, start, end, heading)`` of the pushes ``rows`` of ``dataset_tensors``, each
+    rotated by a random angle drawn from ``g`` (``augment_angles``; none without ``g``)."""
+    x, s, e, hd = (
+        batch_input(data, rows),
+        data["start"][rows],
+        data["end"][rows],
+        data["heading"][rows],
+    )
+    if g is None:
+        return x, s, e, hd
+    return rotate_batch(x, s, e, hd, augment_angles(s, e, x.shape[-2:], g))
+
+
 def _evaluate(net: TransporterNet, data: dict, rows: np.ndarray, batch: int) -> dict:
     """Mean losses over ``rows``, the share of starts predicted to the pixel, and the mean
     distance (pixels) of the predicted start and, from the expert's start, end (argmax of
@@ -457,10 +471,7 @@ def _train_transporter(ds, train, net_config, out, progress, log, extra, resume)
         bar = tqdm(range(0, len(order), train.batch_size), disable=not progress, leave=False)
         for i in bar:
             r = torch.as_tensor(order[i : i + train.batch_size])
-            x, s, e, hd = batch_input(data, r), data["start"][r], data["end"][r], data["heading"][r]
-            if train.augment:
-                angle = augment_angles(s, e, x.shape[-2:], g)
-                x, s, e, hd = rotate_batch(x, s, e, hd, angle)
+            x, s, e, hd = training_batch(data, r, g if train.augment else None)
             la, lt = losses(net, x, s, e, hd)
             loss = la + lt
             opt.zero_grad()
