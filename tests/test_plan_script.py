@@ -207,6 +207,9 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     again = tmp_path / "again"
     assert evaluate.main(["summarize", str(archive), "--report", str(again)]) == 0
     assert json.loads(again.with_suffix(".json").read_text())["rows"] == rows
+    # a folder beside the archive made from it: each trial counts once
+    assert evaluate.main(["summarize", str(archive), str(out), "--report", str(again)]) == 0
+    assert json.loads(again.with_suffix(".json").read_text())["rows"] == rows
     paired = json.loads((tmp_path / "summary_paired.json").read_text())["rows"]
     # paired with itself: every trial finds its own twin, at the summary's mean success
     final = {r["setting"]: r["mean_success_by_push"][-1] for r in rows}

@@ -4,7 +4,7 @@
     nfd-benchmark --only kernels --out docs/results/benchmark_kernels
     nfd-benchmark --only planner --out docs/results/benchmark_planner
     nfd-benchmark --only models --out docs/results/compute
-    nfd-benchmark --only models --policy-checkpoint runs/transporter_1k.pt --out OUT
+    nfd-benchmark --only models --policy-checkpoint nfd_taichi/checkpoints/transporter_1k.pt --out OUT
 
 Each section lives in ``nfd_taichi.benchmarks.<name>`` and exposes ``run(quick) -> dict``;
 with --out the results are written as a report (STEM.md and STEM.json).

@@ -277,17 +277,24 @@ def trial_line(rec: dict) -> str:
 def _summarize(args, command: str) -> int:
     from ..evaluation.render import paired_table
     from ..evaluation.report import seeds_of, write_rollout_report
-    from ..evaluation.store import record_filter, records_of, write_archive
+    from ..evaluation.store import record_filter, records_of, unique_records, write_archive
     from ..evaluation.summary import paired_comparison
     from ..reports import provenance, write_report
 
     keep, keep_base = record_filter(args.where), record_filter(args.base_where)
-    records = [r for source in args.dirs for r in records_of(source) if keep(r)]
+    records, repeats = unique_records(
+        [r for source in args.dirs for r in records_of(source) if keep(r)]
+    )
     if not records:
         raise ValueError(f"no trial records in {args.dirs} match {args.where}")
+    if repeats:
+        print(f"{repeats} trial records found in more than one source, counted once",
+              file=sys.stderr)  # fmt: skip
     base = None
     if args.paired:
-        base = [r for source in args.paired for r in records_of(source) if keep_base(r)]
+        base = unique_records(
+            [r for source in args.paired for r in records_of(source) if keep_base(r)]
+        )[0]
     policies = None
     if args.policies:
         from ..policies.transporter import policy_costs

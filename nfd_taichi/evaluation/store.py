@@ -60,6 +60,20 @@ def records_of(source: str | os.PathLike) -> list[dict]:
     return found
 
 
+def unique_records(records: list[dict]) -> tuple[list[dict], int]:
+    """``records`` with exact repeats dropped (the first kept, order kept) and how many were
+    dropped: a folder and the archive made from it, or a folder resumed from that archive,
+    hold the same trials, which count once. Equal keys with different contents (another
+    model's folder, another commit's rerun) all stay."""
+    seen, out = set(), []
+    for r in records:
+        ident = json.dumps(r, sort_keys=True)
+        if ident not in seen:
+            seen.add(ident)
+            out.append(r)
+    return out, len(records) - len(out)
+
+
 def _defaults() -> dict:
     from dataclasses import asdict
 
