@@ -48,6 +48,21 @@ def test_a_policy_record_is_read_from_the_json_beside_its_checkpoint(tmp_path):
     assert c.seconds == 180.0  # the policy's seconds are cumulative
 
 
+def test_a_policy_checkpoint_without_its_json_gives_the_curve_it_holds(tmp_path):
+    from nfd_taichi.policies.transporter import TransporterConfig, TransporterNet, save_policy
+
+    history = [
+        {"epoch": e, "train_loss": 5.0 - e, "val_loss": v, "seconds": 60.0 * (e + 1)}
+        for e, v in enumerate([4.0, 3.0, 3.5, 3.2])
+    ]
+    config = TransporterConfig(rotations=2, crop=3, width=2, features=2)
+    record = {"train": {"epochs": 60, "patience": 6}, "history": history}
+    save_policy(tmp_path / "shipped.pt", config, TransporterNet(config).state_dict(), record)
+    c = read_curve(tmp_path / "shipped.pt")
+    assert c.name == "shipped" and c.epochs == [1, 2, 3, 4] and c.best_epoch == 2
+    assert c.status == "unfinished" and c.seconds == 240.0
+
+
 def test_the_curves_command_rejects_what_is_not_a_run(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["curves", str(tmp_path / "empty"), "--report", str(tmp_path / "r")]) == 2

@@ -84,7 +84,7 @@ class Curve:
 
 def read_curve(path: str | Path) -> Curve:
     """The learning curve of a dynamics run folder or of a policy checkpoint (its ``.json``
-    record, or the ``.pt`` beside it); ``ValueError`` naming what is missing."""
+    record, else the record inside the checkpoint); ``ValueError`` naming what is missing."""
     path = Path(path)
     if path.is_dir():
         hist, conf = path / "history.json", path / "config.json"
@@ -108,9 +108,14 @@ def read_curve(path: str | Path) -> Curve:
             train.get("patience"),
         )
     record_path = path.with_suffix(".json")
-    if not record_path.is_file():
+    if record_path.is_file():
+        record = json.loads(record_path.read_text())
+    elif path.is_file():  # a shipped policy: its checkpoint holds the same record
+        from ..policies.transporter import load_policy
+
+        record = load_policy(path)[1]
+    else:
         raise ValueError(f"{path}: neither a run folder nor a policy record ({record_path})")
-    record = json.loads(record_path.read_text())
     history, train = record.get("history", []), record.get("train", {})
     return _curve(
         path.stem,
