@@ -43,7 +43,8 @@ def test_a_horizon_of_one_gives_the_recorded_one_push_plans(model):
         assert cfg.horizon == 1 and plan.later == []
         expected = torch.tensor(rec["waypoints"], dtype=plan.waypoints.dtype)
         assert torch.equal(plan.waypoints, expected), (rec["scene"], rec["planner"], rec["crop"])
-        assert plan.predicted_cost == rec["predicted_cost"]
+        # float32 sums may differ in the last digits from one CPU to another
+        assert plan.predicted_cost == pytest.approx(rec["predicted_cost"], rel=1e-5)
 
 
 class Carry(torch.nn.Module):
