@@ -64,8 +64,8 @@ def test_dataset_layout_and_consistency(small_run):
     # pushes go through the pile: most transitions change the field
     changed = np.abs(ds.s_t1 - ds.s_t).sum(axis=(1, 2)) > 0.5
     assert changed.mean() > 0.3
-    # the field mass stays that of 6 cubes (nothing left the workspace); a turned cube's
-    # footprint on 6.25 mm pixels reads up to ~1.06 of a straight one's
+    # the field mass stays that of 6 cubes (nothing left the workspace); the camera's field
+    # of resting cubes reads up to 1.062 of it on some CPUs' physics
     mass = ds.s_t.sum(axis=(1, 2)) * ds.grid.resolution**2 / (6 * 0.01**2)
     assert np.all((mass > 0.6) & (mass < 1.1)), (mass.min(), mass.max())
 

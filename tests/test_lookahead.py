@@ -42,8 +42,10 @@ def test_a_horizon_of_one_gives_the_recorded_one_push_plans(model):
         plan = plan_push(model, field_, task, cfg, seed=rec["scene"])
         assert cfg.horizon == 1 and plan.later == []
         expected = torch.tensor(rec["waypoints"], dtype=plan.waypoints.dtype)
-        assert torch.equal(plan.waypoints, expected), (rec["scene"], rec["planner"], rec["crop"])
-        # float32 sums may differ in the last digits from one CPU to another
+        # float32 sums differ in their last digits from one CPU to another: the same plan
+        # to a tenth of a millimetre and milliradian, its cost to 1e-5
+        torch.testing.assert_close(plan.waypoints, expected, rtol=0, atol=1e-4,
+                                   msg=lambda m, r=rec: f"{(r['scene'], r['planner'])}: {m}")  # fmt: skip
         assert plan.predicted_cost == pytest.approx(rec["predicted_cost"], rel=1e-5)
 
 
