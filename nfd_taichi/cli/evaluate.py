@@ -181,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=positive_int, default=300, help="with --patience: at most")
     p.add_argument("--augment", action="store_true",
                    help="train every model with the 8 symmetries of the square (train.py --augment)")  # fmt: skip
+    p.add_argument("--stride", type=positive_int, default=1,
+                   help="train every model to predict STRIDE recorded steps at once "
+                   "(train.py --stride)")  # fmt: skip
     p.add_argument("--dvf-width", type=positive_int, default=8, help="DVF conv width")
     p.add_argument("--dvf-latent", type=positive_int, default=256, help="DVF bottleneck units")
     p.add_argument("--batch-size", type=positive_int, default=32, help="batch size")
@@ -370,7 +373,7 @@ def _prediction(args, command: str) -> int:
     train = TrainConfig(epochs=args.epochs if converge else 10**6, batch_size=args.batch_size,
                         lr=args.lr, seed=args.seed, max_steps=None if converge else args.steps,
                         val_fraction=args.val_fraction, patience=args.patience,
-                        augment=args.augment)  # fmt: skip
+                        augment=args.augment, stride=args.stride)  # fmt: skip
     dvf = {"width": args.dvf_width, "latent": args.dvf_latent}
     archs = {"dvf": dvf, "dvf_improved": dvf}
     result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"),

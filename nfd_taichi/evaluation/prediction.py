@@ -265,10 +265,10 @@ def prediction_sweep(
     runs: str | Path | None = None,
 ) -> dict:
     """Train every model of ``models`` on the first ``size`` training transitions (nested
-    subsets) and evaluate it on the held-out episodes: ``train.max_steps`` Adam steps each,
-    or, with ``train.patience``, to convergence: a tenth of the subset's episodes held back
-    for early stopping (never the evaluation's), the best of them kept, with the learning
-    curve. ``architectures``: the ``build_model`` config of each model name.
+    subsets), each prediction spanning ``train.stride`` recorded steps, and evaluate it on
+    the held-out episodes: ``train.max_steps`` Adam steps each, or, with ``train.patience``,
+    to convergence: a tenth of the subset's episodes held back for early stopping (never
+    the evaluation's), the best of them kept, with the learning curve. ``architectures``: the ``build_model`` config of each model name.
 
     With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
     atomically after each model) and a rerun with the same settings resumes; a model trained
@@ -277,6 +277,9 @@ def prediction_sweep(
     bad = [m for m in models if m not in MODELS]
     if bad or any(n < 1 for n in sizes):
         raise ValueError(f"models must be among {MODELS} and sizes positive, got {models}, {sizes}")
+    k = int(train.stride)
+    if k > 1 and "waypoint_spacing" not in dataset.pusher:
+        raise ValueError(f"{dataset.path} records no waypoint spacing: cannot train with a stride")
     train_idx, val_idx = dataset.split_by_episode(train.val_fraction, train.seed)
     val = load_transitions(dataset, val_idx)
     settings = {
@@ -288,6 +291,7 @@ def prediction_sweep(
         "val_fraction": train.val_fraction,
         **({"patience": train.patience, "epochs": train.epochs} if train.patience else {}),
         **({"augment": True} if train.augment else {}),
+        **({"stride": k} if k > 1 else {}),
         **({"architectures": architectures} if architectures else {}),
     }
     results: dict = {}
@@ -300,17 +304,22 @@ def prediction_sweep(
     run_root = Path(runs) if runs is not None else None
     if run_root is None and state is not None:
         run_root = state.with_name(f"{state.stem}_runs")
-    if "identity" not in results:
-        results["identity"] = identity_baseline(dataset, val_idx, val)
+    if "identity" not in results:  # over the same spans as the models' predictions
+        results["identity"] = identity_baseline(dataset, val_idx, strided(val, k), k)
     for size in sizes:
         rows = subset_by_episode(dataset, train_idx, size, train.seed)
-        data = load_transitions(dataset, rows)
+        data = strided(load_transitions(dataset, rows), k)
         for name in models:
             key = f"{name}@{size}"
             if key in results:
                 continue
             torch.manual_seed(train.seed)
             model = build_model(name, dataset.grid, dataset.pusher, (architectures or {}).get(name))
+            model.training_info = {"stride": k}
+            if "waypoint_spacing" in dataset.pusher:  # the planner's, as train_dynamics records
+                model.training_info["waypoint_spacing"] = (
+                    float(dataset.pusher["waypoint_spacing"]) * k
+                )
             curve = None
             if train.patience:
                 run = None if run_root is None else run_root / key
@@ -323,6 +332,7 @@ def prediction_sweep(
             if curve is not None:
                 res["learning_curve"] = curve
             res.update(
+                stride=model_stride(model),
                 train_transitions=len(data),
                 params=int(model.num_parameters()),
                 train_seconds=round(seconds, 1),
@@ -347,8 +357,8 @@ def _train_to_convergence(
     episodes = np.unique(np.asarray(dataset.episode[np.sort(rows)]))
     held = np.random.default_rng(train.seed).permutation(episodes)[: max(1, len(episodes) // 10)]
     stop = np.isin(np.asarray(dataset.episode[np.sort(rows)]), held)
-    fit = load_transitions(dataset, np.sort(rows)[~stop])
-    check = load_transitions(dataset, np.sort(rows)[stop])
+    fit = strided(load_transitions(dataset, np.sort(rows)[~stop]), train.stride)
+    check = strided(load_transitions(dataset, np.sort(rows)[stop]), train.stride)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) if run is None else Path(run)
         resume = (folder / "last.pt").exists()
