@@ -135,14 +135,11 @@ def test_flops_grow_with_the_relations_of_a_bigger_pile():
 
 
 def test_the_search_plans_through_the_particle_model_on_the_true_objects(model):
-    """rs and opt through a DPI model (untrained weights: the wiring, not the skill) in the
-    real pybullet scene: one push each, the DPI's rollouts rendered on the observed objects;
-    a field without object poses is refused."""
-    import math
-
+    """rs and opt through a DPI model plan whole-field uncorrected rollouts (its closed loop
+    in the pybullet scene: ``test_protocol.py``); a field without object poses is refused;
+    the DPI's rollouts are rendered on the observed objects."""
     import numpy as np
 
-    from nfd_taichi.evaluation.episode import env_for_model, run_episode
     from nfd_taichi.models.dpi import DPIFieldModel
     from nfd_taichi.planning import Task, config_for_model
     from nfd_taichi.policies import ModelPlanner, Observation
@@ -151,16 +148,9 @@ def test_the_search_plans_through_the_particle_model_on_the_true_objects(model):
     dpi.training_info = dict(model.training_info)  # the shipped model's 3 cm steps
     for p in dpi.parameters():
         p.requires_grad_(False)
-    env = env_for_model(dpi)
-    try:
-        for planner in ("rs", "opt"):
-            cfg = config_for_model(dpi, planner=planner, samples=8, refine=4, iters=2)
-            assert cfg.crop is None and not cfg.drift_correction
-            rec = run_episode(env, dpi, "gather", cfg, seed=3, pushes=1)
-            push = rec["pushes"][0]
-            assert push["feasible"] and math.isfinite(push["predicted_cost"])
-    finally:
-        env.close()
+    for planner in ("rs", "opt"):
+        cfg = config_for_model(dpi, planner=planner, samples=8, refine=4, iters=2)
+        assert cfg.crop is None and not cfg.drift_correction
     field = np.zeros(dpi.grid.shape, dtype=np.float32)
     task = Task("gather", dpi.grid, [{"center": (0.55, 0.0), "half_size": (0.03, 0.03)}])
     cfg = config_for_model(dpi, planner="rs", samples=4, refine=2)

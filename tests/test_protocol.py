@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfd_taichi.evaluation.episode import env_for_model
+from nfd_taichi.evaluation.episode import env_for_model, run_episode
 from nfd_taichi.models import DPIModel, DVFModel
 from nfd_taichi.planning import Task, config_for_model
 from nfd_taichi.planning.trajectory import path_length
@@ -64,3 +64,25 @@ def test_every_model_plans_through_the_same_search(model, observed, name, search
         lo, hi = short.min_length, short.max_length
     assert lo * 0.99 <= float(path_length(w[None, :, :2])[0]) <= hi * 1.01
     assert np.isfinite(a.predicted_cost)
+
+
+PAIRS = [("nfd", "curve"), *CASES, ("oc", "oc-rs"), ("oc", "oc-opt")]
+
+
+@pytest.mark.parametrize(("name", "planner_name"), PAIRS)
+def test_every_planner_and_model_pair_runs_one_closed_loop_trial(model, name, planner_name):
+    """One push of the real pybullet scene for each planner × model pair of the tables, on a
+    tiny budget (untrained baselines: the wiring, not the skill): the record names the
+    search and holds a finite prediction and a cost measured in the sim."""
+    m = model if name == "oc" else _baselines(model)[name]
+    cfg = config_for_model(m, planner=planner_name, samples=8, refine=4, iters=2)
+    env = env_for_model(m)
+    try:
+        rec = run_episode(env, m, "gather", cfg, seed=5, pushes=1)
+    finally:
+        env.close()
+    (push,) = rec["pushes"]
+    assert rec["planner"]["planner"] == planner_name
+    assert push["feasible"] and np.isfinite(push["predicted_cost"])
+    assert 0.0 <= push["normalized_cost"] and np.isfinite(push["normalized_cost"])
+    assert len(rec["final_object_poses"]) == env.config.num_objects
