@@ -658,16 +658,19 @@ def test_a_single_prediction_model_trains_on_whole_pushes_and_plans_two_waypoint
         plan_push(model, s, Task("gather", model.grid, [goal]), PlannerConfig(samples=4, refine=1))
 
 
-def test_the_prediction_sweep_trains_and_scores_every_model_at_its_stride(tiny_data, tmp_path):
+def test_the_prediction_sweep_trains_every_model_at_its_stride_and_rate(tiny_data, tmp_path):
     from nfd_taichi.data.dataset import TransitionDataset
     from nfd_taichi.evaluation.prediction import prediction_sweep
 
     ds = TransitionDataset(tiny_data)
     cfg = TrainConfig(epochs=1, batch_size=8, max_steps=2, val_fraction=0.25)
     one = prediction_sweep(ds, [40], ["nfd"], cfg, None, log=lambda _: None)
-    two = prediction_sweep(ds, [40], ["nfd"], replace(cfg, stride=2), None, log=lambda _: None)
+    two = prediction_sweep(ds, [40], ["nfd"], replace(cfg, stride=2), None, log=lambda _: None,
+                           lrs={"nfd": 1e-3})  # fmt: skip
     assert "stride" not in one["settings"] and two["settings"]["stride"] == 2
+    assert two["settings"]["lrs"] == {"nfd": 1e-3}
     a, b = one["results"], two["results"]
+    assert (a["nfd@40"]["lr"], b["nfd@40"]["lr"]) == (cfg.lr, 1e-3)
     assert (a["nfd@40"]["stride"], b["nfd@40"]["stride"]) == (1, 2)
     # a prediction spans two recorded steps: fewer training pairs, and "nothing moves" is
     # scored over the same longer spans, so it errs more

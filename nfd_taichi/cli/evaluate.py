@@ -45,6 +45,18 @@ from .common import (
 )
 
 
+def model_rate(text: str) -> tuple[str, float]:
+    """An argparse type: ``MODEL=LR``, a model's own learning rate."""
+    name, sep, value = text.partition("=")
+    try:
+        lr = float(value)
+    except ValueError:
+        lr = float("nan")
+    if not sep or name not in MODELS or not lr > 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected MODEL=LR, MODEL among {MODELS}")
+    return name, lr
+
+
 def crop_pair(text: str) -> tuple[int, int]:
     """An argparse type: ``SIZE:MARGIN`` of a cropped rollout (pixels)."""
     size, sep, margin = text.partition(":")
@@ -188,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dvf-latent", type=positive_int, default=256, help="DVF bottleneck units")
     p.add_argument("--batch-size", type=positive_int, default=32, help="batch size")
     p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate")
+    p.add_argument("--model-lr", nargs="+", type=model_rate, default=[], metavar="MODEL=LR",
+                   help="a model's own learning rate in place of --lr")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="split, subset and init seed")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out episodes")
     p.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
@@ -377,7 +391,7 @@ def _prediction(args, command: str) -> int:
     dvf = {"width": args.dvf_width, "latent": args.dvf_latent}
     archs = {"dvf": dvf, "dvf_improved": dvf}
     result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"),
-                              architectures=archs, runs=args.runs)  # fmt: skip
+                              architectures=archs, runs=args.runs, lrs=dict(args.model_lr))  # fmt: skip
     body = prediction_table(result["results"], args.sizes, args.models)
     write_report(stem, "Prediction accuracy: NFD vs DVF", body, result, prov)
     print(body)

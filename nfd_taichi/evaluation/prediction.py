@@ -19,6 +19,7 @@ import json
 import math
 import os
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -263,12 +264,15 @@ def prediction_sweep(
     log: Callable[[str], None] = print,
     architectures: dict | None = None,
     runs: str | Path | None = None,
+    lrs: dict[str, float] | None = None,
 ) -> dict:
     """Train every model of ``models`` on the first ``size`` training transitions (nested
     subsets), each prediction spanning ``train.stride`` recorded steps, and evaluate it on
     the held-out episodes: ``train.max_steps`` Adam steps each, or, with ``train.patience``,
     to convergence: a tenth of the subset's episodes held back for early stopping (never
-    the evaluation's), the best of them kept, with the learning curve. ``architectures``: the ``build_model`` config of each model name.
+    the evaluation's), the best of them kept, with the learning curve. ``architectures``: the ``build_model`` config of each model name;
+    ``lrs``: a model's own learning rate in place of ``train.lr`` (the one chosen for it on
+    validation).
 
     With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
     atomically after each model) and a rerun with the same settings resumes; a model trained
@@ -277,6 +281,9 @@ def prediction_sweep(
     bad = [m for m in models if m not in MODELS]
     if bad or any(n < 1 for n in sizes):
         raise ValueError(f"models must be among {MODELS} and sizes positive, got {models}, {sizes}")
+    lrs = dict(lrs or {})
+    if any(m not in MODELS or not lr > 0 for m, lr in lrs.items()):
+        raise ValueError(f"lrs must map models among {MODELS} to positive rates, got {lrs}")
     k = int(train.stride)
     if k > 1 and "waypoint_spacing" not in dataset.pusher:
         raise ValueError(f"{dataset.path} records no waypoint spacing: cannot train with a stride")
@@ -292,6 +299,7 @@ def prediction_sweep(
         **({"patience": train.patience, "epochs": train.epochs} if train.patience else {}),
         **({"augment": True} if train.augment else {}),
         **({"stride": k} if k > 1 else {}),
+        **({"lrs": lrs} if lrs else {}),
         **({"architectures": architectures} if architectures else {}),
     }
     results: dict = {}
@@ -320,19 +328,20 @@ def prediction_sweep(
                 model.training_info["waypoint_spacing"] = (
                     float(dataset.pusher["waypoint_spacing"]) * k
                 )
-            curve = None
-            if train.patience:
+            curve, cfg = None, replace(train, lr=lrs.get(name, train.lr))
+            if cfg.patience:
                 run = None if run_root is None else run_root / key
-                model, curve = _train_to_convergence(model, dataset, rows, train, run)
+                model, curve = _train_to_convergence(model, dataset, rows, cfg, run)
                 seconds = sum(r["seconds"] for r in curve)  # every epoch, across reruns
             else:
-                history = train_model(model, data, None, train, progress=False)["history"]
+                history = train_model(model, data, None, cfg, progress=False)["history"]
                 seconds = sum(r["seconds"] for r in history)
             res = evaluate_model(model, dataset, val_idx, val)
             if curve is not None:
                 res["learning_curve"] = curve
             res.update(
                 stride=model_stride(model),
+                lr=cfg.lr,
                 train_transitions=len(data),
                 params=int(model.num_parameters()),
                 train_seconds=round(seconds, 1),
