@@ -29,7 +29,7 @@ from ..atomic_io import atomic_write_json
 from ..models import MODELS, build_model
 from ..models.checkpoint import model_stride
 from ..training.data import load_transitions, strided, subset_by_episode, whole_pushes
-from ..training.loop import TrainConfig, train_model
+from ..training.loop import TrainConfig, stride_record, train_model
 
 
 @torch.no_grad()
@@ -270,9 +270,9 @@ def prediction_sweep(
     subsets), each prediction spanning ``train.stride`` recorded steps, and evaluate it on
     the held-out episodes: ``train.max_steps`` Adam steps each, or, with ``train.patience``,
     to convergence: a tenth of the subset's episodes held back for early stopping (never
-    the evaluation's), the best of them kept, with the learning curve. ``architectures``: the ``build_model`` config of each model name;
-    ``lrs``: a model's own learning rate in place of ``train.lr`` (the one chosen for it on
-    validation).
+    the evaluation's), the best of them kept, with the learning curve. ``architectures``:
+    the ``build_model`` config of each model name; ``lrs``: a model's own learning rate in
+    place of ``train.lr`` (the one chosen for it on validation).
 
     With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
     atomically after each model) and a rerun with the same settings resumes; a model trained
@@ -285,8 +285,7 @@ def prediction_sweep(
     if any(m not in MODELS or not lr > 0 for m, lr in lrs.items()):
         raise ValueError(f"lrs must map models among {MODELS} to positive rates, got {lrs}")
     k = int(train.stride)
-    if k > 1 and "waypoint_spacing" not in dataset.pusher:
-        raise ValueError(f"{dataset.path} records no waypoint spacing: cannot train with a stride")
+    span = stride_record(dataset.pusher, k, dataset.path)
     train_idx, val_idx = dataset.split_by_episode(train.val_fraction, train.seed)
     val = load_transitions(dataset, val_idx)
     settings = {
@@ -323,11 +322,7 @@ def prediction_sweep(
                 continue
             torch.manual_seed(train.seed)
             model = build_model(name, dataset.grid, dataset.pusher, (architectures or {}).get(name))
-            model.training_info = {"stride": k}
-            if "waypoint_spacing" in dataset.pusher:  # the planner's, as train_dynamics records
-                model.training_info["waypoint_spacing"] = (
-                    float(dataset.pusher["waypoint_spacing"]) * k
-                )
+            model.training_info = dict(span)
             curve, cfg = None, replace(train, lr=lrs.get(name, train.lr))
             if cfg.patience:
                 run = None if run_root is None else run_root / key

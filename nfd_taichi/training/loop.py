@@ -290,6 +290,17 @@ def train_model(
     return {"history": history, "best_val_mse": best_val, "global_step": global_step}
 
 
+def stride_record(pusher: dict, stride: int, source: str | Path) -> dict:
+    """What a model predicting ``stride`` recorded steps at once records of its steps: the
+    stride, and the spacing of its own waypoints (the planner's) where the data ``source``
+    records one; ``ValueError`` for a stride over data that records none."""
+    if "waypoint_spacing" in pusher:
+        return {"stride": stride, "waypoint_spacing": float(pusher["waypoint_spacing"]) * stride}
+    if stride > 1:
+        raise ValueError(f"{source} records no waypoint spacing: cannot train with a stride")
+    return {"stride": stride}
+
+
 def _epochs_since_best(history: list[dict]) -> int:
     """Epochs run since the one with the best validation score (the score training keeps)."""
     scores = [r.get("val_unrolled_mse", r.get("val_mse")) for r in history]
@@ -351,10 +362,8 @@ def train_dynamics(
         chord = (train.x_t1[:, :2] - train.x_t[:, :2]).norm(dim=-1)
         model.training_info.update(whole_push=True, push_lengths=[float(chord.min()),
                                                                   float(chord.max())])  # fmt: skip
-    elif "waypoint_spacing" in pusher:  # the spacing of the model's own waypoints (the planner's)
-        model.training_info["waypoint_spacing"] = float(pusher["waypoint_spacing"]) * config.stride
-    elif config.stride > 1:
-        raise ValueError(f"{data_path} records no waypoint spacing: cannot train with a stride")
+    else:
+        model.training_info.update(stride_record(pusher, config.stride, data_path))
     if progress:
         print(
             f"train: {len(train)} transitions, val: {len(val)} (episodes "
