@@ -46,7 +46,7 @@ def test_dataset_layout_and_consistency(small_run):
     n = len(ds)
     assert n >= 40 and n == stats["transitions"]
     assert ds.s_t.shape == ds.s_t1.shape == (n, 64, 64) and ds.s_t.dtype == np.float32
-    assert ds.x_t.shape == (n, 3) and ds.objects_t1.shape == (n, 6, 3)
+    assert ds.x_t.shape == (n, 3) and ds.objects_t.shape == ds.objects_t1.shape == (n, 6, 3)
     assert ds.episode.dtype == np.int64 and ds.step.dtype == np.int32
     assert ds.meta["grid"] == ds.grid.to_dict() and ds.meta["seed"] == 11
     assert ds.meta["pusher"]["waypoint_spacing"] == 0.015
@@ -59,6 +59,7 @@ def test_dataset_layout_and_consistency(small_run):
         # consecutive transitions of a push chain: s_{t+1} of one is s_t of the next
         np.testing.assert_array_equal(ds.s_t1[rows[:-1]], ds.s_t[rows[1:]])
         np.testing.assert_array_equal(ds.x_t1[rows[:-1]], ds.x_t[rows[1:]])
+        np.testing.assert_array_equal(ds.objects_t1[rows[:-1]], ds.objects_t[rows[1:]])
         step_len = np.hypot(*(ds.x_t1[rows] - ds.x_t[rows])[:, :2].T)
         assert np.all(step_len < 0.0155) and np.median(step_len) > 0.014
     # pushes go through the pile: most transitions change the field
@@ -318,6 +319,7 @@ def _tiny_episode(rows: int, value: float) -> dict:
         "episode": np.zeros(rows),
         "push": np.zeros(rows),
         "step": np.arange(rows),
+        "objects_t": np.zeros((rows, 2, 3)),
         "objects_t1": np.zeros((rows, 2, 3)),
     }
 

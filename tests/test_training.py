@@ -364,6 +364,51 @@ def test_sequential_mse_matches_a_plain_loop(tiny_data):
     assert ident["seq_mse"] > 0 and ident["single_mse"] > 0
 
 
+def test_particle_models_are_scored_on_the_fields_the_planner_scores(tiny_data, tmp_path):
+    """OC and the particle GNN in the prediction table: each push predicted from its recorded
+    objects exactly as a planner predicts from an observation (``observe`` then
+    ``rollout``), every held-out row scored, and the recorded objects rendered as the floor."""
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import evaluate_checkpoint, prediction_model
+    from nfd_taichi.models import DPIConfig
+    from nfd_taichi.sim.bodies import footprint_radius
+
+    ds = TransitionDataset(tiny_data)
+    kind, size = ds.meta["objects"]["kind"], ds.meta["objects"]["size"]
+    radius = footprint_radius(kind, size)
+    cfg = TrainConfig(epochs=1, batch_size=16, seed=0, stride=2)
+    train_dynamics(tiny_data, cfg, DPIConfig(hidden=8, steps=1), tmp_path, progress=False,
+                   model_name="dpi")  # fmt: skip
+    for spec in ("oc", str(tmp_path / "best.pt")):
+        model = prediction_model(spec, ds)
+        res = evaluate_checkpoint(model, ds, all_rows=True)
+        k = 1 if spec == "oc" else 2
+        assert res["stride"] == k and res["held_out"]["transitions"] == len(ds)
+        total, count, floor = 0.0, 0, 0.0
+        with torch.no_grad():
+            for push in ds.pushes():
+                push = push[: len(push) // k * k]
+                if len(push) == 0:
+                    continue
+                model.observe(ds.s_t[push[0]], ds.objects_t[push[0]], radius, kind)
+                poses = np.concatenate([ds.x_t[push[:1]], ds.x_t1[push[k - 1 :: k]]])
+                pred = model.rollout(torch.from_numpy(ds.s_t[push[:1]]),
+                                     torch.from_numpy(poses)[None])[0]  # fmt: skip
+                target = torch.from_numpy(ds.s_t1[push[k - 1 :: k]])
+                total += float(((pred - target) ** 2).sum())
+                count += target.numel()
+                obj = torch.from_numpy(ds.objects_t1[push[k - 1 :: k]].astype(np.float64))
+                floor += float(((model.render_objects(obj[..., :2], obj[..., 2]).float()
+                                 - target) ** 2).sum())  # fmt: skip
+        assert res["seq_mse"] == pytest.approx(total / count, rel=1e-4)
+        assert res["seq_mse_render_floor"] == pytest.approx(floor / count, rel=1e-4)
+        # the camera-equivalent footprints reproduce the recorded fields far closer than
+        # any prediction of them
+        assert res["seq_mse_render_floor"] < 0.05 * res["identity"]["seq_mse"]
+        assert np.isfinite([res["single_mse"], res["end_mse"]]).all()
+    assert res["params"] > 0 and res["flops_per_prediction"] > 0
+
+
 def test_unroll_starts_stay_inside_one_push_and_the_loss_feeds_predictions_back(tiny_data):
     from nfd_taichi.data.dataset import TransitionDataset
     from nfd_taichi.training.loop import unroll_starts, unrolled_loss
@@ -599,15 +644,10 @@ def test_the_particle_model_trains_on_the_object_centres(tiny_data, tmp_path):
 
     ds = TransitionDataset(tiny_data)
     data = load_transitions(ds, np.arange(len(ds)), objects=True)
-    # the first step of each push has no recorded "before": left out; the rest chain up
-    assert len(data) == len(ds) - len(
-        {(e, p) for e, p in zip(ds.episode[:], ds.push[:], strict=True)}
-    )
-    assert (data.step > 0).all()
-    row = int(np.flatnonzero(ds.step[:] == 3)[0])
-    i = int(np.flatnonzero((data.episode == ds.episode[row]) & (data.push == ds.push[row])
-                           & (data.step == 3))[0])  # fmt: skip
-    assert torch.equal(data.o_t[i], torch.from_numpy(ds.objects_t1[row - 1][:, :2]))
+    # every step, the first of each push included, with the centres before and after it
+    assert len(data) == len(ds)
+    assert torch.equal(data.o_t, torch.from_numpy(ds.objects_t[:][..., :2]))
+    assert torch.equal(data.o_t1, torch.from_numpy(ds.objects_t1[:][..., :2]))
     cfg = TrainConfig(epochs=2, batch_size=16, seed=0)
     model, result = train_dynamics(tiny_data, cfg, DPIConfig(hidden=8, steps=1), tmp_path,
                                    progress=False, model_name="dpi")  # fmt: skip

@@ -175,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data", required=True, help="HDF5 transition dataset")
     p.add_argument("--checkpoint", nargs="+",
-                   help="evaluate these checkpoints (no training), one row each")  # fmt: skip
+                   help="evaluate these checkpoints (no training), one row each; 'oc': the "
+                   "analytic OC model; a particle model predicts from the recorded objects")  # fmt: skip
     p.add_argument("--all-rows", action="store_true",
                    help="with --checkpoint: every row of DATA (a file no model trained on)")  # fmt: skip
     p.add_argument("--crops", type=crop_pair, nargs="*", default=[],
@@ -360,9 +361,8 @@ def _prediction(args, command: str) -> int:
     import json
 
     from ..data.dataset import TransitionDataset
-    from ..evaluation.prediction import evaluate_checkpoint, prediction_sweep
+    from ..evaluation.prediction import evaluate_checkpoint, prediction_model, prediction_sweep
     from ..evaluation.render import checkpoint_table, prediction_table
-    from ..models import load_model
     from ..reports import provenance, write_report
     from ..training.loop import TrainConfig
 
@@ -375,7 +375,7 @@ def _prediction(args, command: str) -> int:
             prov["seeds"]["description"] = f"every row of {args.data}"
         results = {}
         for path in args.checkpoint:
-            results[path] = evaluate_checkpoint(load_model(path, ds.grid), ds, args.val_fraction,
+            results[path] = evaluate_checkpoint(prediction_model(path, ds), ds, args.val_fraction,
                                                 args.seed, args.all_rows, args.crops, args.every)  # fmt: skip
             print(json.dumps({path: results[path]}, indent=1), flush=True)
         body = checkpoint_table(results, args.crops)

@@ -2,7 +2,8 @@
 
 Layout (docs/CONTRACT.md): chunked along axis 0, ``s_t``/``s_t1`` float32 ``[N, H, W]``,
 ``x_t``/``x_t1`` float32 ``[N, 3]``, ``episode``/``push`` int64 ``[N]``, ``step`` int32
-``[N]``, ``objects_t1`` float32 ``[N, K, 3]``; root attribute ``meta`` (JSON).
+``[N]``, ``objects_t``/``objects_t1`` float32 ``[N, K, 3]`` (every object's x, y, yaw before
+and after the step); root attribute ``meta`` (JSON).
 
 Crash safety: the writer runs in HDF5's single-writer/multiple-reader mode, whose ordered
 metadata writes keep the file readable if the process dies; each finished episode is then
@@ -24,7 +25,9 @@ from ..grid import Grid
 
 FIELD_CHUNK = 32  # rows per chunk of the [N, H, W] arrays (~0.5 MB raw at 64²)
 ROW_CHUNK = 1024
-ARRAY_NAMES = ("s_t", "s_t1", "x_t", "x_t1", "episode", "push", "step", "objects_t1")
+ARRAY_NAMES = (
+    "s_t", "s_t1", "x_t", "x_t1", "episode", "push", "step", "objects_t", "objects_t1"
+)  # fmt: skip
 DONE_COLUMNS = ("episode", "end_row", "pushes_kept", "pushes_dropped")
 
 
@@ -49,6 +52,7 @@ def _specs(shape: tuple[int, int], k: int) -> dict[str, tuple[tuple[int, ...], t
         "episode": ((), np.int64, ROW_CHUNK),
         "push": ((), np.int64, ROW_CHUNK),
         "step": ((), np.int32, ROW_CHUNK),
+        "objects_t": ((k, 3), np.float32, FIELD_CHUNK),
         "objects_t1": ((k, 3), np.float32, FIELD_CHUNK),
     }
 
@@ -185,6 +189,12 @@ def check_episode_file(path: str, names, kind: str) -> tuple[dict, dict | None, 
     try:
         with h5py.File(path, "r") as f:
             meta = json.loads(f.attrs["meta"])
+            missing = [name for name in names if name not in f]
+            if missing:
+                raise ValueError(
+                    f"{path} lacks the arrays {missing} of a {kind} dataset; regenerate it "
+                    "with scripts/generate_data.py (the same seed gives the same data)"
+                )
             lengths = {name: f[name].shape[0] for name in names}
             done = f["episodes_done"][...]
             stats = json.loads(f.attrs["stats"]) if "stats" in f.attrs else None

@@ -200,6 +200,7 @@ def generate_episode(
                 "episode": np.full(t, episode),
                 "push": np.full(t, episode * push_cfg.pushes_per_episode + p),
                 "step": np.arange(t),
+                "objects_t": obj[:-1],
                 "objects_t1": obj[1:],
             }
         )

@@ -28,8 +28,62 @@ import torch
 from ..atomic_io import atomic_write_json
 from ..models import MODELS, build_model
 from ..models.checkpoint import model_stride
-from ..training.data import load_transitions, strided, subset_by_episode, whole_pushes
+from ..training.data import (
+    load_transitions,
+    stride_pairs,
+    strided,
+    subset_by_episode,
+    whole_pushes,
+)
 from ..training.loop import TrainConfig, stride_record, train_model
+
+
+def particle_model(model) -> bool:
+    """Whether ``model`` predicts object centres (``move_objects``: OC, and the particle GNN
+    behind the field interface), scored by rendering them as the planner does."""
+    return hasattr(model, "move_objects")
+
+
+def predict_fields(model, dataset, first: np.ndarray, poses: np.ndarray, **options) -> torch.Tensor:
+    """The fields ``[B, T, H, W]`` ``model`` predicts along ``poses [B, T+1, 3]`` from the
+    rows ``first [B]``: a field model from their ``s_t`` (``options``: its rollout's crop); a
+    particle model from their recorded objects (``objects_t``), its predicted centres
+    rendered with the recorded yaws (the particle models predict centres only)."""
+    pose = torch.from_numpy(poses.astype(np.float32))
+    if not particle_model(model):
+        s0 = torch.from_numpy(dataset.s_t[first].astype(np.float32))
+        return model.rollout(s0, pose, **options)
+    objects = torch.from_numpy(dataset.objects_t[first].astype(np.float64))
+    xy = model.move_objects(objects[..., :2], pose.double())
+    frames = [model.render_objects(xy[:, t].double(), objects[..., 2]) for t in range(xy.shape[1])]
+    return torch.stack(frames, 1).float()
+
+
+def render_recorded(model, dataset, rows: np.ndarray) -> torch.Tensor:
+    """The recorded objects after each step of ``rows [...]`` (``objects_t1``) rendered as
+    the particle ``model`` renders its predictions, ``[..., H, W]``."""
+    objects = torch.from_numpy(dataset.objects_t1[rows].astype(np.float64))
+    return model.render_objects(objects[..., :2], objects[..., 2]).float()
+
+
+@torch.no_grad()
+def particle_single_mse(model, dataset, rows: np.ndarray, max_batch: int = 256) -> float:
+    """Mean squared error per pixel of one prediction of the particle ``model`` (its stride of
+    recorded steps) from every held-out row's recorded objects, rendered, against the
+    recorded field; the particle counterpart of ``single_step_mse`` on ``strided`` data."""
+    rows = np.asarray(rows, dtype=np.int64)
+    i, j = stride_pairs(dataset.episode[rows], dataset.push[rows], dataset.step[rows],
+                        model_stride(model))  # fmt: skip
+    if i.size == 0:
+        raise ValueError("no push among the given rows spans one prediction")
+    i, j = rows[i], rows[j]
+    total = 0.0
+    for a in range(0, len(i), max_batch):
+        ia, ja = i[a : a + max_batch], j[a : a + max_batch]
+        poses = np.stack([dataset.x_t[ia], dataset.x_t1[ja]], 1)
+        pred = predict_fields(model, dataset, ia, poses)[:, 0]
+        total += float(((pred - torch.from_numpy(dataset.s_t1[ja])) ** 2).sum())
+    return total / (len(i) * int(np.prod(dataset.s_t1.shape[1:])))
 
 
 @torch.no_grad()
@@ -44,7 +98,10 @@ def sequential_mse(
     """Roll out every push among ``rows`` from its first field; MSE over all predicted fields.
 
     Returns ``{"seq_mse", "seq_mse_se", "final_mse", "pushes", "fields"}`` (``seq_mse_se``:
-    the standard error over pushes; ``final_mse``: last field of each push only). With
+    the standard error over pushes; ``final_mse``: last field of each push only); for a
+    particle model (``particle_model``) also ``seq_mse_render_floor``, the same fields scored
+    against the recorded objects rendered as the model renders its own (what a perfect
+    particle prediction scores). With
     ``crop = (size, margin)`` the rollouts are cropped as the planner rolls out
     (``NFDModel.rollout``). For full rollouts of models with ``drift`` (NFD) also:
     ``seq_mse_drift_corrected`` (the no-pusher rollout subtracted, as the planner does without
@@ -73,18 +130,21 @@ def sequential_mse(
             by_len.setdefault(len(p), []).append(p)
     if not by_len:
         raise ValueError(f"no push among the given rows has {every} steps")
+    particles = particle_model(model)
+    if particles and crop is not None:
+        raise ValueError(f"{model.label} predicts whole fields: no cropped rollouts")
     s_t, s_t1, x_t, x_t1 = dataset.s_t, dataset.s_t1, dataset.x_t, dataset.x_t1
     total, count, final, n_push, per_push = 0.0, 0, 0.0, 0, []
-    has_drift = hasattr(model, "drift") and crop is None
+    has_drift = hasattr(model, "drift") and crop is None and not particles
     options = {} if crop is None else {"crop": crop[0], "crop_margin": crop[1]}
-    corrected, drift_l1, change_l1 = 0.0, 0.0, 0.0
+    corrected, drift_l1, change_l1, floor = 0.0, 0.0, 0.0, 0.0
     for _, group in sorted(by_len.items()):
         for a in range(0, len(group), max_batch):
             rows_ = np.stack(group[a : a + max_batch])  # [B, T] rows in step order
             s0 = torch.from_numpy(s_t[rows_[:, 0]].astype(np.float32))
             ends = rows_[:, k - 1 :: k]  # the recorded steps the model's predictions end on
             poses = np.concatenate([x_t[rows_[:, :1]], x_t1[ends]], 1)  # [B, T/k + 1, 3]
-            pred = model.rollout(s0, torch.from_numpy(poses.astype(np.float32)), **options)
+            pred = predict_fields(model, dataset, rows_[:, 0], poses, **options)
             pred = pred[:, every // k - 1 :: every // k]
             idx = rows_[:, every - 1 :: every]
             target = torch.from_numpy(s_t1[idx].astype(np.float32))
@@ -94,6 +154,8 @@ def sequential_mse(
             count += err.numel()
             final += float(err[:, -1].mean((-1, -2)).sum())
             n_push += len(idx)
+            if particles:
+                floor += float(((render_recorded(model, dataset, idx) - target) ** 2).sum())
             if has_drift:
                 drift = model.drift(s0, ends.shape[1])[:, every // k - 1 :: every // k]
                 corrected += float(((pred - drift - target) ** 2).sum())
@@ -108,6 +170,8 @@ def sequential_mse(
         "pushes": n_push,
         "fields": count // (s0.shape[-1] * s0.shape[-2]),
     }
+    if particles:
+        out["seq_mse_render_floor"] = floor / count
     if has_drift:
         out.update(
             seq_mse_drift_corrected=corrected / count,
@@ -145,9 +209,8 @@ def push_end_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> dict
         steps = [n - 1] if whole_push_model(model) else sorted({*range(k - 1, n, k), n - 1})
         for a in range(0, len(group), max_batch):
             rows_ = np.stack(group[a : a + max_batch])  # [B, n] rows in step order
-            s0 = torch.from_numpy(dataset.s_t[rows_[:, 0]].astype(np.float32))
             poses = np.concatenate([dataset.x_t[rows_[:, :1]], dataset.x_t1[rows_[:, steps]]], 1)
-            pred = model.rollout(s0, torch.from_numpy(poses.astype(np.float32)))[:, -1]
+            pred = predict_fields(model, dataset, rows_[:, 0], poses)[:, -1]
             target = torch.from_numpy(dataset.s_t1[rows_[:, -1]].astype(np.float32))
             per_push += ((pred - target) ** 2).mean((-1, -2)).tolist()
     se = float(np.std(per_push, ddof=1) / np.sqrt(len(per_push))) if len(per_push) > 1 else math.nan
@@ -163,7 +226,10 @@ def evaluate_model(
     each push's end field (``push_end_mse``) of ``model`` on the held-out rows."""
     from ..training.loop import single_step_mse
 
-    if whole_push_model(model):
+    if particle_model(model):
+        out = {"single_mse": particle_single_mse(model, dataset, val_rows)}
+        out.update(sequential_mse(model, dataset, val_rows, every=every))
+    elif whole_push_model(model):
         out = {"single_mse": single_step_mse(model, whole_pushes(val))}
     else:
         out = {"single_mse": single_step_mse(model, strided(val, model_stride(model)))}
@@ -229,6 +295,11 @@ def evaluate_checkpoint(
     fields of every ``every``-th step (``sequential_mse``; none for a whole-push model); a
     model made for another grid or pusher than the data's raises ``ValueError``."""
     check_model_fits_data(model, dataset)
+    if particle_model(model):
+        from ..sim.bodies import footprint_radius
+
+        objects = dataset.meta["objects"]
+        model.use_footprint(footprint_radius(objects["kind"], objects["size"]), objects["kind"])
     if all_rows:
         rows = np.arange(len(dataset))
     else:
@@ -236,7 +307,7 @@ def evaluate_checkpoint(
     val = load_transitions(dataset, rows)
     every = model_stride(model) if every is None else int(every)
     res = evaluate_model(model, dataset, rows, val, every)
-    for size, margin in [] if whole_push_model(model) else crops:
+    for size, margin in [] if whole_push_model(model) or particle_model(model) else crops:
         res[f"crop{size}m{margin}"] = sequential_mse(
             model, dataset, rows, crop=(size, margin), every=every
         )
@@ -247,12 +318,34 @@ def evaluate_checkpoint(
     if hasattr(model, "flops_per_prediction"):
         res["params"] = int(model.num_parameters())
         res["flops_per_prediction"] = int(model.flops_per_prediction())
+    elif hasattr(model, "dpi"):  # the particle GNN, counted at the data's number of objects
+        res["params"] = int(model.dpi.num_parameters())
+        k = int(dataset.meta["objects"]["num_objects"])
+        res["flops_per_prediction"] = int(model.dpi.flops_per_prediction(k))
+    elif particle_model(model):
+        res["params"] = 0
     res["held_out"] = {
         "transitions": len(rows),
         "episodes": int(len(np.unique(val.episode))),
         "pushes": len(dataset.pushes(rows)),
     }
     return res
+
+
+def prediction_model(spec: str, dataset):
+    """The model ``evaluate_checkpoint`` scores for ``spec``: ``"oc"`` the analytic OC model
+    with the data's pusher; else the checkpoint at that path (``load_model``), a particle
+    GNN behind the field interface (``DPIFieldModel``, the camera's footprints)."""
+    from ..models import load_model
+    from ..models.dpi import DPIFieldModel
+    from ..models.oc import OCModel
+
+    if spec == "oc":
+        pusher = dataset.pusher
+        return OCModel(dataset.grid, pusher["length"], pusher["thickness"],
+                       pusher.get("waypoint_spacing"))  # fmt: skip
+    model = load_model(spec, dataset.grid)
+    return DPIFieldModel(model, dataset.grid) if hasattr(model, "step_particles") else model
 
 
 def prediction_sweep(

@@ -192,10 +192,12 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
     """One row per checkpoint of ``evaluate_checkpoint`` results: size, work, stride (recorded
     steps a prediction spans, "push" for a whole push), single and sequential MSE (± s.e.
     over pushes), full and cropped rollouts, and the MSE of each push's end field, the column
-    single-prediction and step models share; "nothing moves" last."""
+    single-prediction and step models share; where a particle model is among them, what its
+    renderer scores on the recorded objects; "nothing moves" last."""
+    floor = any("seq_mse_render_floor" in r for r in results.values())
     headers = ["checkpoint", "model", "params", "MFLOP / prediction (whole field)", "stride",
                "single MSE", "seq MSE ± s.e."] + [f"seq MSE, crop {c}:{m}" for c, m in crops] + [
-               "push-end MSE ± s.e."]  # fmt: skip
+               "push-end MSE ± s.e."] + ["seq MSE, recorded objects rendered"] * floor  # fmt: skip
 
     def seq(r: dict | None) -> str:
         return f"{r['seq_mse']:.2e} ± {r['seq_mse_se']:.1e}" if r and "seq_mse" in r else "–"
@@ -208,11 +210,14 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
         body.append([f"`{path}`", r.get("label", "–"), r.get("params", "–"),
                      f"{r['flops_per_prediction'] / 1e6:.1f}" if "flops_per_prediction" in r else "–",
                      r.get("stride", 1), f"{r['single_mse']:.2e}", seq(r)]
-                    + [seq(r.get(f"crop{c}m{m}")) for c, m in crops] + [end(r)])  # fmt: skip
+                    + [seq(r.get(f"crop{c}m{m}")) for c, m in crops] + [end(r)]
+                    + [f"{r['seq_mse_render_floor']:.2e}" if "seq_mse_render_floor" in r
+                       else "–"] * floor)  # fmt: skip
     ident = next(iter(results.values()))["identity"]
     body.append(["nothing moves (s_t+1 = s_t)", "–", 0, "0", "–", f"{ident['single_mse']:.2e}",
                  f"{ident['seq_mse']:.2e}"] + ["–"] * len(crops)
-                + [f"{ident['end_mse']:.2e}" if "end_mse" in ident else "–"])  # fmt: skip
+                + [f"{ident['end_mse']:.2e}" if "end_mse" in ident else "–"]
+                + ["–"] * floor)  # fmt: skip
     return markdown_table(headers, body)
 
 

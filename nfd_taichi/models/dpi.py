@@ -250,8 +250,13 @@ class DPIFieldModel(OCModel):
         as the particle model predicts them (float32, its weights' dtype)."""
         if self._xy is None:
             raise ValueError("DPIFieldModel has no objects: call observe(field, poses, radius)")
+        return self.move_objects(self._xy[None].to(poses.device), poses)
+
+    def move_objects(self, xy: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Centres ``[B, T, K, 2]`` after each step of ``poses [B, T+1, 3]`` from ``xy [B or
+        1, K, 2]``, as the particle model predicts them (float32, its weights' dtype)."""
         dtype = next(self.dpi.parameters()).dtype
-        xy = self._xy[None].to(poses.device, dtype).expand(poses.shape[0], -1, -1)
+        xy = xy.to(poses.device, dtype).expand(poses.shape[0], -1, -1)
         return self.dpi.rollout_particles(xy, poses.to(dtype))
 
     def render_objects(self, xy: torch.Tensor, yaw: torch.Tensor | None = None) -> torch.Tensor:

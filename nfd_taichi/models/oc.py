@@ -336,9 +336,14 @@ class OCModel(nn.Module):
         poses = torch.as_tensor(np.asarray(object_poses), dtype=torch.float64).reshape(-1, 3)
         if not torch.isfinite(poses).all():
             raise ValueError("object poses contain NaN or inf")
+        self._field, self._xy, self._yaw = f, poses[:, :2], poses[:, 2]
+        return self.use_footprint(object_radius, objects)
+
+    def use_footprint(self, object_radius: float, objects: str = "cubes") -> OCModel:
+        """Carry and render objects of footprint radius ``object_radius`` (m) of the env's
+        kind ``objects`` (cubes: squares of edge ``radius·√2``; others: discs of that radius)."""
         if not (object_radius > 0 and math.isfinite(object_radius)):
             raise ValueError(f"object_radius must be positive and finite, got {object_radius}")
-        self._field, self._xy, self._yaw = f, poses[:, :2], poses[:, 2]
         self.radius = float(object_radius)
         if objects == "cubes":
             self.shape, self.size = "square", self.radius * math.sqrt(2)
@@ -382,7 +387,14 @@ class OCModel(nn.Module):
         ``poses [B, T+1, 3]``."""
         if self._xy is None:
             raise ValueError("OCModel has no objects: call observe(field, object_poses, radius)")
-        xy = self._xy[None].to(poses.device)
+        return self.move_objects(self._xy[None].to(poses.device), poses)
+
+    def move_objects(self, xy: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Centres ``[B, T, K, 2]`` after each step of ``poses [B, T+1, 3]`` from the centres
+        ``xy [B or 1, K, 2]`` (objects of ``use_footprint``'s radius; float64 for the hard
+        model): the model's prediction without the field around it."""
+        if self.radius <= 0:
+            raise ValueError("OCModel has no object footprint: call observe or use_footprint")
         if self.carry_softness is not None:
             return soft_carry(
                 xy.to(poses.dtype),

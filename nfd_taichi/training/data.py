@@ -30,15 +30,8 @@ class Transitions:
 def load_transitions(dataset, indices: np.ndarray, objects: bool = False) -> Transitions:
     """Read the transitions ``indices`` of a ``TransitionDataset`` into memory (sorted reads).
 
-    ``objects``: with the object centres before and after each step. The dataset records
-    them after each step; before it is the row of the push's previous step, so the first
-    step of each push (no such row) is left out."""
+    ``objects``: with the object centres before and after each step (particle models)."""
     idx = np.sort(np.asarray(indices, dtype=np.int64))
-    if objects:
-        prev = np.clip(idx - 1, 0, None)
-        ep, pu, st = (np.asarray(getattr(dataset, n)[:]) for n in ("episode", "push", "step"))
-        ok = (idx > 0) & (ep[prev] == ep[idx]) & (pu[prev] == pu[idx]) & (st[prev] == st[idx] - 1)
-        idx = idx[ok]
     if idx.size == 0:
         raise ValueError("no transitions selected")
 
@@ -53,13 +46,13 @@ def load_transitions(dataset, indices: np.ndarray, objects: bool = False) -> Tra
         episode=take("episode").astype(np.int64),
         push=take("push").astype(np.int64),
         step=take("step").astype(np.int64),
-        o_t=_centres(dataset, idx - 1) if objects else None,
-        o_t1=_centres(dataset, idx) if objects else None,
+        o_t=_centres(dataset, "objects_t", idx) if objects else None,
+        o_t1=_centres(dataset, "objects_t1", idx) if objects else None,
     )
 
 
-def _centres(dataset, idx: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.asarray(dataset.objects_t1[idx])[..., :2].astype(np.float32))
+def _centres(dataset, name: str, idx: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.asarray(getattr(dataset, name)[idx])[..., :2].astype(np.float32))
 
 
 def subset_by_episode(
@@ -146,8 +139,6 @@ def whole_pushes(data: Transitions) -> Transitions:
     """One transition a push, its first ``s_t``, ``x_t`` to its last ``s_{t+1}``, ``x_{t+1}``
     (a "single prediction" model's data), for every push whose steps ``0..n-1`` are all in
     ``data``; ``step`` is 0 for all."""
-    if data.o_t is not None:
-        raise ValueError("whole pushes have no object positions before their first step")
     order = np.lexsort((data.step, data.push, data.episode))
     ep, pu, st = data.episode[order], data.push[order], data.step[order]
     first = np.flatnonzero(np.r_[True, (ep[1:] != ep[:-1]) | (pu[1:] != pu[:-1])])
@@ -164,4 +155,6 @@ def whole_pushes(data: Transitions) -> Transitions:
         episode=data.episode[first],
         push=data.push[first],
         step=np.zeros(len(first), dtype=np.int64),
+        o_t=None if data.o_t is None else data.o_t[first],
+        o_t1=None if data.o_t1 is None else data.o_t1[last],
     )
