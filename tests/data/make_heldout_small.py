@@ -3,8 +3,9 @@ shipped model never trained on, written with the project's ``TransitionWriter``.
 
     python tests/data/make_heldout_small.py [--source data/train.h5] [--episodes 6]
 
-Episodes are taken from the rows past ``training_info["dataset_rows"]`` (added to the file
-after the shipped model was trained) and checked against ``train_episodes``.
+Episodes are the first ones past the last the shipped model trained on
+(``max(training_info["train_episodes"])``): each episode's scene comes from its own seed,
+so they are scenes its training never saw.
 """
 
 from __future__ import annotations
@@ -22,15 +23,9 @@ OUT = Path(__file__).with_name("heldout_small.h5")
 
 def build(source: str, episodes: int, out: Path = OUT) -> list[int]:
     ds = TransitionDataset(source)
-    info = load_model().training_info
-    seen = set(info["train_episodes"])
-    later = np.unique(ds.episode[int(info["dataset_rows"]) :])
-    # whole episodes only: the first one past the boundary may have started before it
-    first_row = {int(e): int(np.flatnonzero(ds.episode == e)[0]) for e in later}
-    candidates = [
-        e for e in later if e not in seen and first_row[int(e)] >= int(info["dataset_rows"])
-    ]
-    chosen = [int(e) for e in candidates[:episodes]]
+    seen = set(load_model().training_info["train_episodes"])
+    later = [int(e) for e in np.unique(ds.episode) if e > max(seen)]
+    chosen = later[:episodes]
     if len(chosen) < episodes:
         raise ValueError(f"only {len(chosen)} held-out episodes in {source}")
     if out.exists():
