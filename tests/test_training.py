@@ -236,6 +236,33 @@ def test_resume_rejects_a_checkpoint_of_another_grid_or_pusher(tiny_data, tmp_pa
     assert [h["epoch"] for h in out["history"]] == [1, 2]
 
 
+def test_resume_rejects_a_checkpoint_trained_on_other_transitions(tiny_data, tmp_path):
+    """A run resumed on regenerated data (the same seed on another CPU's physics gives other
+    bytes) or on other rows fails loudly instead of mixing two datasets in one run."""
+    from dataclasses import replace
+
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.training.data import digest
+
+    ds = TransitionDataset(tiny_data)
+    train, val = load_transitions(ds, np.arange(32)), load_transitions(ds, np.arange(32, 48))
+    assert digest(train) == digest(load_transitions(ds, np.arange(32)))
+    cfg = TrainConfig(epochs=1, batch_size=16, seed=0)
+    small = ModelConfig(channels=(2, 2, 2))
+    first = NFDModel(ds.grid, small)
+    train_model(first, train, val, cfg, tmp_path, progress=False)
+    assert first.training_info["data_digest"] == {"train": digest(train), "val": digest(val)}
+    cfg2 = TrainConfig(epochs=2, batch_size=16, seed=0)
+    nudged = replace(train, x_t=train.x_t + 1e-4)  # one pose component a row off by 0.1 mm
+    for other_train, other_val in ((nudged, val), (train, load_transitions(ds, np.arange(32, 47)))):
+        with pytest.raises(ValueError, match="other transitions"):
+            train_model(NFDModel(ds.grid, small), other_train, other_val, cfg2, tmp_path,
+                        resume=True, progress=False)  # fmt: skip
+    out = train_model(NFDModel(ds.grid, small), train, val, cfg2, tmp_path, resume=True,
+                      progress=False)  # fmt: skip
+    assert [h["epoch"] for h in out["history"]] == [1, 2]
+
+
 def test_evaluating_a_checkpoint_on_data_of_another_grid_or_pusher_raises(tiny_data):
     from nfd_taichi.data.dataset import TransitionDataset
     from nfd_taichi.evaluation.prediction import evaluate_checkpoint

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -25,6 +26,21 @@ class Transitions:
 
     def __len__(self) -> int:
         return int(self.s_t.shape[0])
+
+
+def digest(data: Transitions) -> str:
+    """A sha256 (16 hex digits) of every array of ``data``, bytes as held: a run resumed on
+    the same transitions finds the same one, one resumed on regenerated or other data (a
+    simulator's bytes differ between CPUs) does not."""
+    h = hashlib.sha256()
+    for f in fields(data):
+        a = getattr(data, f.name)
+        if a is None:
+            continue
+        a = np.ascontiguousarray(a.numpy() if isinstance(a, torch.Tensor) else a)
+        h.update(f"{f.name}{a.dtype}{a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()[:16]
 
 
 def load_transitions(dataset, indices: np.ndarray, objects: bool = False) -> Transitions:

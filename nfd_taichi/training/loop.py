@@ -27,7 +27,14 @@ from torch import nn
 
 from ..models.nfd import ModelConfig
 from .augment import augment_batch
-from .data import Transitions, load_transitions, strided, subset_by_episode, whole_pushes
+from .data import (
+    Transitions,
+    digest,
+    load_transitions,
+    strided,
+    subset_by_episode,
+    whole_pushes,
+)
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -157,7 +164,8 @@ def train_model(
 
     With ``out_dir``, writes ``last.pt`` (model, optimiser, history) after every epoch and
     ``best.pt`` (``model.save`` format) on a new best validation loss; ``resume=True``
-    continues from ``last.pt``.
+    continues from ``last.pt``, ``ValueError`` where it was trained on other transitions
+    (``data.digest`` of ``train`` and ``val``, also in ``model.training_info``).
     """
     from tqdm import tqdm
 
@@ -176,6 +184,8 @@ def train_model(
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+    data = {"train": digest(train), "val": None if val is None else digest(val)}
+    model.training_info = {**getattr(model, "training_info", {}), "data_digest": data}
     if resume:
         if out is None or not (out / "last.pt").exists():
             raise ValueError(f"--resume: no last.pt in {out}")
@@ -197,6 +207,12 @@ def train_model(
             model.load_state_dict(state["model_state"])
         except RuntimeError as e:
             raise ValueError(f"--resume: last.pt holds another architecture: {e}") from e
+        # a last.pt that records no data digest is not checked
+        if state.get("data", data) != data:
+            raise ValueError(
+                f"--resume: last.pt was trained on other transitions (digests {state['data']}, "
+                f"these {data}): the data was regenerated or changed, so start a new run"
+            )
         opt.load_state_dict(state["optimizer"])
         start_epoch, global_step = int(state["epoch"]), int(state["global_step"])
         best_val, history = float(state["best_val"]), list(state["history"])
@@ -279,6 +295,7 @@ def train_model(
                     "global_step": global_step,
                     "best_val": best_val,
                     "history": history,
+                    "data": data,
                 },
                 out / "last.pt",
             )
