@@ -45,3 +45,21 @@ def test_compute_benchmark_quick_run_covers_every_model():
     assert dvf["params"] > by[("NFD (shipped)", "opt")]["params"]
     assert all(r["median_s"] > 0 for r in result["rows"])
     assert "OC (analytic)" in models.report_body(result)
+
+
+def test_the_compute_table_times_a_trained_baseline_in_place_of_the_built_one(tmp_path):
+    from nfd_taichi.benchmarks import models
+    from nfd_taichi.cli.benchmark import main
+    from nfd_taichi.models import DPIConfig, DPIModel, DVFModel, load_model
+
+    grid = load_model().grid
+    DPIModel(grid, DPIConfig(hidden=8, steps=2, radius=0.045)).save(tmp_path / "dpi.pt")
+    DVFModel(grid, "field", 4, 16).save(tmp_path / "dvfi.pt")
+    built = models.models([str(tmp_path / "dpi.pt"), str(tmp_path / "dvfi.pt")])
+    assert built["DPI"].config == DPIConfig(hidden=8, steps=2, radius=0.045)
+    assert built["DVF-improved"].num_parameters() < built["DVF"].num_parameters()
+    with pytest.raises(ValueError, match="not a baseline"):
+        models.models(["nfd_taichi/checkpoints/nfd_default.pt"])
+    # bad input: exit 2 before anything is timed
+    assert main(["--only", "models", "--baseline", "nfd_taichi/checkpoints/nfd_default.pt"]) == 2
+    assert main(["--only", "kernels", "--baseline", str(tmp_path / "dpi.pt")]) == 2

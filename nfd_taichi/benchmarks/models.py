@@ -9,7 +9,8 @@ same scenes.
   (64 wide, 3 rounds, 3 cm relations) and OC (analytic, no parameters). The work of a
   prediction and of a search does not depend on the weights, so each architecture is timed
   as built from a seed (the shipped NFD with its own weights); a trained checkpoint of the
-  same size times the same.
+  same size times the same, and ``--baseline CHECKPOINT`` times a trained one's
+  architecture in place of the built one of its kind.
 - GFLOP a prediction (``FlopCounterMode``: 2 per multiply-add): a field model's is the
   same for any number of objects (the whole field; NFD's cropped window beside it); the
   particle model's grows with the relations, counted on a 1 cm lattice of 50 and of 200
@@ -43,8 +44,20 @@ def _frozen(model):
     return model
 
 
-def models() -> dict[str, object]:
-    """Name -> model (frozen) of every architecture timed; OC's planner builds its own."""
+def baseline_name(model) -> str:
+    """The compute table's row name of a baseline model: DVF, DVF-improved or DPI."""
+    if isinstance(model, DVFModel):
+        return "DVF" if model.action == "vector" else "DVF-improved"
+    if isinstance(model, DPIModel):
+        return "DPI"
+    raise ValueError(f"{type(model).__name__} is not a baseline (DVF, DVF-improved or DPI)")
+
+
+def models(baselines: list[str] = ()) -> dict[str, object]:
+    """Name -> model (frozen) of every architecture timed; OC's planner builds its own. Each
+    checkpoint of ``baselines`` (DVF, DVF-improved or DPI) replaces the built model of its
+    kind, so the table times the architecture trained and chosen (the DPI's width, rounds
+    and radius)."""
     shipped = load_model()
     torch.manual_seed(0)
     info = dict(shipped.training_info)  # the 3 cm steps the planners plan for
@@ -55,6 +68,9 @@ def models() -> dict[str, object]:
         "DVF-improved": DVFModel(shipped.grid, "field", 8, 256),
         "DPI": DPIModel(shipped.grid),
     }
+    for path in baselines:
+        model = load_model(path, shipped.grid)
+        built[baseline_name(model)] = model
     for m in built.values():
         if not m.training_info:
             m.training_info = info
@@ -126,12 +142,15 @@ def policy_step_seconds(policy_checkpoint: str, steps: int = 5) -> dict:
     return {"batch": batch, "kept_s": kept, "flushed_s": flushed, "kept_vs_flushed": kept / flushed}
 
 
-def run(quick: bool = False, policy_checkpoint: str | None = None) -> dict:
+def run(
+    quick: bool = False, policy_checkpoint: str | None = None, baselines: list[str] = ()
+) -> dict:
     """Every model's rows; with ``policy_checkpoint`` (a ``train.py transporter`` policy)
     also NFD-Opt and NFD-Curve seeded by it (``--init transporter``), against the same
-    searches unseeded in the same run."""
+    searches unseeded in the same run; ``baselines``: checkpoints timed in place of the
+    built baselines of their kind (``models``)."""
     budget = QUICK_BUDGET if quick else BUDGET
-    built = models()
+    built = models(baselines)
     shipped = built["NFD (shipped)"]
     cases = scene_observations(shipped, 2 if quick else 4)
     rows = []

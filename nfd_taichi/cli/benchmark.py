@@ -5,6 +5,7 @@
     nfd-benchmark --only planner --out docs/results/benchmark_planner
     nfd-benchmark --only models --out docs/results/compute
     nfd-benchmark --only models --policy-checkpoint nfd_taichi/checkpoints/transporter_1k.pt --out OUT
+    nfd-benchmark --only models --baseline runs/dpi/best.pt --baseline runs/dvf/best.pt --out OUT
 
 Each section lives in ``nfd_taichi.benchmarks.<name>`` and exposes ``run(quick) -> dict``;
 with --out the results are written as a report (STEM.md and STEM.json).
@@ -30,6 +31,10 @@ def build_parser():
         "--policy-checkpoint",
         help="models: also NFD-Opt and NFD-Curve seeded by this learned policy (train.py transporter)",
     )
+    p.add_argument(
+        "--baseline", action="append", default=[], metavar="CHECKPOINT",
+        help="models: time this trained DVF, DVF-improved or DPI in place of the built one of its kind",
+    )  # fmt: skip
     return p
 
 
@@ -52,11 +57,21 @@ def _main(args, command: str) -> int:
         if "models" not in sections:
             raise ValueError("--policy-checkpoint seeds the models section: add --only models")
         load_policy(args.policy_checkpoint)  # a missing or damaged checkpoint fails first
+    if args.baseline:
+        from ..benchmarks.models import baseline_name
+        from ..models import load_model
+
+        if "models" not in sections:
+            raise ValueError("--baseline is timed in the models section: add --only models")
+        for path in args.baseline:  # a missing, damaged or non-baseline checkpoint fails first
+            baseline_name(load_model(path))
     results, bodies = {}, {}
     for name in sections:
         module = importlib.import_module(f"nfd_taichi.benchmarks.{name}")
         print(f"== {name} ==", flush=True)
-        extra = {"policy_checkpoint": args.policy_checkpoint} if name == "models" else {}
+        extra = {}
+        if name == "models":
+            extra = {"policy_checkpoint": args.policy_checkpoint, "baselines": args.baseline}
         results[name] = module.run(quick=args.quick, **extra)
         # a section may render its own table; else one row a measure
         render = getattr(module, "report_body", None)
