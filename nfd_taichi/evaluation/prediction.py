@@ -1,4 +1,6 @@
-"""Prediction accuracy on held-out episodes: NFD vs DVF vs DVF-improved (paper Fig. 4a, Table 5).
+"""Prediction accuracy on held-out episodes: NFD vs DVF vs DVF-improved vs the particle models
+(paper Fig. 4a, Table 5); a particle model (OC, the GNN) predicts each push from the recorded
+objects at its start and is scored on its rendered prediction (``predict_fields``).
 
 Single-step MSE: every held-out transition predicted from its true ``s_t``. Sequential MSE:
 every held-out push rolled out from its first field along its recorded poses, every predicted
