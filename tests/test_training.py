@@ -429,6 +429,17 @@ def test_particle_models_are_scored_on_the_fields_the_planner_scores(tiny_data, 
                                  - target) ** 2).sum())  # fmt: skip
         assert res["seq_mse"] == pytest.approx(total / count, rel=1e-4)
         assert res["seq_mse_render_floor"] == pytest.approx(floor / count, rel=1e-4)
+        single, n = 0.0, 0  # one prediction from every row that has k steps of its push ahead
+        with torch.no_grad():
+            for push in ds.pushes():
+                for a in range(len(push) - k + 1):
+                    i, j = push[a], push[a + k - 1]
+                    model.observe(ds.s_t[i], ds.objects_t[i], radius, kind)
+                    pred = model.step(torch.from_numpy(ds.s_t[[i]]), torch.from_numpy(ds.x_t[[i]]),
+                                      torch.from_numpy(ds.x_t1[[j]]))  # fmt: skip
+                    single += float(((pred[0] - torch.from_numpy(ds.s_t1[j])) ** 2).sum())
+                    n += pred[0].numel()
+        assert res["single_mse"] == pytest.approx(single / n, rel=1e-4)
         # the camera-equivalent footprints reproduce the recorded fields far closer than
         # any prediction of them
         assert res["seq_mse_render_floor"] < 0.05 * res["identity"]["seq_mse"]
