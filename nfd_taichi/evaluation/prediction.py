@@ -55,6 +55,8 @@ def predict_fields(model, dataset, first: np.ndarray, poses: np.ndarray, **optio
     if not particle_model(model):
         s0 = torch.from_numpy(dataset.s_t[first].astype(np.float32))
         return model.rollout(s0, pose, **options)
+    if options:
+        raise ValueError(f"{model.label} predicts whole fields: no cropped rollouts")
     objects = torch.from_numpy(dataset.objects_t[first].astype(np.float64))
     xy = model.move_objects(objects[..., :2], pose.double())
     frames = [model.render_objects(xy[:, t].double(), objects[..., 2]) for t in range(xy.shape[1])]
@@ -133,8 +135,6 @@ def sequential_mse(
     if not by_len:
         raise ValueError(f"no push among the given rows has {every} steps")
     particles = particle_model(model)
-    if particles and crop is not None:
-        raise ValueError(f"{model.label} predicts whole fields: no cropped rollouts")
     s_t, s_t1, x_t, x_t1 = dataset.s_t, dataset.s_t1, dataset.x_t, dataset.x_t1
     total, count, final, n_push, per_push = 0.0, 0, 0.0, 0, []
     has_drift = hasattr(model, "drift") and crop is None and not particles
