@@ -134,6 +134,7 @@ def test_damaged_checkpoint_and_unknown_task_exit_2(tmp_path, capsys):
 
 def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     from nfd_taichi.evaluation.store import read_records
+    from nfd_taichi.models.checkpoint import weights_tag
 
     evaluate = load_evaluate_script()
     out = tmp_path / "rollout"
@@ -187,8 +188,10 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     assert all(len(r["se_success_by_push"]) == 1 for r in rows)
     assert report["provenance"]["seeds"]["splits"][0]["scene_seeds"] == [1000, 1001]
     md = (out / "report.md").read_text()
+    tag = weights_tag(load_model(checkpoint))  # each record names the weights it planned with
+    assert {r["model_weights"] for r in records} == {tag}
     assert (
-        f"| dev | gather | num_objects=6 | {load_model(checkpoint).label} | rs |" in md
+        f"| dev | gather | num_objects=6 | {load_model(checkpoint).label} [{tag}] | rs |" in md
         and "- command: `python scripts/evaluate.py rollout" in md
     )
     with pytest.raises(SystemExit) as e:  # argparse: an unknown setting

@@ -136,6 +136,30 @@ def test_worst_trial_is_the_lowest_success_with_its_episode_figure(tmp_path):
     assert f"r_worst/{entry['figure']}" in (tmp_path / "r.md").read_text()
 
 
+def test_two_trainings_sharing_a_label_are_two_rows_named_by_their_weights():
+    from nfd_taichi.evaluation.summary import summarize
+    from nfd_taichi.models import NFDModel
+    from nfd_taichi.models.checkpoint import weights_tag
+    from nfd_taichi.models.oc import OCModel
+
+    a, b = NFDModel(), NFDModel()
+    b.load_state_dict(a.state_dict())
+    assert weights_tag(a) == weights_tag(b) and len(weights_tag(a)) == 8
+    with torch.no_grad():
+        w = next(b.parameters())
+        w[(0,) * w.dim()] += 1e-6
+    assert weights_tag(a) != weights_tag(b)
+    assert weights_tag(OCModel()) is None  # nothing trained: its label says it all
+    records = [
+        {**_trial_record(t, s, 0.0), "model": "DVF 8/256 single", "model_weights": w}
+        for t, (s, w) in enumerate([(0.2, "0a0a0a0a"), (0.4, "0a0a0a0a"), (0.9, "1b1b1b1b")])
+    ]
+    rows = {r["model"]: r for r in summarize([*records, _trial_record(3, 1.0, 0.0)])}
+    assert set(rows) == {"DVF 8/256 single [0a0a0a0a]", "DVF 8/256 single [1b1b1b1b]", "m"}
+    assert rows["DVF 8/256 single [0a0a0a0a]"]["trials"] == 2
+    assert rows["DVF 8/256 single [1b1b1b1b]"]["paper_success"] == 0.768  # the paper's DVF-Opt
+
+
 def test_paper_numbers_follow_the_model_family_of_a_row():
     from nfd_taichi.evaluation.summary import model_family, paper_numbers
 
@@ -143,6 +167,7 @@ def test_paper_numbers_follow_the_model_family_of_a_row():
     assert model_family("NFD 8/16 stem2 add single") == "nfd single"
     assert model_family("DVF-improved 8/256 stride2") == "dvf_improved"
     assert model_family("DPI 64x3 r3cm stride2") == "dpi"
+    assert model_family("NFD 8/16 stem2 add single [0123abcd]") == "nfd single"
     assert paper_numbers("gather", "opt", "", "NFD 8/16 stem2 add stride2") == (0.0197, 0.966)
     assert paper_numbers("gather", "opt", "", "NFD 8/16 stem2 add single") == (0.07173, 0.899)
     assert paper_numbers("gather", "rs", "", "DVF 8/256 single") == (0.1838, 0.606)

@@ -3,6 +3,8 @@ and standard errors over trials, and paired differences against a base run."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from .. import metrics
@@ -31,6 +33,7 @@ PAPER = {
 def model_family(label: str) -> str:
     """The paper's name for a model label: ``nfd``, ``dvf``, ``dvf_improved``, ``dpi`` or
     ``oc``, with `` single`` for a model predicting a whole push in one step."""
+    label = re.sub(r" \[[0-9a-f]{8}\]$", "", label)  # ``record_model``'s weights tag
     head = label.split(" ")[0].lower()
     family = {"dvf-improved": "dvf_improved"}.get(head, head)
     return family + (" single" if label.endswith(" single") else "")
@@ -76,11 +79,16 @@ GROUP_FIELDS = ("split", "setting", "scene", "model", "planner", "budget")  # wh
 
 def record_model(r: dict) -> str:
     """The model a record's planner planned with (a planner's own, ``planner_model_label``,
-    also for records stored with the field model the run was given), else its ``model``."""
+    also for records stored with the field model the run was given), else its ``model``,
+    with its weights' tag (``weights_tag``) where the record names one: trials of two
+    trainings of one architecture are two rows."""
     from ..policies import POLICY_CLASSES
 
     own = getattr(POLICY_CLASSES.get(r["planner_name"]), "model_label", None)
-    return own or r.get("model", "")
+    if own:
+        return own
+    tag = r.get("model_weights")
+    return r.get("model", "") + (f" [{tag}]" if tag else "")
 
 
 def _group(r: dict) -> tuple:

@@ -3,6 +3,7 @@ The shipped model lives in ``nfd_taichi/checkpoints/``."""
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import zipfile
@@ -15,6 +16,22 @@ from ..atomic_io import atomic_write
 
 CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nfd_default.pt"
+
+
+def weights_tag(model) -> str | None:
+    """The first 8 hex digits of a SHA-256 over ``model``'s weights (every tensor of its
+    ``state_dict``, in name order, name then bytes): a rollout record names the weights it
+    planned with, so two trainings sharing a label never count as one row. None for a
+    model without weights (OC)."""
+    state = model.state_dict() if hasattr(model, "state_dict") else {}
+    tensors = {k: v for k, v in state.items() if torch.is_tensor(v)}
+    if not tensors:
+        return None
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        h.update(name.encode())
+        h.update(tensors[name].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:8]
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
