@@ -213,6 +213,12 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     # a folder beside the archive made from it: each trial counts once
     assert evaluate.main(["summarize", str(archive), str(out), "--report", str(again)]) == 0
     assert json.loads(again.with_suffix(".json").read_text())["rows"] == rows
+    # --drop: the records matching all conditions of one --drop go, the rest stay
+    argv_drop = ["summarize", str(archive), "--report", str(again), "--drop", "setting=spread"]
+    assert evaluate.main([*argv_drop, "trial=1"]) == 0
+    kept = json.loads(again.with_suffix(".json").read_text())["rows"]
+    assert sorted((r["setting"], r["trials"]) for r in kept) == [("gather", 2), ("spread", 1)]
+    assert evaluate.main([*argv_drop, "--drop", "setting=gather"]) == 2  # nothing left
     paired = json.loads((tmp_path / "summary_paired.json").read_text())["rows"]
     # paired with itself: every trial finds its own twin, at the summary's mean success
     final = {r["setting"]: r["mean_success_by_push"][-1] for r in rows}

@@ -147,6 +147,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
                    help="keep the records whose field (a dotted path, e.g. setting=far|gather, "
                    "planner.horizon=1) has one of the values; repeatable, all must hold")  # fmt: skip
+    s.add_argument("--drop", action="append", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="drop the records matching all of these conditions (as --where), e.g. "
+                   "trials of a checkpoint since retrained: --drop 'model=DVF 8/256 single' "
+                   "commit=2d9b6cb4c364; repeatable, each one drops its own matches")  # fmt: skip
     s.add_argument("--base-where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
                    help="the same for the --paired base records")  # fmt: skip
 
@@ -300,9 +304,11 @@ def _summarize(args, command: str) -> int:
     from ..reports import provenance, write_report
 
     keep, keep_base = record_filter(args.where), record_filter(args.base_where)
+    drops = [record_filter(group) for group in args.drop]
     records, repeats = unique_records(
-        [r for source in args.dirs for r in records_of(source) if keep(r)]
-    )
+        [r for source in args.dirs for r in records_of(source)
+         if keep(r) and not any(drop(r) for drop in drops)]
+    )  # fmt: skip
     if not records:
         raise ValueError(f"no trial records in {args.dirs} match {args.where}")
     if repeats:
