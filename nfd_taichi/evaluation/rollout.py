@@ -28,7 +28,7 @@ from ..planning import (
     model_on_grid,
     search_of,
 )
-from ..policies import POLICY_CLASSES, check_task, planner_model_label
+from ..policies import check_task, own_model_label, planner_model_label
 from ..reports import git_commit
 from ..scene import FAR_FRACTION, far_distance
 from ..sim.env import EnvConfig
@@ -354,10 +354,8 @@ def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -
         setting=t.setting,
         planner_name=t.planner,
         model=planner_model_label(t.planner, model),
-        # a planner with a model of its own (a policy) does not plan with ``model``
-        model_weights=None
-        if getattr(POLICY_CLASSES.get(t.planner), "model_label", None)
-        else weights_tag(model),
+        # a planner with a model of its own does not plan with ``model``'s weights
+        model_weights=None if own_model_label(t.planner) else weights_tag(model),
         budget=budget_label(t.planner, t.cfg, config.weights),
         trial=t.trial,
         scene_options=dict(config.scene),

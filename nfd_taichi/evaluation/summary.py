@@ -82,9 +82,9 @@ def record_model(r: dict) -> str:
     also for records stored with the field model the run was given), else its ``model``,
     with its weights' tag (``weights_tag``) where the record names one: trials of two
     trainings of one architecture are two rows."""
-    from ..policies import POLICY_CLASSES
+    from ..policies import own_model_label
 
-    own = getattr(POLICY_CLASSES.get(r["planner_name"]), "model_label", None)
+    own = own_model_label(r["planner_name"])
     if own:
         return own
     tag = r.get("model_weights")

@@ -3,7 +3,6 @@ The shipped model lives in ``nfd_taichi/checkpoints/``."""
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import zipfile
@@ -12,6 +11,7 @@ from typing import Any
 
 import torch
 
+from ..array_digest import array_digest
 from ..atomic_io import atomic_write
 
 CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"
@@ -19,19 +19,13 @@ DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nfd_default.pt"
 
 
 def weights_tag(model) -> str | None:
-    """The first 8 hex digits of a SHA-256 over ``model``'s weights (every tensor of its
-    ``state_dict``, in name order, name then bytes): a rollout record names the weights it
-    planned with, so two trainings sharing a label never count as one row. None for a
-    model without weights (OC)."""
+    """The first 8 hex digits of ``array_digest`` over ``model``'s weights (every tensor of
+    its ``state_dict``, in name order): a rollout record names the weights it planned with,
+    so two trainings sharing a label never count as one row. None for a model without
+    weights (OC)."""
     state = model.state_dict() if hasattr(model, "state_dict") else {}
-    tensors = {k: v for k, v in state.items() if torch.is_tensor(v)}
-    if not tensors:
-        return None
-    h = hashlib.sha256()
-    for name in sorted(tensors):
-        h.update(name.encode())
-        h.update(tensors[name].detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:8]
+    tensors = sorted((k, v) for k, v in state.items() if torch.is_tensor(v))
+    return array_digest(tensors)[:8] if tensors else None
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

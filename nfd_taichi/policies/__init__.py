@@ -62,11 +62,16 @@ def make_planner(name: str, model, cfg: PlannerConfig | None = None) -> Planner:
     return POLICY_CLASSES[name].for_model(model, cfg)
 
 
+def own_model_label(name: str) -> str | None:
+    """The label of the model planner ``name`` brings itself (``model_label``: OC, a
+    policy, the expert's true positions); None for a planner through the model it is given."""
+    return getattr(POLICY_CLASSES.get(name), "model_label", None)
+
+
 def planner_model_label(name: str, model) -> str:
-    """The dynamics model planner ``name`` plans with, for tables: its own (a planner
-    through another model, ``model_label``), else ``model``'s label."""
-    own = getattr(POLICY_CLASSES.get(name), "model_label", None)
-    return own or getattr(model, "label", type(model).__name__)
+    """The dynamics model planner ``name`` plans with, for tables: its own
+    (``own_model_label``), else ``model``'s label."""
+    return own_model_label(name) or getattr(model, "label", type(model).__name__)
 
 
 __all__ = [
@@ -80,6 +85,7 @@ __all__ = [
     "SoftOCPlanner",
     "check_task",
     "make_planner",
+    "own_model_label",
     "planner_model_label",
     "planner_tasks",
 ]

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
+
+from ..array_digest import array_digest
 
 
 @dataclass
@@ -32,15 +33,8 @@ def digest(data: Transitions) -> str:
     """A sha256 (16 hex digits) of every array of ``data``, bytes as held: a run resumed on
     the same transitions finds the same one, one resumed on regenerated or other data (a
     simulator's bytes differ between CPUs) does not."""
-    h = hashlib.sha256()
-    for f in fields(data):
-        a = getattr(data, f.name)
-        if a is None:
-            continue
-        a = np.ascontiguousarray(a.numpy() if isinstance(a, torch.Tensor) else a)
-        h.update(f"{f.name}{a.dtype}{a.shape}".encode())
-        h.update(memoryview(a).cast("B"))
-    return h.hexdigest()[:16]
+    named = ((f.name, getattr(data, f.name)) for f in fields(data))
+    return array_digest((n, a) for n, a in named if a is not None)[:16]
 
 
 def load_transitions(dataset, indices: np.ndarray, objects: bool = False) -> Transitions:
