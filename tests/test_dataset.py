@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import shutil
 import signal
 import subprocess
@@ -123,6 +124,26 @@ def test_same_seed_same_bytes(small_run, tmp_path):
         progress=False,
     )
     assert Path(path).read_bytes() == Path(again).read_bytes()
+
+
+def test_same_bytes_with_numpys_cpu_specific_loops_off(small_run, tmp_path):
+    """numpy picks its loops by CPU (its AVX-512 pow and atan2 round otherwise than libm), and
+    a last-bit change in a waypoint diverges the pile: with every loop beyond numpy's baseline
+    turned off, as on an older CPU, a run writes the same bytes (on a CPU without such loops
+    both runs take the same ones)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__
+
+    path, _ = small_run
+    other = tmp_path / "baseline_loops.h5"
+    code = (
+        "from nfd_taichi.data.generate import PushConfig, generate_dataset\n"
+        "from nfd_taichi.sim.env import EnvConfig\n"
+        f"generate_dataset({str(other)!r}, 40, seed=11, env_cfg=EnvConfig(**{SMALL!r}),"
+        f" push_cfg=PushConfig(**{PUSHES!r}), progress=False)\n"
+    )
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(__cpu_dispatch__)}
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True)
+    assert Path(path).read_bytes() == other.read_bytes()
 
 
 def test_killed_run_resumes_whole(small_run, tmp_path):

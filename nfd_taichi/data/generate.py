@@ -56,10 +56,16 @@ def episode_rng(seed: int, episode: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(episode)]))
 
 
+# numpy's AVX-512 loops for pow and atan2 round differently from libm, which its loops call
+# on other x86 CPUs; a last-bit change in a waypoint diverges the pile, so these call libm
+_pow = np.vectorize(math.pow, otypes=[np.float64])
+_atan2 = np.vectorize(math.atan2, otypes=[np.float64])
+
+
 def bezier_points(control: np.ndarray, num: int) -> np.ndarray:
     """``[num, 2]`` points of the cubic Bezier with ``control [4, 2]`` (Bernstein form)."""
     u = np.linspace(0.0, 1.0, num)[:, None]
-    basis = np.hstack([(1 - u) ** 3, 3 * u * (1 - u) ** 2, 3 * u**2 * (1 - u), u**3])
+    basis = np.hstack([_pow(1 - u, 3.0), 3 * u * (1 - u) ** 2, 3 * u**2 * (1 - u), _pow(u, 3.0)])
     return basis @ control
 
 
@@ -73,7 +79,7 @@ def resample_path(points: np.ndarray, spacing: float) -> np.ndarray:
     tangent = np.gradient(points, arc, axis=0) if len(points) > 2 else np.diff(points, axis=0)
     tx = np.interp(s, arc[: len(tangent)], tangent[:, 0])
     ty = np.interp(s, arc[: len(tangent)], tangent[:, 1])
-    return np.concatenate([xy, np.arctan2(ty, tx)[:, None]], axis=1)
+    return np.concatenate([xy, _atan2(ty, tx)[:, None]], axis=1)
 
 
 def blade_clear(pose: np.ndarray, object_xy: np.ndarray, env_cfg: EnvConfig) -> bool:
