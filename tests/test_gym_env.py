@@ -103,6 +103,7 @@ def test_success_terminates_and_vector_envs_step():
     env = gym.make("nfd_taichi/PileGather-v0", **FAST)
     _, info = env.reset(seed=0, options={"goals": [whole]})
     assert info["success"] == 1.0
+    env.action_space.seed(0)  # an unseeded draw may push an object off the table
     _, _, terminated, truncated, info = env.step(env.action_space.sample())
     assert terminated and not truncated and info["success"] == 1.0
     env.close()

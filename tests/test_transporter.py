@@ -122,16 +122,17 @@ def test_imitation_overfits_one_batch():
     torch.manual_seed(0)
     net = TransporterNet(TransporterConfig(rotations=4, crop=5, width=8, features=4))
     x, start, end, heading = _batch(4, 32, seed=1)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    first = None
-    for _ in range(80):
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    history = []
+    for _ in range(200):
         la, lt = losses(net, x, start, end, heading)
         loss = la + lt
-        first = float(loss) if first is None else first
+        history.append(loss.item())
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.3 * first, (first, float(loss))
+    # Adam near zero loss spikes for a step or two (where depends on the CPU's kernels)
+    assert min(history[-20:]) < 0.1 * history[0], (history[0], history[-20:])
 
 
 def test_expert_data_fields_determinism_and_resumption(expert_file, tmp_path):
