@@ -174,3 +174,35 @@ def test_paper_numbers_follow_the_model_family_of_a_row():
     assert paper_numbers("gather", "rs", "", "DVF-improved 8/256 stride2") == (None, None)
     assert paper_numbers("gather", "curve", "pusher_length=0.075", "NFD 8/16") == (0.0156, None)
     assert paper_numbers("gather", "curve", "pusher_length=0.075", "DVF 8/256") == (None, None)
+
+
+def test_by_push_legend_names_what_sets_each_row_apart(tmp_path):
+    from nfd_taichi.evaluation.report import save_by_push_figure, series_labels
+
+    base = "256/256/10, 8 steps"
+    rows = [
+        dict(split="test", setting="gather", model="NFD", planner="opt", budget=base),
+        dict(
+            split="test",
+            setting="gather",
+            model="NFD",
+            planner="opt",
+            budget=f"{base}, 16 draws from transporter c04b8139",
+        ),  # fmt: skip
+        dict(split="test", setting="gather", model="DVF", planner="opt", budget=base),
+        dict(
+            split="test",
+            setting="gather",
+            model="none (learned policy)",
+            planner="transporter",
+            budget="no search, policy 28191f01",
+        ),  # fmt: skip
+        dict(split="test", setting="split", model="NFD", planner="opt", budget=base),
+    ]
+    labels = series_labels(rows)
+    assert labels == ["NFD opt", "NFD opt, 16 draws from transporter c04b8139", "DVF opt",
+                      "transporter", "NFD opt"]  # fmt: skip
+    for r in rows:
+        r["mean_success_by_push"], r["se_success_by_push"] = [0.2, 0.5], [0.01, 0.02]
+    save_by_push_figure(rows, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 1000

@@ -116,33 +116,55 @@ def save_worst_figures(worst: list[tuple[dict, dict]], folder: Path) -> list[str
     return names
 
 
-def save_by_push_figure(rows: list[dict], path: Path) -> None:
-    """Success after each push, one line per row with its standard-error band."""
-    import re
+def series_labels(rows: list[dict]) -> list[str]:
+    """A legend label per row: model and planner, plus the budget terms that set it apart.
 
+    Rows of one model and planner in one (split, setting) differ in their budget string
+    (a seeding policy, a horizon, a weight); the terms they do not share go in the label.
+    """
+
+    def peers(r: dict) -> list[dict]:
+        key = (r["split"], r["setting"], r.get("model"), r["planner"])
+        return [q for q in rows if (q["split"], q["setting"], q.get("model"), q["planner"]) == key]
+
+    labels = []
+    for r in rows:
+        common = set.intersection(*(set(q["budget"].split(", ")) for q in peers(r)))
+        model = r.get("model") or ""
+        label = r["planner"] if model.startswith("none") or not model else f"{model} {r['planner']}"
+        label += f" [{r['scene']}]" if r.get("scene") else ""
+        label += "".join(f", {t}" for t in r["budget"].split(", ") if t not in common)
+        labels.append(label)
+    return labels
+
+
+def save_by_push_figure(rows: list[dict], path: Path) -> None:
+    """Success after each push: a panel per (split, setting), a line per row with its s.e. band."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
-    for r in rows:
+    panels = list(dict.fromkeys((r["split"], r["setting"]) for r in rows))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 4.0), dpi=110,
+                             squeeze=False, sharey=True)  # fmt: skip
+    drawn = [0] * len(panels)
+    for r, label in zip(rows, series_labels(rows), strict=True):
+        i = panels.index((r["split"], r["setting"]))
+        ax, drawn[i] = axes[0, i], drawn[i] + 1
         mean = np.asarray(r["mean_success_by_push"])
         se = np.nan_to_num(np.asarray(r.get("se_success_by_push") or np.zeros_like(mean)))
         k = np.arange(1, len(mean) + 1)
-        label = f"{r['split']} {r['setting']} {r['planner']}"
-        label += f" [{r['scene']}]" if r.get("scene") else ""
-        # what sets rows of one planner apart: the horizon and changed weights
-        for pattern in (r"horizon \d+", r"value_weight [\d.]+", r"value_free [\d.]+"):
-            label += "".join(f", {m}" for m in re.findall(pattern, r["budget"]))
-        (line,) = ax.plot(k, mean, marker="o", ms=3, label=label)
+        style = "-" if drawn[i] <= 10 else "--"  # the colour cycle has ten colours
+        (line,) = ax.plot(k, mean, style, marker="o", ms=3, label=label)
         ax.fill_between(k, mean - se, mean + se, color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("push")
-    ax.set_ylabel("success (fraction of objects in the goal)")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"), ".png")
+    for ax, (split, setting) in zip(axes[0], panels, strict=True):
+        ax.set_title(f"{setting} ({split})", fontsize=9)
+        ax.set_xlabel("push")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.14))
+    axes[0, 0].set_ylabel("success (fraction of objects in the goal)")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", bbox_inches="tight"), ".png")
     plt.close(fig)
