@@ -147,24 +147,31 @@ def save_by_push_figure(rows: list[dict], path: Path) -> None:
     import numpy as np
 
     panels = list(dict.fromkeys((r["split"], r["setting"]) for r in rows))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 4.0), dpi=110,
-                             squeeze=False, sharey=True)  # fmt: skip
+    cols = min(len(panels), 4)
+    rows_of_panels = -(-len(panels) // cols)
+    lines = max(sum((r["split"], r["setting"]) == p for r in rows) for p in panels)
+    fig, axes = plt.subplots(rows_of_panels, cols, squeeze=False, sharey=True, dpi=110,
+                             figsize=(4.8 * cols, (3.6 + 0.13 * lines) * rows_of_panels),
+                             layout="constrained")  # fmt: skip
     drawn = [0] * len(panels)
     for r, label in zip(rows, series_labels(rows), strict=True):
         i = panels.index((r["split"], r["setting"]))
-        ax, drawn[i] = axes[0, i], drawn[i] + 1
+        ax, drawn[i] = axes.flat[i], drawn[i] + 1
         mean = np.asarray(r["mean_success_by_push"])
         se = np.nan_to_num(np.asarray(r.get("se_success_by_push") or np.zeros_like(mean)))
         k = np.arange(1, len(mean) + 1)
         style = "-" if drawn[i] <= 10 else "--"  # the colour cycle has ten colours
         (line,) = ax.plot(k, mean, style, marker="o", ms=3, label=label)
         ax.fill_between(k, mean - se, mean + se, color=line.get_color(), alpha=0.15)
-    for ax, (split, setting) in zip(axes[0], panels, strict=True):
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    for ax, (split, setting) in zip(axes.flat, panels, strict=False):
         ax.set_title(f"{setting} ({split})", fontsize=9)
         ax.set_xlabel("push")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.14))
-    axes[0, 0].set_ylabel("success (fraction of objects in the goal)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success (fraction of objects in the goal)")
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", bbox_inches="tight"), ".png")
     plt.close(fig)
