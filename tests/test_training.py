@@ -77,6 +77,43 @@ def test_augment_batch_moves_fields_and_poses_together():
     assert not torch.allclose(a, s)  # something was transformed
 
 
+class _PusherPhysics(torch.nn.Module):
+    """A D4-equivariant step (the pusher render is): what makes a consistent window checkable."""
+
+    def __init__(self, grid):
+        super().__init__()
+        self.grid = grid
+
+    def step(self, s, x, x1):
+        return (
+            0.5 * s + render_pusher_dense(x1, self.grid) - 0.25 * render_pusher_dense(x, self.grid)
+        )
+
+
+def test_unrolled_windows_turn_as_one_push_under_each_symmetry():
+    from nfd_taichi.training.augment import d4_fields_each
+    from nfd_taichi.training.data import Transitions
+    from nfd_taichi.training.loop import unrolled_loss
+
+    grid = Grid()
+    physics = _PusherPhysics(grid)
+    poses = _random_poses(7, grid, 3).float()  # one push of 6 steps: rows 0..5
+    s = [render_pusher_dense(poses[:1], grid)[0] * 0.3]
+    for t in range(6):
+        s.append(physics.step(s[-1][None], poses[t : t + 1], poses[t + 1 : t + 2])[0])
+    s = torch.stack(s)
+    ids = (np.zeros(6, int), np.zeros(6, int), np.arange(6))
+    data = Transitions(s[:-1], s[1:], poses[:-1], poses[1:], *ids)
+    starts = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
+    assert float(unrolled_loss(physics, data, starts, 4)) < 1e-10  # the data is its own physics
+    assert float(unrolled_loss(physics, data, starts, 4, (torch.arange(8), grid))) < 1e-10
+    # fields turned but poses not: no longer a push this physics makes
+    ks = torch.full((6,), 5)
+    half = Transitions(d4_fields_each(s[:-1], ks), d4_fields_each(s[1:], ks), poses[:-1],
+                       poses[1:], *ids)  # fmt: skip
+    assert float(unrolled_loss(physics, half, starts, 4)) > 1e-2 * float((s**2).mean())
+
+
 def test_train_config_rejects_bad_values():
     with pytest.raises(ValueError, match="lr"):
         TrainConfig(lr=0)
@@ -501,8 +538,6 @@ def test_unrolled_fine_tuning_from_init_lowers_the_unrolled_error(tiny_data, tmp
         train_dynamics(
             tiny_data, replace(tuned_cfg, epochs=1), ModelConfig((4, 8), stem=1), progress=False
         )
-    with pytest.raises(ValueError, match="augment"):
-        TrainConfig(unroll=2, augment=True)
 
 
 def test_strided_transitions_span_k_steps_of_one_push_in_consecutive_chains(tiny_data):

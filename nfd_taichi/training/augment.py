@@ -54,6 +54,26 @@ def d4_poses(poses: torch.Tensor, k: int, grid: Grid) -> torch.Tensor:
     return torch.stack([dx + grid.center[0], dy + grid.center[1], yaw], -1)
 
 
+def d4_fields_each(fields: torch.Tensor, ks: torch.Tensor) -> torch.Tensor:
+    """Fields ``[B, ..., H, W]``, sample ``b`` under symmetry ``ks[b]``."""
+    out = fields.clone()
+    for k in range(1, 8):
+        m = ks == k
+        if m.any():
+            out[m] = d4_fields(fields[m], k)
+    return out
+
+
+def d4_poses_each(poses: torch.Tensor, ks: torch.Tensor, grid: Grid) -> torch.Tensor:
+    """Poses ``[B, ..., 3]``, sample ``b`` under symmetry ``ks[b]``."""
+    out = poses.clone()
+    for k in range(1, 8):
+        m = ks == k
+        if m.any():
+            out[m] = d4_poses(poses[m], k, grid)
+    return out
+
+
 def augment_batch(
     s: torch.Tensor,
     s1: torch.Tensor,
@@ -64,10 +84,9 @@ def augment_batch(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each sample under a random D4 element (drawn from ``generator``)."""
     ks = torch.randint(0, 8, (s.shape[0],), generator=generator)
-    s, s1, x, x1 = s.clone(), s1.clone(), x.clone(), x1.clone()
-    for k in range(1, 8):
-        m = ks == k
-        if m.any():
-            s[m], s1[m] = d4_fields(s[m], k), d4_fields(s1[m], k)
-            x[m], x1[m] = d4_poses(x[m], k, grid), d4_poses(x1[m], k, grid)
-    return s, s1, x, x1
+    return (
+        d4_fields_each(s, ks),
+        d4_fields_each(s1, ks),
+        d4_poses_each(x, ks, grid),
+        d4_poses_each(x1, ks, grid),
+    )

@@ -25,8 +25,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..grid import Grid
 from ..models.nfd import ModelConfig
-from .augment import augment_batch
+from .augment import augment_batch, d4_fields_each, d4_poses_each
 from .data import (
     Transitions,
     digest,
@@ -86,8 +87,6 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.whole_push and (self.unroll > 1 or self.stride > 1):
             raise ValueError("whole_push predicts a push in one step: no unroll, no stride")
-        if self.unroll > 1 and self.augment:
-            raise ValueError("augment works on single transitions: use it with unroll=1")
 
 
 def unroll_starts(data: Transitions, steps: int) -> torch.Tensor:
@@ -104,13 +103,30 @@ def unroll_starts(data: Transitions, steps: int) -> torch.Tensor:
     return torch.from_numpy(np.flatnonzero(ok))
 
 
-def unrolled_loss(model: nn.Module, data: Transitions, starts: torch.Tensor, steps: int):
-    """Mean squared error of ``steps``-step rollouts from ``data.s_t[starts]``, fed back."""
-    s, loss = data.s_t[starts], 0.0
+def unrolled_loss(
+    model: nn.Module,
+    data: Transitions,
+    starts: torch.Tensor,
+    steps: int,
+    symmetry: tuple[torch.Tensor, Grid] | None = None,
+):
+    """Mean squared error of ``steps``-step rollouts from ``data.s_t[starts]``, fed back.
+
+    ``symmetry`` ``(ks, grid)``: window ``b`` under D4 element ``ks[b]``, the same element for
+    its start field, every pose and every target, so a window stays one consistent push.
+    """
+
+    def fields(t):
+        return t if symmetry is None else d4_fields_each(t, symmetry[0])
+
+    def poses(t):
+        return t if symmetry is None else d4_poses_each(t, *symmetry)
+
+    s, loss = fields(data.s_t[starts]), 0.0
     for j in range(steps):
         rows = starts + j
-        s = model.step(s, data.x_t[rows], data.x_t1[rows])
-        loss = loss + ((s - data.s_t1[rows]) ** 2).mean()
+        s = model.step(s, poses(data.x_t[rows]), poses(data.x_t1[rows]))
+        loss = loss + ((s - fields(data.s_t1[rows])) ** 2).mean()
     return loss / steps
 
 
@@ -242,7 +258,10 @@ def train_model(
             if particles:
                 loss = model.transition_loss(train, idx)
             elif starts is not None:
-                loss = unrolled_loss(model, train, starts[idx], config.unroll)
+                sym = None
+                if config.augment:
+                    sym = (torch.randint(0, 8, (len(idx),), generator=gen), grid)
+                loss = unrolled_loss(model, train, starts[idx], config.unroll, sym)
             else:
                 s, s1, x, x1 = train.s_t[idx], train.s_t1[idx], train.x_t[idx], train.x_t1[idx]
                 if config.augment:
