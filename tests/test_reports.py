@@ -180,24 +180,16 @@ def test_by_push_legend_names_what_sets_each_row_apart(tmp_path):
     from nfd_taichi.evaluation.report import save_by_push_figure, series_labels
 
     base = "256/256/10, 8 steps"
+
+    def row(model, planner="opt", budget=base, setting="gather"):
+        return dict(split="test", setting=setting, model=model, planner=planner, budget=budget)
+
     rows = [
-        dict(split="test", setting="gather", model="NFD", planner="opt", budget=base),
-        dict(
-            split="test",
-            setting="gather",
-            model="NFD",
-            planner="opt",
-            budget=f"{base}, 16 draws from transporter c04b8139",
-        ),  # fmt: skip
-        dict(split="test", setting="gather", model="DVF", planner="opt", budget=base),
-        dict(
-            split="test",
-            setting="gather",
-            model="none (learned policy)",
-            planner="transporter",
-            budget="no search, policy 28191f01",
-        ),  # fmt: skip
-        dict(split="test", setting="split", model="NFD", planner="opt", budget=base),
+        row("NFD"),
+        row("NFD", budget=f"{base}, 16 draws from transporter c04b8139"),
+        row("DVF"),
+        row("none (learned policy)", "transporter", "no search, policy 28191f01"),
+        row("NFD", setting="split"),
     ]
     labels = series_labels(rows)
     assert labels == ["NFD opt", "NFD opt, 16 draws from transporter c04b8139", "DVF opt",

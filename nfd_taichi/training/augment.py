@@ -54,24 +54,24 @@ def d4_poses(poses: torch.Tensor, k: int, grid: Grid) -> torch.Tensor:
     return torch.stack([dx + grid.center[0], dy + grid.center[1], yaw], -1)
 
 
-def d4_fields_each(fields: torch.Tensor, ks: torch.Tensor) -> torch.Tensor:
-    """Fields ``[B, ..., H, W]``, sample ``b`` under symmetry ``ks[b]``."""
-    out = fields.clone()
+def _each(t: torch.Tensor, ks: torch.Tensor, transform) -> torch.Tensor:
+    """``t [B, ...]`` with sample ``b`` mapped by ``transform(t_b, ks[b])``, one call a element."""
+    out = t.clone()
     for k in range(1, 8):
         m = ks == k
         if m.any():
-            out[m] = d4_fields(fields[m], k)
+            out[m] = transform(t[m], k)
     return out
+
+
+def d4_fields_each(fields: torch.Tensor, ks: torch.Tensor) -> torch.Tensor:
+    """Fields ``[B, ..., H, W]``, sample ``b`` under symmetry ``ks[b]``."""
+    return _each(fields, ks, d4_fields)
 
 
 def d4_poses_each(poses: torch.Tensor, ks: torch.Tensor, grid: Grid) -> torch.Tensor:
     """Poses ``[B, ..., 3]``, sample ``b`` under symmetry ``ks[b]``."""
-    out = poses.clone()
-    for k in range(1, 8):
-        m = ks == k
-        if m.any():
-            out[m] = d4_poses(poses[m], k, grid)
-    return out
+    return _each(poses, ks, lambda p, k: d4_poses(p, k, grid))
 
 
 def augment_batch(
