@@ -55,7 +55,7 @@ def d4_poses(poses: torch.Tensor, k: int, grid: Grid) -> torch.Tensor:
 
 
 def _each(t: torch.Tensor, ks: torch.Tensor, transform) -> torch.Tensor:
-    """``t [B, ...]`` with sample ``b`` mapped by ``transform(t_b, ks[b])``, one call a element."""
+    """``t [B, ...]`` with sample ``b`` mapped by ``transform(t_b, ks[b])``, one call an element."""
     out = t.clone()
     for k in range(1, 8):
         m = ks == k

@@ -116,17 +116,16 @@ def unrolled_loss(
     its start field, every pose and every target, so a window stays one consistent push.
     """
 
-    def fields(t):
-        return t if symmetry is None else d4_fields_each(t, symmetry[0])
-
-    def poses(t):
-        return t if symmetry is None else d4_poses_each(t, *symmetry)
-
-    s, loss = fields(data.s_t[starts]), 0.0
+    rows = starts[:, None] + torch.arange(steps)  # [B, steps]: each window's transitions
+    s, x, x1, s1 = data.s_t[starts], data.x_t[rows], data.x_t1[rows], data.s_t1[rows]
+    if symmetry is not None:  # one transform a window, not one a step
+        ks, grid = symmetry
+        s, s1 = d4_fields_each(s, ks), d4_fields_each(s1, ks)
+        x, x1 = d4_poses_each(x, ks, grid), d4_poses_each(x1, ks, grid)
+    loss = 0.0
     for j in range(steps):
-        rows = starts + j
-        s = model.step(s, poses(data.x_t[rows]), poses(data.x_t1[rows]))
-        loss = loss + ((s - fields(data.s_t1[rows])) ** 2).mean()
+        s = model.step(s, x[:, j], x1[:, j])
+        loss = loss + ((s - s1[:, j]) ** 2).mean()
     return loss / steps
 
 
