@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 # driver settings a worker needs to run the package the same way (a cluster's workers do not
 # inherit the driver's environment)
-WORKER_ENV = ("TI_SKIP_VERSION_CHECK", "NFD_TAICHI_ARCH", "OMP_NUM_THREADS")
+WORKER_ENV = ("TI_SKIP_VERSION_CHECK", "NFD_TAICHI_ARCH", "NFD_TAICHI_MALLOC", "OMP_NUM_THREADS")
 
 
 class Backend(Protocol):
@@ -38,7 +38,11 @@ class Backend(Protocol):
 
 
 def run_task(fn: Callable[..., Any], threads: int | None, *args: Any) -> Any:
-    """``fn(*args)`` with ``threads`` torch threads (None: leave them) in this process."""
+    """``fn(*args)`` with ``threads`` torch threads (None: leave them) in this process,
+    its freed memory kept for reuse (``allocator.keep_freed_memory``) as the command's."""
+    from .allocator import keep_freed_memory
+
+    keep_freed_memory()
     if threads:
         import torch
 

@@ -45,6 +45,9 @@ def test_compute_benchmark_quick_run_covers_every_model():
     assert dvf["params"] > by[("NFD (shipped)", "opt")]["params"]
     assert all(r["median_s"] > 0 for r in result["rows"])
     assert "OC (analytic)" in models.report_body(result)
+    assert [a["model"].split()[0] for a in result["allocator"]] == ["DPI", "DVF"]
+    assert all(a["returned_s"] > 0 and a["kept_s"] > 0 for a in result["allocator"])
+    assert "freed memory kept" in models.report_body(result)
 
 
 def test_the_compute_table_times_a_trained_baseline_in_place_of_the_built_one(tmp_path):

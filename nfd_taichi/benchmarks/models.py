@@ -186,8 +186,35 @@ def run(
         r["time_vs_shipped_nfd"] = r["median_s"] / ref
     out = {"threads": torch.get_num_threads(), "scenes": len(cases), "budget": budget,
            "rows": rows}  # fmt: skip
+    out["allocator"] = allocator_seconds(built, cases[0], budget)
     if policy_checkpoint is not None:
         out["policy_step"] = policy_step_seconds(policy_checkpoint, 2 if quick else 5)
+    return out
+
+
+def allocator_seconds(built: dict, case, budget: dict) -> list[dict]:
+    """Seconds of one Opt push of each baseline that allocates large batch tensors (DPI,
+    DVF) on one scene, with glibc's malloc as it comes (large blocks mmapped and returned
+    on free) and then with the freed memory kept (``allocator.keep_freed_memory``, as every
+    command runs), in this process; the kept mode after a push that grows the heap to its
+    size. ``[]`` where the libc has no ``mallopt``."""
+    from ..allocator import keep_freed_memory, return_freed_memory
+
+    out = []
+    for name in ("DPI", "DVF"):
+        model = built[name]
+        cfg = config_for_model(model, planner="opt", **budget)
+        planner = make_planner("opt", model, cfg)
+        if not return_freed_memory():
+            return []
+        seconds = {"returned_s": time_push(planner, [case], cfg)[0]}
+        keep_freed_memory()
+        planner.plan(*case, cfg, seed=0)
+        seconds["kept_s"] = time_push(planner, [case], cfg)[0]
+        out.append({"model": getattr(model, "label", name), "planner": "opt", **seconds,
+                    "returned_vs_kept": seconds["returned_s"] / seconds["kept_s"]})  # fmt: skip
+        print(f"{name} opt, freed memory returned / kept: {seconds['returned_s']:.2f} / "
+              f"{seconds['kept_s']:.2f} s", flush=True)  # fmt: skip
     return out
 
 
@@ -212,6 +239,13 @@ def report_body(results: dict) -> str:
         "8.43 GFLOP at 50 / 200 particles; DVF 6.95e7, 0.162 / 0.162; NFD 1.53e4, 7.36e-3 / "
         "7.36e-3.\n"
     )
+    for a in results.get("allocator", []):
+        note += (
+            f"\n{a['model']}-{a['planner'].capitalize()}, one push of the first scene: "
+            f"{a['returned_s']:.2f} s with glibc's malloc as it comes (each large block "
+            f"mmapped afresh), {a['kept_s']:.2f} s with the freed memory kept for reuse, as "
+            f"every command runs ({a['returned_vs_kept']:.1f}×).\n"
+        )
     step = results.get("policy_step")
     if step:
         note += (

@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import fields, replace
 
+from ..allocator import keep_freed_memory
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig, Weights
 from ..planning.config import INITS, SAMPLERS
 from ..reports import command_line
@@ -331,9 +332,11 @@ def entry_point(
 ) -> Callable[[list[str] | None], int]:
     """The ``main(argv)`` of a command: parse (argparse exits 2 on bad syntax), then run
     ``body(args, command)``; a ``ValueError`` (bad input) becomes one line on stderr and
-    status 2. ``command`` is the line as ``python scripts/SCRIPT ...``, for reports."""
+    status 2. ``command`` is the line as ``python scripts/SCRIPT ...``, for reports. Every
+    command keeps its freed memory for reuse (``allocator.keep_freed_memory``)."""
 
     def main(argv: list[str] | None = None) -> int:
+        keep_freed_memory()
         parser = build_parser()
         args = parser.parse_args(argv)
         prog = f"{parser.prog} {args.mode}" if getattr(args, "mode", None) else parser.prog

@@ -143,23 +143,30 @@ class DPIModel(nn.Module):
         h = self.node_encoder(senders)  # [B, N, h]
         receiver_index = bi * k + ri  # into the objects flattened [B·K]
         sender_index = bi * (k + p) + si  # into all particles flattened [B·N]
+        ones = torch.ones(len(bi), 1, dtype=objects.dtype, device=objects.device)
+        degree = ones.new_zeros(b * k, 1).index_add_(0, receiver_index, ones)
         # the message's first layer on [relation, receiver, sender] is the sum of its three
         # column blocks applied apart: the node blocks once a node, not once a relation
-        first, rest = self.message[0], self.message[1:]
+        first, second, last = self.message[0], self.message[2], self.message[4]
         w_rel, w_receiver, w_sender = first.weight.split(c.hidden, 1)
         rel_in = nn.functional.linear(rel, w_rel, first.bias)
+        relu = nn.functional.relu
         for _ in range(c.steps):
             to_receiver = nn.functional.linear(h[:, :k], w_receiver).reshape(b * k, -1)
             to_sender = nn.functional.linear(h, w_sender).reshape(b * (k + p), -1)
-            msg = rest(rel_in + to_receiver[receiver_index] + to_sender[sender_index])
-            total = msg.new_zeros(b * k, msg.shape[-1]).index_add_(0, receiver_index, msg)
+            x = to_sender.index_select(0, sender_index) + to_receiver.index_select(
+                0, receiver_index
+            )
+            x = relu(nn.functional.linear(relu(x + rel_in), second.weight, second.bias))
+            # the last layer is linear: sum a receiver's relations first, then apply it once
+            summed = x.new_zeros(b * k, x.shape[-1]).index_add_(0, receiver_index, x)
+            total = nn.functional.linear(summed, last.weight) + degree * last.bias
             obj = h[:, :k]
             obj = obj + self.update(torch.cat([obj, total.view(b, k, -1)], -1))
             h = torch.cat([obj, h[:, k:]], 1)
         # an object no particle reaches stays exactly where it is
-        touched = torch.zeros(b * k, dtype=objects.dtype, device=objects.device)
-        touched[receiver_index] = 1.0
-        return objects + self.decoder(h[:, :k]) * c.scale * touched.view(b, k, 1)
+        touched = (degree > 0).to(objects.dtype).view(b, k, 1)
+        return objects + self.decoder(h[:, :k]) * c.scale * touched
 
     def transition_loss(self, data, idx: torch.Tensor) -> torch.Tensor:
         """The training loss on rows ``idx`` of ``training.data.Transitions`` with object
