@@ -16,11 +16,7 @@ import os
 
 # mallopt parameters of glibc's <malloc.h>
 M_TRIM_THRESHOLD = -1
-M_MMAP_THRESHOLD = -3
 M_MMAP_MAX = -4
-GLIBC_MMAP_MAX = 65536  # glibc's defaults, for ``return_freed_memory``
-GLIBC_MMAP_THRESHOLD = 128 * 1024
-GLIBC_TRIM_THRESHOLD = 128 * 1024
 NEVER_TRIM = -1  # mallopt(3): -1 turns trimming off
 
 ENV = "NFD_TAICHI_MALLOC"  # "default" leaves glibc's settings as they are
@@ -48,20 +44,4 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, NEVER_TRIM))
 
 
-def return_freed_memory() -> bool:
-    """glibc's own behaviour back (large blocks mmapped and unmapped on free); for
-    measuring what ``keep_freed_memory`` saves in the same process."""
-    mallopt = _mallopt()
-    if mallopt is None:
-        return False
-    return all(
-        bool(mallopt(param, value))
-        for param, value in (
-            (M_MMAP_MAX, GLIBC_MMAP_MAX),
-            (M_MMAP_THRESHOLD, GLIBC_MMAP_THRESHOLD),
-            (M_TRIM_THRESHOLD, GLIBC_TRIM_THRESHOLD),
-        )
-    )
-
-
-__all__ = ["ENV", "keep_freed_memory", "return_freed_memory"]
+__all__ = ["ENV", "keep_freed_memory"]

@@ -186,35 +186,51 @@ def run(
         r["time_vs_shipped_nfd"] = r["median_s"] / ref
     out = {"threads": torch.get_num_threads(), "scenes": len(cases), "budget": budget,
            "rows": rows}  # fmt: skip
-    out["allocator"] = allocator_seconds(built, cases[0], budget)
+    out["allocator"] = allocator_seconds(list(baselines), torch.get_num_threads(), budget)
     if policy_checkpoint is not None:
         out["policy_step"] = policy_step_seconds(policy_checkpoint, 2 if quick else 5)
     return out
 
 
-def allocator_seconds(built: dict, case, budget: dict) -> list[dict]:
-    """Seconds of one Opt push of each baseline that allocates large batch tensors (DPI,
-    DVF) on one scene, with glibc's malloc as it comes (large blocks mmapped and returned
-    on free) and then with the freed memory kept (``allocator.keep_freed_memory``, as every
-    command runs), in this process; the kept mode after a push that grows the heap to its
-    size. ``[]`` where the libc has no ``mallopt``."""
-    from ..allocator import keep_freed_memory, return_freed_memory
+def _opt_push_seconds(
+    name: str, baselines: list[str], threads: int, budget: dict, keep: bool
+) -> tuple[str, float]:
+    """In a fresh process: the label of model ``name`` and the seconds of one Opt push of
+    it on the first scene, after a warm-up push, with the freed memory kept or with glibc's
+    malloc untouched."""
+    if keep:
+        from ..allocator import keep_freed_memory
+
+        keep_freed_memory()
+    torch.set_num_threads(threads)
+    built = models(baselines)
+    case = scene_observations(built["NFD (shipped)"], 1)[0]
+    model = built[name]
+    cfg = config_for_model(model, planner="opt", **budget)
+    planner = make_planner("opt", model, cfg)
+    planner.plan(*case, cfg, seed=0)  # compiles the kernels, grows the heap to its size
+    return model.label, time_push(planner, [case], cfg)[0]
+
+
+def allocator_seconds(baselines: list[str], threads: int, budget: dict) -> list[dict]:
+    """One Opt push of each baseline that allocates large batch tensors (DPI, DVF), timed
+    in a fresh process with glibc's malloc as it comes (each block above its mmap threshold
+    mapped afresh and returned on free) and in another with the freed memory kept
+    (``allocator.keep_freed_memory``, as every command runs): a process's heap remembers
+    what ran before it, so each mode starts clean."""
+    import multiprocessing as mp
 
     out = []
-    for name in ("DPI", "DVF"):
-        model = built[name]
-        cfg = config_for_model(model, planner="opt", **budget)
-        planner = make_planner("opt", model, cfg)
-        if not return_freed_memory():
-            return []
-        seconds = {"returned_s": time_push(planner, [case], cfg)[0]}
-        keep_freed_memory()
-        planner.plan(*case, cfg, seed=0)
-        seconds["kept_s"] = time_push(planner, [case], cfg)[0]
-        out.append({"model": getattr(model, "label", name), "planner": "opt", **seconds,
-                    "returned_vs_kept": seconds["returned_s"] / seconds["kept_s"]})  # fmt: skip
-        print(f"{name} opt, freed memory returned / kept: {seconds['returned_s']:.2f} / "
-              f"{seconds['kept_s']:.2f} s", flush=True)  # fmt: skip
+    with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
+        for name in ("DPI", "DVF"):
+            seconds = {}
+            for mode, keep in (("returned_s", False), ("kept_s", True)):
+                args = (name, list(baselines), threads, budget, keep)
+                label, seconds[mode] = pool.apply(_opt_push_seconds, args)
+            out.append({"model": label, "planner": "opt", **seconds,
+                        "returned_vs_kept": seconds["returned_s"] / seconds["kept_s"]})  # fmt: skip
+            print(f"{name} opt, freed memory returned / kept: {seconds['returned_s']:.2f} / "
+                  f"{seconds['kept_s']:.2f} s", flush=True)  # fmt: skip
     return out
 
 
@@ -241,7 +257,8 @@ def report_body(results: dict) -> str:
     )
     for a in results.get("allocator", []):
         note += (
-            f"\n{a['model']}-{a['planner'].capitalize()}, one push of the first scene: "
+            f"\n{a['model']}-{a['planner'].capitalize()}, one push of the first scene, each "
+            "mode in a fresh process: "
             f"{a['returned_s']:.2f} s with glibc's malloc as it comes (each large block "
             f"mmapped afresh), {a['kept_s']:.2f} s with the freed memory kept for reuse, as "
             f"every command runs ({a['returned_vs_kept']:.1f}×).\n"
