@@ -1,5 +1,6 @@
 import json
 import math
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -790,6 +791,50 @@ def test_the_prediction_sweep_trains_every_model_at_its_stride_and_rate(tiny_dat
     assert b["nfd@40"]["train_transitions"] < a["nfd@40"]["train_transitions"]
     assert b["identity"]["single_mse"] > a["identity"]["single_mse"]
     assert all(np.isfinite(b["nfd@40"][k]) for k in ("single_mse", "seq_mse", "end_mse"))
+
+
+def test_the_prediction_sweep_augments_the_models_named_and_scores_a_test_file(tiny_data):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import prediction_sweep
+    from nfd_taichi.evaluation.render import prediction_table
+
+    ds = TransitionDataset(tiny_data)
+    cfg = TrainConfig(epochs=1, batch_size=8, max_steps=2, val_fraction=0.25)
+    archs = {"dvf": {"width": 4, "latent": 8}}
+    held = prediction_sweep(ds, [40], ["nfd", "dvf"], cfg, None, log=lambda _: None,
+                            architectures=archs, augmented=["dvf"])  # fmt: skip
+    assert held["settings"]["augment"] == ["dvf"] and "test_data" not in held["settings"]
+    res = held["results"]
+    assert (res["nfd@40"]["augment"], res["dvf@40"]["augment"]) == (False, True)
+    # every row of the test file is scored: here the training file itself, so more pushes
+    # than its held-out quarter, and "nothing moves" over all of them
+    test = prediction_sweep(ds, [40], ["nfd"], cfg, None, log=lambda _: None, test=ds)
+    assert test["settings"]["test_data"] == os.path.abspath(tiny_data)
+    assert test["results"]["nfd@40"]["train_transitions"] == res["nfd@40"]["train_transitions"]
+    whole = test["results"]["identity"]["single_mse"]
+    assert whole == pytest.approx(float(((ds.s_t[:] - ds.s_t1[:]) ** 2).mean()), rel=1e-5)
+    assert whole != res["identity"]["single_mse"]
+    table = prediction_table(res, [40], ["nfd", "dvf"])
+    assert "| DVF | 40 |" in table and "nothing moves" in table
+    with pytest.raises(ValueError, match="augmented models"):
+        prediction_sweep(ds, [40], ["nfd"], cfg, None, log=lambda _: None, augmented=["dpi"])
+
+
+def test_the_prediction_command_sweeps_onto_a_test_file(tiny_data, tmp_path, capsys):
+    from nfd_taichi.cli.evaluate import main
+
+    stem = tmp_path / "sizes"
+    argv = ["prediction", "--data", tiny_data, "--test-data", tiny_data, "--models", "nfd", "dvf",
+            "--augment", "dvf", "--sizes", "40", "--steps", "2", "--batch-size", "8",
+            "--dvf-width", "4", "--dvf-latent", "8", "--val-fraction", "0.25", "--out", str(stem)]  # fmt: skip
+    assert main(argv) == 0
+    report = json.loads(stem.with_suffix(".json").read_text())
+    assert report["settings"]["augment"] == ["dvf"]
+    assert report["results"]["dvf@40"]["augment"] is True
+    assert f"every row of {tiny_data}" in stem.with_suffix(".md").read_text()
+    bad = ["prediction", "--data", tiny_data, "--test-data", tiny_data, "--checkpoint", "oc",
+           "--out", str(tmp_path / "bad")]  # fmt: skip
+    assert main(bad) == 2 and "--test-data" in capsys.readouterr().err
 
 
 def test_the_prediction_sweep_trains_each_model_to_convergence_and_resumes(tiny_data, tmp_path):

@@ -196,8 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train each model to convergence instead: stop once this many epochs "
                    "bring no better loss on a tenth of its data held back")  # fmt: skip
     p.add_argument("--epochs", type=positive_int, default=300, help="with --patience: at most")
-    p.add_argument("--augment", action="store_true",
-                   help="train every model with the 8 symmetries of the square (train.py --augment)")  # fmt: skip
+    p.add_argument("--augment", nargs="*", choices=MODELS, metavar="MODEL",
+                   help="train these models with the 8 symmetries of the square (train.py "
+                   "--augment); with no model named, every one")  # fmt: skip
+    p.add_argument("--test-data",
+                   help="without --checkpoint: score every model on every row of this file (one "
+                   "no model trained on) in place of DATA's held-out episodes")  # fmt: skip
     p.add_argument("--stride", type=positive_int, default=1,
                    help="train every model to predict STRIDE recorded steps at once "
                    "(train.py --stride)")  # fmt: skip
@@ -372,6 +376,10 @@ def _prediction(args, command: str) -> int:
     from ..reports import provenance, write_report
     from ..training.loop import TrainConfig
 
+    if args.test_data and args.checkpoint:
+        raise ValueError(
+            "--test-data scores the sweep; with --checkpoint use --data FILE --all-rows"
+        )
     set_threads(args.threads)
     ds = TransitionDataset(args.data)
     stem = Path(args.out)
@@ -389,15 +397,24 @@ def _prediction(args, command: str) -> int:
         write_report(stem, f"Prediction accuracy of {names}", body, results, prov)
         print(body)
         return 0
+    if args.test_data and args.checkpoint:
+        raise ValueError(
+            "--test-data scores the sweep; with --checkpoint use --data FILE --all-rows"
+        )
     converge = args.patience is not None
     train = TrainConfig(epochs=args.epochs if converge else 10**6, batch_size=args.batch_size,
                         lr=args.lr, seed=args.seed, max_steps=None if converge else args.steps,
                         val_fraction=args.val_fraction, patience=args.patience,
-                        augment=args.augment, stride=args.stride)  # fmt: skip
+                        stride=args.stride)  # fmt: skip
     dvf = {"width": args.dvf_width, "latent": args.dvf_latent}
     archs = {"dvf": dvf, "dvf_improved": dvf}
+    augmented = None if args.augment is None else (args.augment or list(args.models))
+    test = TransitionDataset(args.test_data) if args.test_data else None
+    if test is not None:
+        prov["seeds"]["description"] = f"every row of {args.test_data}"
     result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"),
-                              architectures=archs, runs=args.runs, lrs=dict(args.model_lr))  # fmt: skip
+                              architectures=archs, runs=args.runs, lrs=dict(args.model_lr),
+                              augmented=augmented, test=test)  # fmt: skip
     body = prediction_table(result["results"], args.sizes, args.models)
     write_report(stem, "Prediction accuracy: NFD vs DVF", body, result, prov)
     print(body)

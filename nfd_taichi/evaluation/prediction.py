@@ -266,6 +266,16 @@ def held_out_rows(dataset, model, val_fraction: float, seed: int) -> np.ndarray:
     return dataset.split_by_episode(val_fraction, seed)[1]
 
 
+def check_same_recording(dataset, other) -> None:
+    """``ValueError`` unless ``other`` was recorded on ``dataset``'s grid with its pusher
+    (a model trained on one is scored on the other)."""
+    if other.grid != dataset.grid or other.pusher != dataset.pusher:
+        raise ValueError(
+            f"{other.path} was recorded on {other.grid} with pusher {other.pusher}, "
+            f"{dataset.path} on {dataset.grid} with {dataset.pusher}"
+        )
+
+
 def check_model_fits_data(model, dataset) -> None:
     """``ValueError`` unless ``model`` renders the grid and pusher ``dataset`` was recorded
     with (otherwise every prediction sees another blade than the one that moved the objects)."""
@@ -360,6 +370,8 @@ def prediction_sweep(
     architectures: dict | None = None,
     runs: str | Path | None = None,
     lrs: dict[str, float] | None = None,
+    augmented: list[str] | None = None,
+    test=None,
 ) -> dict:
     """Train every model of ``models`` on the first ``size`` training transitions (nested
     subsets), each prediction spanning ``train.stride`` recorded steps, and evaluate it on
@@ -367,7 +379,10 @@ def prediction_sweep(
     to convergence: a tenth of the subset's episodes held back for early stopping (never
     the evaluation's), the best of them kept, with the learning curve. ``architectures``:
     the ``build_model`` config of each model name; ``lrs``: a model's own learning rate in
-    place of ``train.lr`` (the one chosen for it on validation).
+    place of ``train.lr`` (the one chosen for it on validation); ``augmented``: the models
+    trained with the 8 symmetries of the square (None: every model if ``train.augment``);
+    ``test``: a second ``TransitionDataset`` (a file no model trained on) whose every row
+    is the evaluation, in place of the held-out episodes.
 
     With ``state_path`` the results so far are kept there (``{"settings", "results"}``,
     atomically after each model) and a rerun with the same settings resumes; a model trained
@@ -376,13 +391,20 @@ def prediction_sweep(
     bad = [m for m in models if m not in MODELS]
     if bad or any(n < 1 for n in sizes):
         raise ValueError(f"models must be among {MODELS} and sizes positive, got {models}, {sizes}")
+    augmented = sorted(models if train.augment else []) if augmented is None else sorted(augmented)
+    if any(m not in MODELS for m in augmented):
+        raise ValueError(f"augmented models must be among {MODELS}, got {augmented}")
     lrs = dict(lrs or {})
     if any(m not in MODELS or not lr > 0 for m, lr in lrs.items()):
         raise ValueError(f"lrs must map models among {MODELS} to positive rates, got {lrs}")
     k = int(train.stride)
     span = stride_record(dataset.pusher, k, dataset.path)
     train_idx, val_idx = dataset.split_by_episode(train.val_fraction, train.seed)
-    val = load_transitions(dataset, val_idx)
+    scored = dataset if test is None else test  # where every model is evaluated
+    if test is not None:
+        check_same_recording(dataset, test)
+        val_idx = np.arange(len(test))
+    val = load_transitions(scored, val_idx)
     settings = {
         "data": os.path.abspath(dataset.path),
         "steps": train.max_steps,
@@ -391,7 +413,8 @@ def prediction_sweep(
         "seed": train.seed,
         "val_fraction": train.val_fraction,
         **({"patience": train.patience, "epochs": train.epochs} if train.patience else {}),
-        **({"augment": True} if train.augment else {}),
+        **({"augment": augmented} if augmented else {}),
+        **({"test_data": os.path.abspath(test.path)} if test is not None else {}),
         **({"stride": k} if k > 1 else {}),
         **({"lrs": lrs} if lrs else {}),
         **({"architectures": architectures} if architectures else {}),
@@ -407,7 +430,7 @@ def prediction_sweep(
     if run_root is None and state is not None:
         run_root = state.with_name(f"{state.stem}_runs")
     if "identity" not in results:  # over the same spans as the models' predictions
-        results["identity"] = identity_baseline(dataset, val_idx, strided(val, k), k)
+        results["identity"] = identity_baseline(scored, val_idx, strided(val, k), k)
     for size in sizes:
         rows = subset_by_episode(dataset, train_idx, size, train.seed)
         data = strided(load_transitions(dataset, rows), k)
@@ -418,7 +441,8 @@ def prediction_sweep(
             torch.manual_seed(train.seed)
             model = build_model(name, dataset.grid, dataset.pusher, (architectures or {}).get(name))
             model.training_info = dict(span)
-            curve, cfg = None, replace(train, lr=lrs.get(name, train.lr))
+            cfg = replace(train, lr=lrs.get(name, train.lr), augment=name in augmented)
+            curve = None
             if cfg.patience:
                 run = None if run_root is None else run_root / key
                 model, curve = _train_to_convergence(model, dataset, rows, cfg, run)
@@ -426,12 +450,13 @@ def prediction_sweep(
             else:
                 history = train_model(model, data, None, cfg, progress=False)["history"]
                 seconds = sum(r["seconds"] for r in history)
-            res = evaluate_model(model, dataset, val_idx, val)
+            res = evaluate_model(model, scored, val_idx, val)
             if curve is not None:
                 res["learning_curve"] = curve
             res.update(
                 stride=model_stride(model),
                 lr=cfg.lr,
+                augment=cfg.augment,
                 train_transitions=len(data),
                 params=int(model.num_parameters()),
                 train_seconds=round(seconds, 1),

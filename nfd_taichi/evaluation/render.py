@@ -222,17 +222,35 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
 
 
 def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
-    """One row per model: single/sequential MSE per training-set size."""
-    headers = ["model"] + [h for s in sizes for h in (f"single @{s}", f"seq @{s}")]
+    """One row per model and training-set size: its data, parameters, training (best
+    epoch of those run, where trained to convergence, and seconds), single-step,
+    sequential and push-end MSE (± standard errors over pushes); then "nothing moves"."""
+
+    def pm(r: dict, key: str) -> str:
+        se = r.get(f"{key}_se")
+        return f"{r[key]:.2e}" + ("" if se is None or se != se else f" ± {se:.1e}")
+
+    headers = ["model", "size", "training pairs", "params", "best epoch / epochs", "train s",
+               "single MSE", "seq MSE ± s.e.", "push-end MSE ± s.e."]  # fmt: skip
     body = []
     for m in models:
-        cells = []
-        for s in sizes:
-            r = results.get(f"{m}@{s}")
-            cells += [f"{r['single_mse']:.2e}", f"{r['seq_mse']:.2e}"] if r else ["–", "–"]
-        body.append([MODEL_LABELS.get(m, m), *cells])
+        for size in sizes:
+            r = results.get(f"{m}@{size}")
+            if r is None:
+                body.append([MODEL_LABELS.get(m, m), f"{size:,}", *["–"] * 7])
+                continue
+            curve = r.get("learning_curve")
+            if curve:
+                best = min(curve, key=lambda e: e["val_mse"])
+                epochs = f"{best['epoch']} / {len(curve)}"
+            else:
+                epochs = "–"
+            body.append([MODEL_LABELS.get(m, m), f"{size:,}", f"{r['train_transitions']:,}",
+                         f"{r['params']:,}", epochs, f"{r['train_seconds']:,.0f}",
+                         f"{r['single_mse']:.2e}", pm(r, "seq_mse"), pm(r, "end_mse")])  # fmt: skip
     ident = results.get("identity")
     if ident:
-        cells = [f"{ident['single_mse']:.2e}", f"{ident['seq_mse']:.2e}"] * len(sizes)
-        body.append(["nothing moves (s_t+1 = s_t)", *cells])
+        body.append(["nothing moves (s_t+1 = s_t)", "–", "–", "0", "–", "–",
+                     f"{ident['single_mse']:.2e}", f"{ident['seq_mse']:.2e}",
+                     f"{ident['end_mse']:.2e}"])  # fmt: skip
     return markdown_table(headers, body)
