@@ -397,10 +397,6 @@ def _prediction(args, command: str) -> int:
         write_report(stem, f"Prediction accuracy of {names}", body, results, prov)
         print(body)
         return 0
-    if args.test_data and args.checkpoint:
-        raise ValueError(
-            "--test-data scores the sweep; with --checkpoint use --data FILE --all-rows"
-        )
     converge = args.patience is not None
     train = TrainConfig(epochs=args.epochs if converge else 10**6, batch_size=args.batch_size,
                         lr=args.lr, seed=args.seed, max_steps=None if converge else args.steps,
