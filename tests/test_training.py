@@ -674,6 +674,15 @@ def test_dvf_trains_saves_and_loads_like_nfd(tiny_data, tmp_path):
                        {"width": 8, "latent": 16}, progress=False, model_name="dvf_improved")  # fmt: skip
     with pytest.raises(ValueError, match="training grid"):
         loaded.on_grid(Grid(size=0.4, n=64))
+    # its convolutions hold channels-last weights, trained and loaded, and compute the
+    # function of the same weights in torch's default layout
+    convs = [
+        m for m in loaded.modules() if isinstance(m, torch.nn.Conv2d | torch.nn.ConvTranspose2d)
+    ]
+    assert convs and all(c.weight.is_contiguous(memory_format=torch.channels_last) for c in convs)
+    plain = DVFModel.load(tmp_path / "best.pt").to(memory_format=torch.contiguous_format)
+    assert not plain.encoder[2].weight.is_contiguous(memory_format=torch.channels_last)
+    assert torch.allclose(plain.rollout(s, poses), loaded.rollout(s, poses), atol=1e-6)
 
 
 def test_patience_stops_a_run_once_validation_stalls():

@@ -95,6 +95,8 @@ class DVFModel(nn.Module):
         )
         with torch.no_grad():  # start from an empty table (σ(-4) ≈ 0.02): most pixels are 0
             self.decoder[-1].bias.fill_(-4.0)
+        # oneDNN's convolutions run channels-last weights (and so activations) faster on CPU
+        self.to(memory_format=torch.channels_last)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
