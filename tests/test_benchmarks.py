@@ -48,6 +48,9 @@ def test_compute_benchmark_quick_run_covers_every_model():
     assert [a["model"].split()[0] for a in result["allocator"]] == ["DPI", "DVF"]
     assert all(a["returned_s"] > 0 and a["kept_s"] > 0 for a in result["allocator"])
     assert "freed memory kept" in models.report_body(result)
+    layout = result["layout"]
+    assert layout["default_s"] > 0 and layout["channels_last_s"] > 0
+    assert "channels-last" in models.report_body(result)
 
 
 def test_the_compute_table_times_a_trained_baseline_in_place_of_the_built_one(tmp_path):

@@ -187,6 +187,7 @@ def run(
     out = {"threads": torch.get_num_threads(), "scenes": len(cases), "budget": budget,
            "rows": rows}  # fmt: skip
     out["allocator"] = allocator_seconds(list(baselines), torch.get_num_threads(), budget)
+    out["layout"] = layout_seconds(built["DVF"], cases[0], budget)
     if policy_checkpoint is not None:
         out["policy_step"] = policy_step_seconds(policy_checkpoint, 2 if quick else 5)
     return out
@@ -234,6 +235,29 @@ def allocator_seconds(baselines: list[str], threads: int, budget: dict) -> list[
     return out
 
 
+def layout_seconds(model, case, budget: dict, repeats: int = 2) -> dict:
+    """Seconds of one Opt push of a DVF (on the first scene) with its convolution weights
+    channels-last, as the model builds them, and in torch's default layout; the two
+    alternated ``repeats`` times in this process, the median of each kept."""
+    cfg = config_for_model(model, planner="opt", **budget)
+    planner = make_planner("opt", model, cfg)
+    times: dict[str, list[float]] = {"channels_last_s": [], "default_s": []}
+    layouts = (("default_s", torch.contiguous_format), ("channels_last_s", torch.channels_last))
+    try:
+        for _ in range(repeats):
+            for key, layout in layouts:
+                model.to(memory_format=layout)
+                times[key] += time_push(planner, [case], cfg)
+    finally:
+        model.to(memory_format=torch.channels_last)
+    out = {k: statistics.median(v) for k, v in times.items()}
+    out["model"] = model.label
+    out["default_vs_channels_last"] = out["default_s"] / out["channels_last_s"]
+    print(f"DVF opt, default / channels-last weights: {out['default_s']:.2f} / "
+          f"{out['channels_last_s']:.2f} s", flush=True)  # fmt: skip
+    return out
+
+
 def report_body(results: dict) -> str:
     from ..reports import markdown_table
 
@@ -262,6 +286,14 @@ def report_body(results: dict) -> str:
             f"{a['returned_s']:.2f} s with glibc's malloc as it comes (each large block "
             f"mmapped afresh), {a['kept_s']:.2f} s with the freed memory kept for reuse, as "
             f"every command runs ({a['returned_vs_kept']:.1f}×).\n"
+        )
+    lay = results.get("layout")
+    if lay:
+        note += (
+            f"\n{lay['model']}-Opt, one push of the first scene, the two layouts alternated in "
+            f"one process: {lay['default_s']:.2f} s with torch's default layout of its "
+            f"convolution weights, {lay['channels_last_s']:.2f} s channels-last, as the model "
+            f"builds them ({lay['default_vs_channels_last']:.1f}×).\n"
         )
     step = results.get("policy_step")
     if step:
