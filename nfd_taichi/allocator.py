@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 
 # mallopt parameters of glibc's <malloc.h>
@@ -22,6 +23,7 @@ NEVER_TRIM = -1  # mallopt(3): -1 turns trimming off
 ENV = "NFD_TAICHI_MALLOC"  # "default" leaves glibc's settings as they are
 
 
+@functools.cache  # find_library runs ldconfig; worker tasks call this every task
 def _mallopt():
     name = ctypes.util.find_library("c")
     if name is None:

@@ -193,6 +193,12 @@ def run(
     return out
 
 
+def _opt_planner(model, budget: dict):
+    """The Opt planner of ``model`` at ``budget`` and its config."""
+    cfg = config_for_model(model, planner="opt", **budget)
+    return make_planner("opt", model, cfg), cfg
+
+
 def _opt_push_seconds(
     name: str, baselines: list[str], threads: int, budget: dict, keep: bool
 ) -> tuple[str, float]:
@@ -207,8 +213,7 @@ def _opt_push_seconds(
     built = models(baselines)
     case = scene_observations(built["NFD (shipped)"], 1)[0]
     model = built[name]
-    cfg = config_for_model(model, planner="opt", **budget)
-    planner = make_planner("opt", model, cfg)
+    planner, cfg = _opt_planner(model, budget)
     planner.plan(*case, cfg, seed=0)  # compiles the kernels, grows the heap to its size
     return model.label, time_push(planner, [case], cfg)[0]
 
@@ -239,8 +244,7 @@ def layout_seconds(model, case, budget: dict, repeats: int = 2) -> dict:
     """Seconds of one Opt push of a DVF (on the first scene) with its convolution weights
     channels-last, as the model builds them, and in torch's default layout; the two
     alternated ``repeats`` times in this process, the median of each kept."""
-    cfg = config_for_model(model, planner="opt", **budget)
-    planner = make_planner("opt", model, cfg)
+    planner, cfg = _opt_planner(model, budget)
     times: dict[str, list[float]] = {"channels_last_s": [], "default_s": []}
     layouts = (("default_s", torch.contiguous_format), ("channels_last_s", torch.channels_last))
     try:

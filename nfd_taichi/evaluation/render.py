@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..reports import markdown_table
@@ -228,7 +230,7 @@ def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
 
     def pm(r: dict, key: str) -> str:
         se = r.get(f"{key}_se")
-        return f"{r[key]:.2e}" + ("" if se is None or se != se else f" ± {se:.1e}")
+        return f"{r[key]:.2e}" + ("" if se is None or math.isnan(se) else f" ± {se:.1e}")
 
     headers = ["model", "size", "training pairs", "params", "best epoch / epochs", "train s",
                "single MSE", "seq MSE ± s.e.", "push-end MSE ± s.e."]  # fmt: skip

@@ -143,8 +143,7 @@ class DPIModel(nn.Module):
         h = self.node_encoder(senders)  # [B, N, h]
         receiver_index = bi * k + ri  # into the objects flattened [B·K]
         sender_index = bi * (k + p) + si  # into all particles flattened [B·N]
-        ones = torch.ones(len(bi), 1, dtype=objects.dtype, device=objects.device)
-        degree = ones.new_zeros(b * k, 1).index_add_(0, receiver_index, ones)
+        degree = torch.bincount(receiver_index, minlength=b * k).to(objects.dtype)[:, None]
         # the message's first layer on [relation, receiver, sender] is the sum of its three
         # column blocks applied apart: the node blocks once a node, not once a relation
         first, second, last = self.message[0], self.message[2], self.message[4]
