@@ -272,6 +272,25 @@ def test_paired_comparison_matches_trials_by_setting_planner_and_number():
     assert (row["left_outside_before"], row["left_outside_after"]) == (1, 0)
 
 
+def test_paired_comparison_pairs_each_model_with_its_own_base_trials():
+    from nfd_taichi.evaluation.summary import paired_comparison
+
+    def rec(model, success, sampler):
+        return {"setting": "gather", "planner_name": "rs", "budget": sampler, "trial": 0,
+                "model": model, "goals": [], "pushes": [{"success": success}]}  # fmt: skip
+
+    base = [rec("NFD", 0.9, "mass"), rec("DVF", 0.6, "mass")]
+    new = [rec("DVF", 0.5, "uniform"), rec("NFD", 1.0, "uniform")]
+    rows = {row["model"]: row for row in paired_comparison(new, base)}
+    assert rows["NFD"]["success_before"] == 0.9 and rows["DVF"]["success_before"] == 0.6
+    assert rows["DVF"]["difference"] == pytest.approx(-0.1)
+    # one base model pairs with any model's trials; several, none the record's own: refused
+    (row,) = paired_comparison([rec("OC", 0.7, "uniform")], base[:1])
+    assert row["difference"] == pytest.approx(-0.2)
+    with pytest.raises(ValueError, match="base-where model"):
+        paired_comparison([rec("OC", 0.7, "uniform")], base)
+
+
 def test_success_by_distance_halves_a_row_at_its_median_pile_goal_distance():
     from nfd_taichi.evaluation.summary import by_distance, pile_goal_distance
 

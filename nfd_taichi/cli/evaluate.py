@@ -340,7 +340,8 @@ def _summarize(args, command: str) -> int:
         stem = f"{args.report}_paired"
         body = paired_table(rows) + (
             "\nPer-trial difference in final success against the base folders' trial of the "
-            "same split, setting, scene, planner and number; ± is its standard error.\n"
+            "same split, setting, scene, planner and number (and model, where the base holds "
+            "several); ± is its standard error.\n"
         )
         write_report(stem, "Paired comparison", body, {"rows": rows},
                      provenance(command, seeds_of(records)))  # fmt: skip

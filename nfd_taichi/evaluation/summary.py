@@ -212,16 +212,30 @@ def split_gaps(rows: list[dict]) -> list[dict]:
 def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
     setting, scene, planner and trial number (any budget), over the trials both have — the mean of
-    each, the mean difference and its standard error, and the objects left outside."""
+    each, the mean difference and its standard error, and the objects left outside. The base
+    trial of the same model is taken where the base has one (a base of several models pairs
+    each model with itself), else the base's only trial of that number (one model against
+    another); ``ValueError`` where several base models hold it and none is the record's."""
 
     def trial_of(r: dict) -> tuple:
         return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
                 r["trial"])  # fmt: skip
 
-    by_trial = {trial_of(r): r for r in base}
+    by_trial: dict[tuple, dict[str, dict]] = {}
+    for r in base:
+        by_trial.setdefault(trial_of(r), {})[record_model(r)] = r
     groups: dict[tuple, list[tuple[dict, dict]]] = {}
     for r in records:
-        b = by_trial.get(trial_of(r))
+        candidates = by_trial.get(trial_of(r), {})
+        b = candidates.get(record_model(r))
+        if b is None and len(candidates) > 1:
+            raise ValueError(
+                f"--paired: trial {trial_of(r)} of {record_model(r)!r} has base trials of "
+                f"{sorted(candidates)} and none of its own model; narrow the base with "
+                "--base-where model=..."
+            )
+        if b is None and candidates:
+            (b,) = candidates.values()
         if b is not None:
             groups.setdefault(_group(r), []).append((r, b))
     rows = []
