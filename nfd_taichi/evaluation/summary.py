@@ -226,13 +226,13 @@ def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
         by_trial.setdefault(trial_of(r), {})[record_model(r)] = r
     groups: dict[tuple, list[tuple[dict, dict]]] = {}
     for r in records:
-        candidates = by_trial.get(trial_of(r), {})
-        b = candidates.get(record_model(r))
+        trial, model = trial_of(r), record_model(r)
+        candidates = by_trial.get(trial, {})
+        b = candidates.get(model)
         if b is None and len(candidates) > 1:
             raise ValueError(
-                f"--paired: trial {trial_of(r)} of {record_model(r)!r} has base trials of "
-                f"{sorted(candidates)} and none of its own model; narrow the base with "
-                "--base-where model=..."
+                f"--paired: trial {trial} of {model!r} has base trials of {sorted(candidates)} "
+                "and none of its own model; narrow the base with --base-where model=..."
             )
         if b is None and candidates:
             (b,) = candidates.values()
