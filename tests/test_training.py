@@ -672,6 +672,12 @@ def test_dvf_trains_saves_and_loads_like_nfd(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="another architecture"):
         train_dynamics(tiny_data, replace(cfg, init=str(tmp_path / "best.pt")),
                        {"width": 8, "latent": 16}, progress=False, model_name="dvf_improved")  # fmt: skip
+    # scored like NFD, but without cropped rollouts it has no cropped column
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import evaluate_checkpoint
+
+    res = evaluate_checkpoint(loaded, TransitionDataset(tiny_data), 0.25, 0, crops=[(32, 4)])
+    assert res["seq_mse"] > 0 and "crop32m4" not in res
     with pytest.raises(ValueError, match="training grid"):
         loaded.on_grid(Grid(size=0.4, n=64))
     # its convolutions hold channels-last weights, trained and loaded, and compute the

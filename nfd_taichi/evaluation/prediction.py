@@ -304,7 +304,8 @@ def evaluate_checkpoint(
     and of "nothing moves" on the held-out episodes (``held_out_rows``; every row with
     ``all_rows``, for a file the model never saw), and the sequential MSE of each cropped
     rollout ``(size, margin)`` in ``crops`` (under ``"crop{size}m{margin}"``), on the
-    fields of every ``every``-th step (``sequential_mse``; none for a whole-push model); a
+    fields of every ``every``-th step (``sequential_mse``; only for a step-by-step model
+    with cropped rollouts, ``rollout_windows``); a
     model made for another grid or pusher than the data's raises ``ValueError``."""
     check_model_fits_data(model, dataset)
     if particle_model(model):
@@ -319,7 +320,8 @@ def evaluate_checkpoint(
     val = load_transitions(dataset, rows)
     every = model_stride(model) if every is None else int(every)
     res = evaluate_model(model, dataset, rows, val, every)
-    for size, margin in [] if whole_push_model(model) or particle_model(model) else crops:
+    cropped = hasattr(model, "rollout_windows") and not whole_push_model(model)
+    for size, margin in crops if cropped else []:
         res[f"crop{size}m{margin}"] = sequential_mse(
             model, dataset, rows, crop=(size, margin), every=every
         )
