@@ -886,3 +886,46 @@ def test_the_prediction_sweep_trains_each_model_to_convergence_and_resumes(tiny_
 
     assert len(losses(whole)) > 1 and losses(whole) == losses(res)
     assert whole["nfd@40"]["seq_mse"] == res["nfd@40"]["seq_mse"]
+
+
+def test_each_model_of_the_sweep_plans_in_closed_loop_and_the_table_shows_it(
+    tiny_data, tmp_path, capsys
+):
+    from nfd_taichi.cli.evaluate import main
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import prediction_sweep
+    from nfd_taichi.evaluation.render import prediction_table
+    from nfd_taichi.evaluation.rollout import RolloutConfig, rollout_checkpoints
+
+    ds = TransitionDataset(tiny_data)
+    cfg = TrainConfig(epochs=2, batch_size=8, patience=1, val_fraction=0.25)
+    runs = tmp_path / "runs"
+    out = prediction_sweep(ds, [40], ["nfd", "dvf"], cfg, None, lambda _: None, runs=runs,
+                           architectures={"dvf": {"width": 4, "latent": 8}})  # fmt: skip
+    # a table twice the tiny one's side at its resolution, room for a pile and a goal (the
+    # fully convolutional NFD runs on it; the DVF's dense bottleneck is for its own grid)
+    config = RolloutConfig(settings=("gather",), planners=("rs",), split="dev", trials=1,
+                           pushes=1, planner={"samples": 4, "refine": 1, "iters": 0},
+                           scene={"num_objects": 6, "workspace": [0.4, 0.4]})  # fmt: skip
+    seen = []
+    rows = rollout_checkpoints({"nfd@40": runs / "nfd@40"}, config, "cmd",
+                               on_row=lambda k, r: seen.append(k))  # fmt: skip
+    assert seen == ["nfd@40"] and rows["nfd@40"]["model"].startswith("NFD")
+    lines = (runs / "nfd@40" / "rollout" / "trials.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["model_weights"]  # its own trials
+    assert rows["nfd@40"]["trials"] == 1 and 0.0 <= rows["nfd@40"]["mean_success"] <= 1.0
+    again = rollout_checkpoints({"nfd@40": runs / "nfd@40"}, config, "cmd")  # resumed: no rerun
+    assert json.dumps(again["nfd@40"]) == json.dumps(rows["nfd@40"])  # NaN s.e. of one trial
+    assert len((runs / "nfd@40" / "rollout" / "trials.jsonl").read_text().splitlines()) == 1
+    res = out["results"]
+    res["nfd@40"]["rollout"] = rows["nfd@40"]
+    table = prediction_table(res, [40], ["nfd", "dvf"]).splitlines()
+    assert table[0].endswith("| trials | rollout cost ± s.e. | rollout success ± s.e. |")
+    nfd, dvf = table[2].split(" | "), table[3].split(" | ")
+    assert nfd[-3] == "1" and nfd[-2].startswith(f"{rows['nfd@40']['mean_normalized_cost']:.4f}")
+    assert dvf[-3:] == ["–", "–", "– |"]  # not planned
+    with pytest.raises(ValueError, match="one setting and one planner"):
+        rollout_checkpoints({}, RolloutConfig(settings=("gather",), planners=("rs", "opt")), "c")
+    bad = ["prediction", "--data", tiny_data, "--rollout-trials", "2", "--out", str(tmp_path / "b")]
+    assert main(bad) == 2 and "--patience" in capsys.readouterr().err
+    assert not (tmp_path / "b.json").exists()

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, WORKSPACE, RolloutConfig
-from ..evaluation.seeds import SPLITS
+from ..evaluation.seeds import SPLITS, describe
 from ..models import MODELS
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
 from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
@@ -216,6 +216,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
     p.add_argument("--runs", help="with --patience: the models' checkpoints, from which a rerun "
                    "continues a cut-off training (default: STEM_runs beside the report)")  # fmt: skip
+    p.add_argument("--rollout-trials", type=positive_int,
+                   help="with --patience: also plan with each trained model in closed loop, "
+                   "trials 0..N-1 of the gather setting (the paper appendix's rollout loss), "
+                   "into RUNS/MODEL@SIZE/rollout (resumable)")  # fmt: skip
+    p.add_argument("--rollout-split", choices=sorted(SPLITS), default="test",
+                   help="with --rollout-trials: the scene seeds")  # fmt: skip
+    p.add_argument("--rollout-planner", choices=PLANNERS, default="rs",
+                   help="with --rollout-trials: the planner, at its default budget")  # fmt: skip
     add_threads_argument(p, None)
 
     c = sub.add_parser(
@@ -399,6 +407,14 @@ def _prediction(args, command: str) -> int:
         print(body)
         return 0
     converge = args.patience is not None
+    planning = None
+    if args.rollout_trials:
+        if not converge:
+            raise ValueError(
+                "--rollout-trials plans the models trained to convergence: add --patience"
+            )
+        planning = RolloutConfig(settings=("gather",), planners=(args.rollout_planner,),
+                                 split=args.rollout_split, trials=args.rollout_trials)  # fmt: skip
     train = TrainConfig(epochs=args.epochs if converge else 10**6, batch_size=args.batch_size,
                         lr=args.lr, seed=args.seed, max_steps=None if converge else args.steps,
                         val_fraction=args.val_fraction, patience=args.patience,
@@ -412,8 +428,30 @@ def _prediction(args, command: str) -> int:
     result = prediction_sweep(ds, args.sizes, args.models, train, stem.with_suffix(".json"),
                               architectures=archs, runs=args.runs, lrs=dict(args.model_lr),
                               augmented=augmented, test=test)  # fmt: skip
+    title = "Prediction accuracy: NFD vs DVF"
+    if planning is not None:
+        from ..evaluation.rollout import rollout_checkpoints
+
+        runs = Path(args.runs) if args.runs else stem.with_name(f"{stem.name}_runs")
+        result["rollout"] = planning.to_dict()
+        prov["seeds"]["description"] += (
+            "; rollouts: " + describe(planning.split, 0, planning.trials)["description"]
+        )
+        keys = [f"{m}@{n}" for n in args.sizes for m in args.models]
+
+        def keep(key: str, row: dict) -> None:  # the report after each model's rollouts
+            result["results"][key]["rollout"] = row
+            write_report(stem, title, prediction_table(result["results"], args.sizes,
+                                                       args.models), result, prov)  # fmt: skip
+            print(
+                f"{key} rollout: cost {row['mean_normalized_cost']:.4f} success "
+                f"{row['mean_success']:.3f} over {row['trials']} trials",
+                flush=True,
+            )
+
+        rollout_checkpoints({k: runs / k for k in keys}, planning, command, on_row=keep)
     body = prediction_table(result["results"], args.sizes, args.models)
-    write_report(stem, "Prediction accuracy: NFD vs DVF", body, result, prov)
+    write_report(stem, title, body, result, prov)
     print(body)
     return 0
 

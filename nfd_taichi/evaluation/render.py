@@ -226,20 +226,35 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
 def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
     """One row per model and training-set size: its data, parameters, training (best
     epoch of those run, where trained to convergence, and seconds), single-step,
-    sequential and push-end MSE (± standard errors over pushes); then "nothing moves"."""
+    sequential and push-end MSE (± standard errors over pushes), and where planned
+    (``"rollout"``: a ``summary.summarize`` row) its closed-loop final normalized cost and
+    success (± standard errors over trials); then "nothing moves"."""
 
     def pm(r: dict, key: str) -> str:
         se = r.get(f"{key}_se")
         return f"{r[key]:.2e}" + ("" if se is None or math.isnan(se) else f" ± {se:.1e}")
 
+    planned = any("rollout" in r for r in results.values())
     headers = ["model", "size", "training pairs", "params", "best epoch / epochs", "train s",
                "single MSE", "seq MSE ± s.e.", "push-end MSE ± s.e."]  # fmt: skip
+    if planned:
+        headers += ["trials", "rollout cost ± s.e.", "rollout success ± s.e."]
+
+    def planning(r: dict) -> list[str]:
+        row = r.get("rollout")
+        if not planned:
+            return []
+        if row is None:
+            return ["–"] * 3
+        return [str(row["trials"]), f"{row['mean_normalized_cost']:.4f} ± {row['se_normalized_cost']:.4f}",
+                f"{row['mean_success']:.3f} ± {row['se_success']:.3f}"]  # fmt: skip
+
     body = []
     for m in models:
         for size in sizes:
             r = results.get(f"{m}@{size}")
             if r is None:
-                body.append([MODEL_LABELS.get(m, m), f"{size:,}", *["–"] * 7])
+                body.append([MODEL_LABELS.get(m, m), f"{size:,}", *["–"] * (len(headers) - 2)])
                 continue
             curve = r.get("learning_curve")
             if curve:
@@ -249,10 +264,11 @@ def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
                 epochs = "–"
             body.append([MODEL_LABELS.get(m, m), f"{size:,}", f"{r['train_transitions']:,}",
                          f"{r['params']:,}", epochs, f"{r['train_seconds']:,.0f}",
-                         f"{r['single_mse']:.2e}", pm(r, "seq_mse"), pm(r, "end_mse")])  # fmt: skip
+                         f"{r['single_mse']:.2e}", pm(r, "seq_mse"), pm(r, "end_mse"),
+                         *planning(r)])  # fmt: skip
     ident = results.get("identity")
     if ident:
         body.append(["nothing moves (s_t+1 = s_t)", "–", "–", "0", "–", "–",
                      f"{ident['single_mse']:.2e}", f"{ident['seq_mse']:.2e}",
-                     f"{ident['end_mse']:.2e}"])  # fmt: skip
+                     f"{ident['end_mse']:.2e}", *["–"] * (3 if planned else 0)])  # fmt: skip
     return markdown_table(headers, body)

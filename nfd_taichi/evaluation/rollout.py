@@ -423,3 +423,29 @@ def run_rollouts(
         if env is not None:
             env.close()
     return records
+
+
+def rollout_checkpoints(
+    runs: dict[str, Path],
+    config: RolloutConfig,
+    command: str,
+    on_row: Callable[[str, dict], None] | None = None,
+) -> dict[str, dict]:
+    """The closed-loop rollouts of ``config`` with each trained model of ``runs`` (name →
+    run folder holding its ``best.pt``), each into ``FOLDER/rollout`` (resumable, as
+    ``run_rollouts``), one model after another: name → its one report row
+    (``summary.summarize``: a single setting and planner). ``on_row(name, row)`` after each."""
+    from ..models import load_model
+    from .summary import summarize
+
+    if len(config.settings) != 1 or len(config.planners_for(config.settings[0])) != 1:
+        raise ValueError(f"one setting and one planner a model, got {config.settings}, "
+                         f"{config.planners_for(config.settings[0])}")  # fmt: skip
+    rows = {}
+    for name, folder in runs.items():
+        model = load_model(Path(folder) / "best.pt").requires_grad_(False)
+        records = run_rollouts(config, model, Path(folder) / "rollout", command)
+        rows[name] = summarize(records)[0]
+        if on_row is not None:
+            on_row(name, rows[name])
+    return rows
