@@ -380,7 +380,12 @@ def _prediction(args, command: str) -> int:
     import json
 
     from ..data.dataset import TransitionDataset
-    from ..evaluation.prediction import evaluate_checkpoint, prediction_model, prediction_sweep
+    from ..evaluation.prediction import (
+        evaluate_checkpoint,
+        prediction_model,
+        prediction_sweep,
+        sweep_runs,
+    )
     from ..evaluation.render import checkpoint_table, prediction_table
     from ..reports import provenance, write_report
     from ..training.loop import TrainConfig
@@ -432,7 +437,7 @@ def _prediction(args, command: str) -> int:
     if planning is not None:
         from ..evaluation.rollout import rollout_checkpoints
 
-        runs = Path(args.runs) if args.runs else stem.with_name(f"{stem.name}_runs")
+        runs = sweep_runs(stem.with_suffix(".json"), args.runs)
         result["rollout"] = planning.to_dict()
         prov["seeds"]["description"] += (
             "; rollouts: " + describe(planning.split, 0, planning.trials)["description"]

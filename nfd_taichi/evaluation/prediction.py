@@ -428,9 +428,7 @@ def prediction_sweep(
         if old.get("settings") == settings:
             results = old["results"]
             log(f"resuming: {sorted(results)} already done")
-    run_root = Path(runs) if runs is not None else None
-    if run_root is None and state is not None:
-        run_root = state.with_name(f"{state.stem}_runs")
+    run_root = sweep_runs(state, runs)
     if "identity" not in results:  # over the same spans as the models' predictions
         results["identity"] = identity_baseline(scored, val_idx, strided(val, k), k)
     for size in sizes:
@@ -468,6 +466,16 @@ def prediction_sweep(
             if state is not None:
                 atomic_write_json(state, {"settings": settings, "results": results})
     return {"settings": settings, "results": results}
+
+
+def sweep_runs(state_path: str | Path | None, runs: str | Path | None) -> Path | None:
+    """Where ``prediction_sweep`` keeps its models' run folders: ``runs``, else
+    ``STATE_runs`` beside ``state_path`` (None without either)."""
+    if runs is not None:
+        return Path(runs)
+    return (
+        None if state_path is None else Path(state_path).with_name(f"{Path(state_path).stem}_runs")
+    )
 
 
 def _train_to_convergence(
