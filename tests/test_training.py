@@ -920,10 +920,16 @@ def test_each_model_of_the_sweep_plans_in_closed_loop_and_the_table_shows_it(
     res = out["results"]
     res["nfd@40"]["rollout"] = rows["nfd@40"]
     table = prediction_table(res, [40], ["nfd", "dvf"]).splitlines()
-    assert table[0].endswith("| trials | rollout cost ± s.e. | rollout success ± s.e. |")
+    assert table[0].endswith(
+        "| trials | rollout cost ± s.e. | rollout success ± s.e. | paper seq MSE / rollout loss |"
+    )
     nfd, dvf = table[2].split(" | "), table[3].split(" | ")
-    assert nfd[-3] == "1" and nfd[-2].startswith(f"{rows['nfd@40']['mean_normalized_cost']:.4f}")
-    assert dvf[-3:] == ["–", "–", "– |"]  # not planned
+    assert nfd[-4] == "1" and nfd[-3].startswith(f"{rows['nfd@40']['mean_normalized_cost']:.4f}")
+    assert dvf[-4:] == ["–", "–", "–", "– |"]  # not planned, and no paper number at 40
+    # at the paper's sizes its appendix numbers stand beside the row
+    res["nfd@2000"] = res["nfd@40"]
+    paper = prediction_table(res, [2000], ["nfd"]).splitlines()[2]
+    assert paper.endswith("| 6.97e-04 / 0.1348 |")
     with pytest.raises(ValueError, match="one setting and one planner"):
         rollout_checkpoints({}, RolloutConfig(settings=("gather",), planners=("rs", "opt")), "c")
     bad = ["prediction", "--data", tiny_data, "--rollout-trials", "2", "--out", str(tmp_path / "b")]

@@ -436,6 +436,7 @@ def _prediction(args, command: str) -> int:
     title = "Prediction accuracy: NFD vs DVF"
     if planning is not None:
         from ..evaluation.rollout import rollout_checkpoints
+        from ..evaluation.summary import PAPER_SIZES
 
         runs = sweep_runs(stem.with_suffix(".json"), args.runs)
         result["rollout"] = planning.to_dict()
@@ -445,6 +446,11 @@ def _prediction(args, command: str) -> int:
         keys = [f"{m}@{n}" for n in args.sizes for m in args.models]
 
         def keep(key: str, row: dict) -> None:  # the report after each model's rollouts
+            # the paper's number for this row is its appendix's loss at this size (RS only)
+            model, size = key.split("@")
+            loss = PAPER_SIZES.get((model, int(size)), (None, None))[1]
+            row["paper_cost"] = loss if planning.planners == ("rs",) else None
+            row["paper_success"] = None
             result["results"][key]["rollout"] = row
             write_report(stem, title, prediction_table(result["results"], args.sizes,
                                                        args.models), result, prov)  # fmt: skip

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from ..reports import markdown_table
+from .summary import PAPER_SIZES
 
 MODEL_LABELS = {"nfd": "NFD", "dvf": "DVF", "dvf_improved": "DVF-improved"}
 
@@ -228,7 +229,8 @@ def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
     epoch of those run, where trained to convergence, and seconds), single-step,
     sequential and push-end MSE (± standard errors over pushes), and where planned
     (``"rollout"``: a ``summary.summarize`` row) its closed-loop final normalized cost and
-    success (± standard errors over trials); then "nothing moves"."""
+    success (± standard errors over trials), and the paper appendix's numbers for the row
+    (sequential MSE / RS rollout loss, ``summary.PAPER_SIZES``); then "nothing moves"."""
 
     def pm(r: dict, key: str) -> str:
         se = r.get(f"{key}_se")
@@ -239,6 +241,13 @@ def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
                "single MSE", "seq MSE ± s.e.", "push-end MSE ± s.e."]  # fmt: skip
     if planned:
         headers += ["trials", "rollout cost ± s.e.", "rollout success ± s.e."]
+    headers.append("paper seq MSE / rollout loss")
+
+    def paper(m: str, size: int) -> str:
+        if (m, size) not in PAPER_SIZES:
+            return "–"
+        mse, loss = PAPER_SIZES[m, size]
+        return f"{mse:.2e} / {loss:.4g}"
 
     def planning(r: dict) -> list[str]:
         row = r.get("rollout")
@@ -254,7 +263,8 @@ def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
         for size in sizes:
             r = results.get(f"{m}@{size}")
             if r is None:
-                body.append([MODEL_LABELS.get(m, m), f"{size:,}", *["–"] * (len(headers) - 2)])
+                body.append([MODEL_LABELS.get(m, m), f"{size:,}", *["–"] * (len(headers) - 3),
+                             paper(m, size)])  # fmt: skip
                 continue
             curve = r.get("learning_curve")
             if curve:
@@ -265,10 +275,10 @@ def prediction_table(results: dict, sizes: list[int], models: list[str]) -> str:
             body.append([MODEL_LABELS.get(m, m), f"{size:,}", f"{r['train_transitions']:,}",
                          f"{r['params']:,}", epochs, f"{r['train_seconds']:,.0f}",
                          f"{r['single_mse']:.2e}", pm(r, "seq_mse"), pm(r, "end_mse"),
-                         *planning(r)])  # fmt: skip
+                         *planning(r), paper(m, size)])  # fmt: skip
     ident = results.get("identity")
     if ident:
         body.append(["nothing moves (s_t+1 = s_t)", "–", "–", "0", "–", "–",
                      f"{ident['single_mse']:.2e}", f"{ident['seq_mse']:.2e}",
-                     f"{ident['end_mse']:.2e}", *["–"] * (3 if planned else 0)])  # fmt: skip
+                     f"{ident['end_mse']:.2e}", *["–"] * (4 if planned else 1)])  # fmt: skip
     return markdown_table(headers, body)

@@ -39,6 +39,20 @@ def model_family(label: str) -> str:
     return family + (" single" if label.endswith(" single") else "")
 
 
+# the paper's appendix ablation: (sequential MSE, RS rollout loss) by (sweep model, transitions)
+PAPER_SIZES = {
+    ("nfd", 2000): (6.97e-4, 0.1348),
+    ("nfd", 6000): (4.79e-4, 0.0993),
+    ("nfd", 20000): (4.42e-4, 0.0819),
+    ("dvf_improved", 2000): (1.43e-3, 0.4155),
+    ("dvf_improved", 6000): (6.77e-4, 0.1727),
+    ("dvf_improved", 20000): (5.67e-4, 0.1001),
+    ("dvf", 2000): (3.98e-3, 1.088),
+    ("dvf", 6000): (1.81e-3, 1.06),
+    ("dvf", 20000): (2.13e-3, 1.103),
+}
+
+
 # the paper's Table 5: NFD-Curve gather cost, zero-shot, by scene label (``scene_label``)
 PAPER_ZERO_SHOT = {
     "num_objects=200,objects=octahedra": 0.0905,
