@@ -99,6 +99,30 @@ def test_gradients_wrt_the_pusher_poses_match_finite_differences():
     assert torch.autograd.gradcheck(lambda q: m.rollout_particles(q, poses.detach()), (o,))
 
 
+def test_the_checkpointed_rollout_gives_the_unrolled_graphs_values_and_gradients_exactly():
+    m = _model(hidden=8, steps=2)
+    g = torch.Generator().manual_seed(5)
+    objects = torch.tensor([0.5, 0.0]) + 0.02 * torch.randn(4, 12, 2, generator=g)
+    start = torch.tensor([[0.47, 0.0, 0.0]]) + 0.01 * torch.randn(4, 1, 3, generator=g)
+    steps = torch.linspace(0, 1, 6)[:, None] * torch.tensor([0.06, 0.01, 0.2])
+    poses = (start + steps).requires_grad_(True)
+    out = m.rollout_particles(objects, poses)
+    (out**2).sum().backward()
+    grad_poses, grad_weights = poses.grad.clone(), m.decoder[0].weight.grad.clone()
+    poses.grad, m.decoder[0].weight.grad = None, None
+    o, unrolled = objects, []  # every step's graph kept, as without checkpoints
+    for t in range(poses.shape[1] - 1):
+        o = m.step_particles(o, poses[:, t], poses[:, t + 1])
+        unrolled.append(o)
+    ref = torch.stack(unrolled, 1)
+    (ref**2).sum().backward()
+    assert not torch.equal(out, objects[:, None].expand_as(out))  # the blade moved them
+    assert torch.equal(out, ref) and torch.equal(poses.grad, grad_poses)
+    assert torch.equal(m.decoder[0].weight.grad, grad_weights)
+    with torch.no_grad():
+        assert torch.equal(m.rollout_particles(objects, poses), ref)
+
+
 def test_a_batch_is_overfit_and_the_checkpoint_round_trips(tmp_path):
     from nfd_taichi.training.data import Transitions
 

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from ..grid import Grid
 from .checkpoint import (
@@ -176,12 +177,20 @@ class DPIModel(nn.Module):
         return (((pred - data.o_t1[idx]) / self.config.scale) ** 2).mean()
 
     def rollout_particles(self, objects: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        """Object centres ``[B, T, K, 2]`` after each step along ``poses [B, T+1, 3]``."""
+        """Object centres ``[B, T, K, 2]`` after each step along ``poses [B, T+1, 3]``.
+
+        Under autograd each step is checkpointed: the backward recomputes a step's relations
+        instead of keeping all of them (bitwise the same gradient; a push of 256 candidates
+        holds one step's graph, about 1.6 GB, instead of about 10 GB, at about 20 % more time)."""
         if poses.dim() != 3 or poses.shape[1] < 2:
             raise ValueError(f"poses must be [B, T+1, 3] with T >= 1, got {tuple(poses.shape)}")
         out, o = [], objects
         for t in range(poses.shape[1] - 1):
-            o = self.step_particles(o, poses[:, t], poses[:, t + 1])
+            if torch.is_grad_enabled():
+                o = checkpoint(self.step_particles, o, poses[:, t], poses[:, t + 1],
+                               use_reentrant=False)  # fmt: skip
+            else:
+                o = self.step_particles(o, poses[:, t], poses[:, t + 1])
             out.append(o)
         return torch.stack(out, 1)
 
