@@ -48,6 +48,10 @@ def test_compute_benchmark_quick_run_covers_every_model():
     assert [a["model"].split()[0] for a in result["allocator"]] == ["DPI", "DVF"]
     assert all(a["returned_s"] > 0 and a["kept_s"] > 0 for a in result["allocator"])
     assert "freed memory kept" in models.report_body(result)
+    dpi_alloc = result["allocator"][0]  # the particle model's steps, checkpointed or not
+    assert dpi_alloc["graph_kept_s"] > 0 and "graph_kept_s" not in result["allocator"][1]
+    assert all(v > 0 for v in dpi_alloc["peak_gb"].values())
+    assert "every step's graph kept" in models.report_body(result)
     layout = result["layout"]
     assert layout["default_s"] > 0 and layout["channels_last_s"] > 0
     assert "channels-last" in models.report_body(result)

@@ -200,11 +200,15 @@ def _opt_planner(model, budget: dict):
 
 
 def _opt_push_seconds(
-    name: str, baselines: list[str], threads: int, budget: dict, keep: bool
-) -> tuple[str, float]:
-    """In a fresh process: the label of model ``name`` and the seconds of one Opt push of
-    it on the first scene, after a warm-up push, with the freed memory kept or with glibc's
-    malloc untouched."""
+    name: str, baselines: list[str], threads: int, budget: dict, keep: bool,
+    checkpoint: bool = True,
+) -> tuple[str, float, float]:  # fmt: skip
+    """In a fresh process: the label of model ``name``, the seconds of one Opt push of it on
+    the first scene after a warm-up push, and the process's peak resident memory (GB); with
+    the freed memory kept or with glibc's malloc untouched, and for the particle model with
+    its steps checkpointed (``DPIModel.checkpoint_steps``) or every step's graph kept."""
+    import resource
+
     if keep:
         from ..allocator import keep_freed_memory
 
@@ -213,9 +217,12 @@ def _opt_push_seconds(
     built = models(baselines)
     case = scene_observations(built["NFD (shipped)"], 1)[0]
     model = built[name]
+    if isinstance(model, DPIModel):
+        model.checkpoint_steps = checkpoint
     planner, cfg = _opt_planner(model, budget)
     planner.plan(*case, cfg, seed=0)  # compiles the kernels, grows the heap to its size
-    return model.label, time_push(planner, [case], cfg)[0]
+    seconds = time_push(planner, [case], cfg)[0]
+    return model.label, seconds, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
 def allocator_seconds(baselines: list[str], threads: int, budget: dict) -> list[dict]:
@@ -223,20 +230,29 @@ def allocator_seconds(baselines: list[str], threads: int, budget: dict) -> list[
     in a fresh process with glibc's malloc as it comes (each block above its mmap threshold
     mapped afresh and returned on free) and in another with the freed memory kept
     (``allocator.keep_freed_memory``, as every command runs): a process's heap remembers
-    what ran before it, so each mode starts clean."""
+    what ran before it, so each mode starts clean. The particle model also once with the
+    freed memory kept and every step's graph kept for the backward instead of recomputed
+    (``graph_kept_s``): the time and peak memory its step checkpoints trade."""
     import multiprocessing as mp
 
     out = []
     with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
         for name in ("DPI", "DVF"):
-            seconds = {}
-            for mode, keep in (("returned_s", False), ("kept_s", True)):
-                args = (name, list(baselines), threads, budget, keep)
-                label, seconds[mode] = pool.apply(_opt_push_seconds, args)
-            out.append({"model": label, "planner": "opt", **seconds,
+            modes = [("returned_s", False, True), ("kept_s", True, True)]
+            if name == "DPI":
+                modes.append(("graph_kept_s", True, False))
+            seconds, peak = {}, {}
+            for mode, keep, checkpoint in modes:
+                args = (name, list(baselines), threads, budget, keep, checkpoint)
+                label, seconds[mode], peak[mode] = pool.apply(_opt_push_seconds, args)
+            out.append({"model": label, "planner": "opt", **seconds, "peak_gb": peak,
                         "returned_vs_kept": seconds["returned_s"] / seconds["kept_s"]})  # fmt: skip
             print(f"{name} opt, freed memory returned / kept: {seconds['returned_s']:.2f} / "
                   f"{seconds['kept_s']:.2f} s", flush=True)  # fmt: skip
+            if "graph_kept_s" in seconds:
+                print(f"{name} opt, every step's graph kept: {seconds['graph_kept_s']:.2f} s, "
+                      f"peak {peak['graph_kept_s']:.1f} GB against {peak['kept_s']:.1f} GB",
+                      flush=True)  # fmt: skip
     return out
 
 
@@ -289,8 +305,17 @@ def report_body(results: dict) -> str:
             "mode in a fresh process: "
             f"{a['returned_s']:.2f} s with glibc's malloc as it comes (each large block "
             f"mmapped afresh), {a['kept_s']:.2f} s with the freed memory kept for reuse, as "
-            f"every command runs ({a['returned_vs_kept']:.1f}×).\n"
+            f"every command runs ({a['returned_vs_kept']:.1f}×); peak memory "
+            f"{a['peak_gb']['returned_s']:.1f} / {a['peak_gb']['kept_s']:.1f} GB.\n"
         )
+        if "graph_kept_s" in a:
+            note += (
+                f"\n{a['model']}-{a['planner'].capitalize()}, the same push with the freed "
+                "memory kept and every step's graph kept for the backward instead of each step "
+                f"recomputed there: {a['graph_kept_s']:.2f} s against {a['kept_s']:.2f} s, peak "
+                f"memory {a['peak_gb']['graph_kept_s']:.1f} GB against "
+                f"{a['peak_gb']['kept_s']:.1f} GB.\n"
+            )
     lay = results.get("layout")
     if lay:
         note += (

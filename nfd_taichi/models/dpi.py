@@ -87,6 +87,7 @@ class DPIModel(nn.Module):
         self.pusher_length = float(pusher_length)
         self.pusher_thickness = float(pusher_thickness)
         self.training_info: dict[str, Any] = {}
+        self.checkpoint_steps = True  # see rollout_particles; off only to measure what it saves
         h = self.config.hidden
         self.node_encoder = _mlp(4, h, h)  # type one-hot (2), displacement (2)
         self.edge_encoder = _mlp(3 + 4, h, h)  # offset (2), distance, sender type and motion
@@ -186,7 +187,7 @@ class DPIModel(nn.Module):
             raise ValueError(f"poses must be [B, T+1, 3] with T >= 1, got {tuple(poses.shape)}")
         out, o = [], objects
         for t in range(poses.shape[1] - 1):
-            if torch.is_grad_enabled():
+            if self.checkpoint_steps and torch.is_grad_enabled():
                 o = checkpoint(self.step_particles, o, poses[:, t], poses[:, t + 1],
                                use_reentrant=False)  # fmt: skip
             else:
