@@ -181,8 +181,9 @@ class DPIModel(nn.Module):
         """Object centres ``[B, T, K, 2]`` after each step along ``poses [B, T+1, 3]``.
 
         Under autograd each step is checkpointed: the backward recomputes a step's relations
-        instead of keeping all of them (bitwise the same gradient; a push of 256 candidates
-        holds one step's graph, about 1.6 GB, instead of about 10 GB, at about 20 % more time)."""
+        instead of keeping all of them: bitwise the same gradient, one step's graph held
+        instead of a whole push's, for one more forward pass a step (the compute benchmark
+        measures the time and peak memory of both)."""
         if poses.dim() != 3 or poses.shape[1] < 2:
             raise ValueError(f"poses must be [B, T+1, 3] with T >= 1, got {tuple(poses.shape)}")
         out, o = [], objects
