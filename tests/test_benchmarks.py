@@ -73,3 +73,16 @@ def test_the_compute_table_times_a_trained_baseline_in_place_of_the_built_one(tm
     # bad input: exit 2 before anything is timed
     assert main(["--only", "models", "--baseline", "nfd_taichi/checkpoints/nfd_default.pt"]) == 2
     assert main(["--only", "kernels", "--baseline", str(tmp_path / "dpi.pt")]) == 2
+
+
+def test_a_policy_whose_expert_data_is_missing_fails_before_anything_is_timed(tmp_path, capsys):
+    import torch
+
+    from nfd_taichi.cli.benchmark import main
+
+    ckpt = torch.load("nfd_taichi/checkpoints/transporter_1k.pt", weights_only=True)
+    ckpt["training"]["data"]["path"] = str(tmp_path / "gone.h5")
+    torch.save(ckpt, tmp_path / "policy.pt")
+    assert main(["--only", "models", "--policy-checkpoint", str(tmp_path / "policy.pt")]) == 2
+    out = capsys.readouterr()
+    assert "gone.h5" in out.err and "== models ==" not in out.out

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import sys
 
 from .common import entry_point, make_parser
@@ -56,7 +57,13 @@ def _main(args, command: str) -> int:
     if args.policy_checkpoint is not None:
         if "models" not in sections:
             raise ValueError("--policy-checkpoint seeds the models section: add --only models")
-        load_policy(args.policy_checkpoint)  # a missing or damaged checkpoint fails first
+        _, record = load_policy(args.policy_checkpoint)  # a missing or damaged one fails first
+        expert = record.get("data", {}).get("path")
+        if expert is None or not os.path.exists(expert):  # read last, by the policy's step
+            raise ValueError(
+                f"{args.policy_checkpoint}: its training data {expert} is not here (the "
+                "policy's training step is timed on it; generate_data.py expert makes it)"
+            )
     if args.baseline:
         from ..benchmarks.models import baseline_name
         from ..models import load_model
