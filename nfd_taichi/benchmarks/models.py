@@ -104,17 +104,33 @@ def time_push(planner, cases, cfg) -> list[float]:
 SEEDED = "NFD (shipped), seeded by the policy"
 
 
+def policy_and_data(policy_checkpoint: str) -> tuple:
+    """``(net, training record, ExpertDataset)`` of a policy checkpoint and the expert file
+    its record names; ``ValueError`` naming whichever is missing or damaged."""
+    from ..data.expert import ExpertDataset
+    from ..policies.transporter import load_policy
+
+    net, record = load_policy(policy_checkpoint)
+    path = record.get("data", {}).get("path")
+    try:
+        return net, record, ExpertDataset(str(path))
+    except ValueError as e:
+        raise ValueError(
+            f"{policy_checkpoint}: its training data does not read ({e}); the policy's "
+            "training step is timed on it (generate_data.py expert makes it)"
+        ) from e
+
+
 def policy_step_seconds(policy_checkpoint: str, steps: int = 5) -> dict:
     """Seconds of one imitation step of a trained policy (its batch size, the batch rotated
     as in training, Adam), from its weights, with denormals kept and flushed to zero (as
     ``train_transporter`` runs, and as Taichi's kernels leave the thread; left flushed);
     median of ``steps`` after a warm-up, each mode from the same weights. The batch is the
     first pushes of the expert file its record names."""
-    from ..data.expert import ExpertDataset
-    from ..policies.transporter import dataset_tensors, load_policy, losses, training_batch
+    from ..policies.transporter import dataset_tensors, losses, training_batch
 
-    net, record = load_policy(policy_checkpoint)
-    data = dataset_tensors(ExpertDataset(record["data"]["path"]))
+    net, record, expert = policy_and_data(policy_checkpoint)
+    data = dataset_tensors(expert)
     train = record["train"]
     batch = train["batch_size"]
     g = torch.Generator().manual_seed(0)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 import sys
 
 from .common import entry_point, make_parser
@@ -50,20 +49,15 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
 
 
 def _main(args, command: str) -> int:
-    from ..policies.transporter import load_policy
     from ..reports import markdown_table, provenance, write_report
 
     sections = args.only or SECTIONS
     if args.policy_checkpoint is not None:
         if "models" not in sections:
             raise ValueError("--policy-checkpoint seeds the models section: add --only models")
-        _, record = load_policy(args.policy_checkpoint)  # a missing or damaged one fails first
-        expert = record.get("data", {}).get("path")
-        if expert is None or not os.path.exists(expert):  # read last, by the policy's step
-            raise ValueError(
-                f"{args.policy_checkpoint}: its training data {expert} is not here (the "
-                "policy's training step is timed on it; generate_data.py expert makes it)"
-            )
+        from ..benchmarks.models import policy_and_data
+
+        policy_and_data(args.policy_checkpoint)  # it, or the data its step reads, fails first
     if args.baseline:
         from ..benchmarks.models import baseline_name
         from ..models import load_model
