@@ -6,7 +6,13 @@ the step), output ``s_{t+1}``. Two output heads are available (``head``):
 - ``"absolute"``: ``s_{t+1} = σ(z)``;
 - ``"gated"`` (a residual form): ``s_{t+1} = (1 - g)·s_t + g·c`` with ``g = σ(z_g)``,
   ``c = σ(z_c)``; a convex combination of values in [0, 1], so the output stays in the field's
-  range exactly, and "leave this pixel unchanged" is the easy ``g → 0``.
+  range exactly, and "leave this pixel unchanged" is the easy ``g → 0``;
+- ``"transport"`` (mass-conserving): the net predicts where each pixel's mass goes, a shift
+  ``max_shift·tanh(z)`` pixels a pixel, and ``fields.transport`` moves the mass there
+  (bilinear splatting, a Taichi kernel). The total mass of every prediction equals the
+  input's to float rounding, mass never appears where none was within ``max_shift``, and
+  pixels marked ``blocked`` (an obstacle, a rollout window's unwritten margin) neither send
+  nor receive mass; where mass converges the density may exceed 1.
 
 With ``L`` widths the net has ``L - 1`` 2× max-pool levels. A ``stem`` of ``k`` runs the
 whole U-Net at ``1/k`` resolution (space-to-depth in, depth-to-space out: the ``k × k`` block
@@ -31,12 +37,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..fields.rasterize import default_softness, render_pusher
+from ..fields.transport import transport
 from ..grid import Grid
 from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint, save_atomic, span_label
 
 CHECKPOINT_FORMAT = "nfd_taichi.NFDModel"
 CHECKPOINT_VERSION = 1
-HEADS = ("absolute", "gated")
+HEADS = ("absolute", "gated", "transport")
 SKIPS = ("concat", "add")
 
 
@@ -49,6 +56,7 @@ class ModelConfig:
     head: str = "gated"
     stem: int = 2
     skip: str = "add"
+    max_shift: float = 8.0  # the transport head's largest shift a prediction (pixels)
 
     def __post_init__(self) -> None:
         if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
@@ -59,8 +67,11 @@ class ModelConfig:
             raise ValueError(f"stem must be a positive integer, got {self.stem}")
         if self.skip not in SKIPS:
             raise ValueError(f"skip must be one of {SKIPS}, got {self.skip!r}")
+        if not (0 < self.max_shift < 1e3):
+            raise ValueError(f"max_shift must be a positive number of pixels, got {self.max_shift}")
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
         object.__setattr__(self, "stem", int(self.stem))
+        object.__setattr__(self, "max_shift", float(self.max_shift))
 
     def to_dict(self) -> dict:
         return {
@@ -68,12 +79,19 @@ class ModelConfig:
             "head": self.head,
             "stem": self.stem,
             "skip": self.skip,
+            "max_shift": self.max_shift,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         """The config of a checkpoint (``stem``/``skip`` absent: the classic U-Net)."""
-        return cls(tuple(d["channels"]), d["head"], d.get("stem", 1), d.get("skip", "concat"))
+        return cls(
+            tuple(d["channels"]),
+            d["head"],
+            d.get("stem", 1),
+            d.get("skip", "concat"),
+            d.get("max_shift", 8.0),
+        )
 
 
 def _double_conv(c_in: int, c_out: int) -> nn.Sequential:
@@ -180,16 +198,27 @@ class NFDModel(nn.Module):
             else:
                 setattr(self, f"up{k}", nn.Conv2d(c[k + 1], c[k], 1))
                 setattr(self, f"dec{k}", _conv(c[k], c[k]))
-        self.out = nn.Conv2d(c[0], (2 if self.config.head == "gated" else 1) * k2, 1)
-        if self.config.head == "gated":
-            with torch.no_grad():  # start near the identity: most pixels do not change
+        self.out = nn.Conv2d(c[0], (1 if self.config.head == "absolute" else 2) * k2, 1)
+        with torch.no_grad():  # start near the identity: most pixels do not change
+            if self.config.head == "gated":
                 self.out.bias[0::2] = -4.0  # every sub-pixel's gate
+            elif self.config.head == "transport":
+                self.out.weight.zero_()  # no shift anywhere
+                self.out.bias.zero_()
         # channels-last convolutions run ~2x faster on CPU at these widths (measured, 1 thread)
         self.to(memory_format=torch.channels_last)
 
     # -- the network ---------------------------------------------------------------------
-    def forward(self, s: torch.Tensor, r_t: torch.Tensor, r_t1: torch.Tensor) -> torch.Tensor:
-        """Predicted ``s_{t+1}`` ``[B, H, W]`` in [0, 1] from three ``[B, H, W]`` fields."""
+    def forward(
+        self,
+        s: torch.Tensor,
+        r_t: torch.Tensor,
+        r_t1: torch.Tensor,
+        blocked: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Predicted ``s_{t+1}`` ``[B, H, W]`` from three ``[B, H, W]`` fields (in [0, 1] for
+        the absolute and gated heads); ``blocked`` ``[H, W]`` / ``[B, H, W]``: pixels the
+        transport head moves no mass into or out of (the other heads ignore it)."""
         if s.dim() != 3 or r_t.shape != s.shape or r_t1.shape != s.shape:
             raise ValueError(
                 "forward expects s, r_t, r_t1 all [B, H, W] of one shape, got "
@@ -221,6 +250,8 @@ class NFDModel(nn.Module):
             else:
                 up = F.interpolate(getattr(self, f"up{level}")(d), scale_factor=2.0, mode="nearest")
                 d = getattr(self, f"dec{level}")(skips[level] + up)
+        if self.config.head == "transport":
+            return self._transport(s, self.out(d), blocked, h, w)
         # outputs per sub-pixel: channel (i·k + j)·heads + head; the head is applied on the
         # blocks and depth-to-space is the one copy back to [B, H, W]
         z = torch.sigmoid(self.out(d)).permute(0, 2, 3, 1)
@@ -230,6 +261,20 @@ class NFDModel(nn.Module):
         else:
             out = torch.lerp(blocks(s), z[..., 1], z[..., 0])  # (1 − g)·s + g·c
         return out.transpose(2, 3).reshape(b, hp, wp)[:, :h, :w]
+
+    def _transport(
+        self, s: torch.Tensor, z: torch.Tensor, blocked: torch.Tensor | None, h: int, w: int
+    ) -> torch.Tensor:
+        """Move the (padded) field ``s`` by the shifts ``z`` encodes: channel ``(i·k + j)·2 +
+        a`` holds sub-pixel ``(i, j)``'s shift along axis ``a``. The padding is blocked, so
+        no mass leaves the ``h × w`` field."""
+        b, hp, wp = s.shape
+        k = self.config.stem
+        shift = (self.config.max_shift * torch.tanh(z)).reshape(b, k, k, 2, hp // k, wp // k)
+        shift = shift.permute(0, 3, 4, 1, 5, 2).reshape(b, 2, hp, wp)
+        wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
+        wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
+        return transport(s, shift, wall)[:, :h, :w]
 
     @property
     def label(self) -> str:
@@ -415,7 +460,10 @@ class NFDModel(nn.Module):
             rows, cols = o[:, 0, None] + span, o[:, 1, None] + span  # [B, crop]
             idx = (base + (rows[:, :, None] * w + cols[:, None, :]).flatten(1)).flatten()
             window = s[idx].view(b, crop, crop)
-            step = (self(window, r[:, 0], r[:, 1]) - window).flatten(1) * keep[t]
+            # the transport head moves no mass across the unwritten margin: it conserves the
+            # field's mass through the windows too
+            wall = 1 - keep[t].view(b, crop, crop) if self.config.head == "transport" else None
+            step = (self(window, r[:, 0], r[:, 1], wall) - window).flatten(1) * keep[t]
             s.index_add_(0, idx, step.flatten())
             index.append(idx.view(b, -1) - base)
             change.append(step)

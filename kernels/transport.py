@@ -1,0 +1,114 @@
+"""Mass transport by displacement: every pixel's mass moved by its own shift and splatted
+bilinearly onto the four pixels round its new position, forward and backward.
+
+For a source pixel ``(i, j)`` of mass ``m`` and shift ``(di, dj)`` (pixels), the target
+point is ``(i + di, j + dj)``; with ``i0 = floor(i + di)``, ``fi = i + di - i0`` (and the
+same along ``j``) the corner ``(i0 + a, j0 + c)`` gets the bilinear weight
+``w = (a ? fi : 1 - fi)·(c ? fj : 1 - fj)``. ``blocked [.., H, W]`` in [0, 1] marks pixels
+that neither send nor receive mass: a source keeps the fraction ``blocked`` of its mass in
+place, and a corner takes the fraction ``1 - blocked`` of what it is offered, the rest
+staying at the source; a corner off the image takes nothing. Every unit of mass therefore
+ends on some pixel: the total is conserved to float rounding, and no pixel goes below 0.
+
+The forward runs one thread per field and serial over its pixels, so the sums are in a
+fixed order (the same bytes on any thread count); the backward gathers per source pixel.
+Arithmetic is in f64 whatever the storage dtype ``fp``.
+"""
+
+import taichi as ti
+
+
+@ti.func
+def _corner(i0, j0, a, c, fi, fj):
+    """Corner ``(a, c)`` of the bilinear stencil: its pixel, weight and weight derivatives."""
+    wi = fi if a == 1 else 1.0 - fi
+    wj = fj if c == 1 else 1.0 - fj
+    dwi = 1.0 if a == 1 else -1.0
+    dwj = 1.0 if c == 1 else -1.0
+    return i0 + a, j0 + c, wi * wj, dwi * wj, wi * dwj
+
+
+@ti.func
+def _open(blocked: ti.template(), bb, ti_, tj_, H, W):
+    """The fraction of offered mass the pixel ``(ti_, tj_)`` takes: 0 off the image."""
+    o = 0.0
+    if 0 <= ti_ < H and 0 <= tj_ < W:
+        o = 1.0 - ti.cast(blocked[bb, ti_, tj_], ti.f64)
+    return o
+
+
+@ti.kernel
+def transport_forward(
+    s: ti.types.ndarray(ndim=3),
+    shift: ti.types.ndarray(ndim=4),
+    blocked: ti.types.ndarray(ndim=3),
+    out: ti.types.ndarray(ndim=3),
+    fp: ti.template(),
+):
+    """``out[b]`` (pre-zeroed) ``=`` the mass of ``s[b]`` moved by ``shift[b] [2, H, W]``;
+    ``blocked`` has one map a field or one for all (leading size 1)."""
+    H = s.shape[1]
+    W = s.shape[2]
+    for b in range(s.shape[0]):  # parallel over fields only: a fixed order of the sums
+        bb = b if blocked.shape[0] > 1 else 0
+        for i in range(H):
+            for j in range(W):
+                m = ti.cast(s[b, i, j], ti.f64)
+                if m != 0.0:
+                    stay = m * ti.cast(blocked[bb, i, j], ti.f64)
+                    move = m - stay
+                    pi = i + ti.cast(shift[b, 0, i, j], ti.f64)
+                    pj = j + ti.cast(shift[b, 1, i, j], ti.f64)
+                    fi0 = ti.floor(pi)
+                    fj0 = ti.floor(pj)
+                    i0 = ti.cast(fi0, ti.i32)
+                    j0 = ti.cast(fj0, ti.i32)
+                    for a, c in ti.static(ti.ndrange(2, 2)):
+                        ti_, tj_, w, _, _ = _corner(i0, j0, a, c, pi - fi0, pj - fj0)
+                        o = _open(blocked, bb, ti_, tj_, H, W)
+                        if o > 0.0:
+                            out[b, ti_, tj_] += ti.cast(move * w * o, fp)
+                        stay += move * w * (1.0 - o)
+                    out[b, i, j] += ti.cast(stay, fp)
+
+
+@ti.kernel
+def transport_backward(
+    s: ti.types.ndarray(ndim=3),
+    shift: ti.types.ndarray(ndim=4),
+    blocked: ti.types.ndarray(ndim=3),
+    grad_out: ti.types.ndarray(ndim=3),
+    grad_s: ti.types.ndarray(ndim=3),
+    grad_shift: ti.types.ndarray(ndim=4),
+    fp: ti.template(),
+):
+    """Gradients of ``⟨grad_out, out⟩`` w.r.t. ``s`` and ``shift`` (``blocked`` is a
+    constant), one source pixel a thread, written (not accumulated) into the outputs."""
+    H = s.shape[1]
+    W = s.shape[2]
+    for b, i, j in ti.ndrange(s.shape[0], H, W):
+        bb = b if blocked.shape[0] > 1 else 0
+        m = ti.cast(s[b, i, j], ti.f64)
+        k = ti.cast(blocked[bb, i, j], ti.f64)
+        g_src = ti.cast(grad_out[b, i, j], ti.f64)
+        pi = i + ti.cast(shift[b, 0, i, j], ti.f64)
+        pj = j + ti.cast(shift[b, 1, i, j], ti.f64)
+        fi0 = ti.floor(pi)
+        fj0 = ti.floor(pj)
+        i0 = ti.cast(fi0, ti.i32)
+        j0 = ti.cast(fj0, ti.i32)
+        moved = 0.0  # d out / d (moved mass), projected on grad_out
+        gi = 0.0
+        gj = 0.0
+        for a, c in ti.static(ti.ndrange(2, 2)):
+            ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, pi - fi0, pj - fj0)
+            o = _open(blocked, bb, ti_, tj_, H, W)
+            g_t = g_src
+            if o > 0.0:
+                g_t = o * ti.cast(grad_out[b, ti_, tj_], ti.f64) + (1.0 - o) * g_src
+            moved += w * g_t
+            gi += dwi * g_t
+            gj += dwj * g_t
+        grad_s[b, i, j] = ti.cast(k * g_src + (1.0 - k) * moved, fp)
+        grad_shift[b, 0, i, j] = ti.cast(m * (1.0 - k) * gi, fp)
+        grad_shift[b, 1, i, j] = ti.cast(m * (1.0 - k) * gj, fp)

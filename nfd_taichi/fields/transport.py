@@ -1,0 +1,114 @@
+"""Differentiable mass transport: a density field moved by a per-pixel shift, mass conserved.
+
+``transport(s, shift, blocked)`` moves each pixel's mass by its shift (pixels, ``[B, 2, H,
+W]``, axis 0 along the image's ``i``, axis 1 along ``j``) and splats it bilinearly onto the
+four pixels round its new position (``nfd_taichi.kernels.transport``, forward and backward
+in Taichi). Pixels where ``blocked`` is 1 (an obstacle, the border of a rollout window)
+neither send nor receive mass; mass offered to them or off the image stays where it was. So
+the total mass of every field is conserved to float rounding and nothing turns negative;
+where shifts converge the density may exceed 1 (mass piled up). ``transport_reference`` is
+the same map in plain torch (the tests' reference).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from ..ti_runtime import ensure_taichi
+from .rasterize import taichi_float
+
+
+def _check(s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None) -> torch.Tensor:
+    if s.dim() != 3:
+        raise ValueError(f"s must be [B, H, W], got shape {tuple(s.shape)}")
+    if shift.shape != (s.shape[0], 2, *s.shape[1:]):
+        raise ValueError(
+            f"shift must be [B, 2, H, W] = {(s.shape[0], 2, *s.shape[1:])}, got {tuple(shift.shape)}"
+        )
+    if s.dtype not in (torch.float32, torch.float64) or shift.dtype != s.dtype:
+        raise ValueError(
+            f"s and shift must share a float32/float64 dtype, got {s.dtype}, {shift.dtype}"
+        )
+    if blocked is None:
+        return s.new_zeros(1, *s.shape[1:])
+    if blocked.dim() == 2:
+        blocked = blocked[None]
+    if (
+        blocked.dim() != 3
+        or blocked.shape[1:] != s.shape[1:]
+        or blocked.shape[0] not in (1, s.shape[0])
+    ):
+        raise ValueError(
+            f"blocked must be [H, W], [1, H, W] or [B, H, W] for s {tuple(s.shape)}, got {tuple(blocked.shape)}"
+        )
+    return blocked.detach().to(s.dtype).clamp(0.0, 1.0).contiguous()
+
+
+class _Transport(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor) -> torch.Tensor:
+        from nfd_taichi.kernels import transport as kernel
+
+        s_, d_ = s.detach().contiguous(), shift.detach().contiguous()
+        out = torch.zeros_like(s_)
+        if s_.numel():
+            kernel.transport_forward(s_, d_, blocked, out, taichi_float(s_.dtype))
+        ctx.save_for_backward(s_, d_, blocked)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: torch.Tensor):
+        from nfd_taichi.kernels import transport as kernel
+
+        s_, d_, blocked = ctx.saved_tensors
+        grad_s, grad_d = torch.empty_like(s_), torch.empty_like(d_)
+        if s_.numel():
+            g = grad_out.detach().to(s_.dtype).contiguous()
+            kernel.transport_backward(s_, d_, blocked, g, grad_s, grad_d, taichi_float(s_.dtype))
+        return grad_s, grad_d, None
+
+
+def transport(
+    s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``s [B, H, W]`` with each pixel's mass moved by ``shift [B, 2, H, W]`` (pixels);
+    ``blocked`` ``[H, W]``, ``[1, H, W]`` or ``[B, H, W]`` in [0, 1] (None: nothing blocked).
+    Differentiable w.r.t. ``s`` and ``shift``; ``blocked`` is a constant."""
+    b = _check(s, shift, blocked)
+    if not (torch.isfinite(shift).all()):
+        raise ValueError("shift contains NaN or inf")
+    ensure_taichi()
+    return _Transport.apply(s, shift, b)
+
+
+def transport_reference(
+    s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The same map as ``transport`` in plain torch (dense scatter over the four corners)."""
+    blocked = _check(s, shift, blocked).expand(s.shape[0], -1, -1)
+    bsz, h, w = s.shape
+    ii, jj = torch.meshgrid(
+        torch.arange(h, dtype=s.dtype), torch.arange(w, dtype=s.dtype), indexing="ij"
+    )
+    pi, pj = ii + shift[:, 0], jj + shift[:, 1]
+    i0, j0 = torch.floor(pi), torch.floor(pj)
+    fi, fj = pi - i0, pj - j0
+    move = s * (1 - blocked)
+    out = (s * blocked).flatten(1)
+    src = (ii * w + jj).long().flatten()[None].expand(bsz, -1)
+    for a in (0, 1):
+        for c in (0, 1):
+            wgt = (fi if a else 1 - fi) * (fj if c else 1 - fj)
+            ti, tj = i0 + a, j0 + c
+            inside = (ti >= 0) & (ti < h) & (tj >= 0) & (tj < w)
+            tgt = (ti.clamp(0, h - 1) * w + tj.clamp(0, w - 1)).long().flatten(1)
+            o = torch.where(inside, 1 - blocked.flatten(1).gather(1, tgt).view_as(ti), 0.0)
+            offered = move * wgt
+            out = out.scatter_add(1, tgt, (offered * o).flatten(1))
+            out = out.scatter_add(1, src, (offered * (1 - o)).flatten(1))
+    return out.view(bsz, h, w)
+
+
+__all__ = ["transport", "transport_reference"]

@@ -1,0 +1,205 @@
+"""Mass transport: the Taichi kernel against a numpy loop and the torch reference, float64
+gradcheck, and the transport-head model's mass conservation on recorded fields."""
+
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nfd_taichi import Grid
+from nfd_taichi.fields.transport import transport, transport_reference
+from nfd_taichi.models import ModelConfig, NFDModel
+
+HELDOUT = Path(__file__).parent / "data" / "heldout_small.h5"
+
+
+def transport_numpy(s: np.ndarray, shift: np.ndarray, blocked: np.ndarray) -> np.ndarray:
+    """The module's definition, one source pixel and one corner at a time."""
+    bsz, h, w = s.shape
+    out = np.zeros_like(s)
+    for b in range(bsz):
+        for i in range(h):
+            for j in range(w):
+                m = s[b, i, j]
+                out[b, i, j] += m * blocked[b, i, j]
+                move = m * (1 - blocked[b, i, j])
+                pi, pj = i + shift[b, 0, i, j], j + shift[b, 1, i, j]
+                i0, j0 = math.floor(pi), math.floor(pj)
+                fi, fj = pi - i0, pj - j0
+                for a in (0, 1):
+                    for c in (0, 1):
+                        wgt = (fi if a else 1 - fi) * (fj if c else 1 - fj)
+                        ti, tj = i0 + a, j0 + c
+                        o = 1 - blocked[b, ti, tj] if 0 <= ti < h and 0 <= tj < w else 0.0
+                        if o > 0:
+                            out[b, ti, tj] += move * wgt * o
+                        out[b, i, j] += move * wgt * (1 - o)
+    return out
+
+
+def random_case(seed: int, b: int, h: int, w: int, reach: float, dtype=torch.float64):
+    gen = torch.Generator().manual_seed(seed)
+    s = torch.rand(b, h, w, generator=gen, dtype=dtype) * (torch.rand(b, h, w, generator=gen) > 0.3)
+    shift = (torch.rand(b, 2, h, w, generator=gen, dtype=dtype) * 2 - 1) * reach
+    blocked = torch.rand(b, h, w, generator=gen, dtype=dtype)
+    blocked = torch.where(blocked > 0.75, blocked, torch.zeros_like(blocked))
+    blocked[:, :2, :2] = 1.0  # fully blocked pixels too
+    return s, shift, blocked
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    b=st.integers(1, 3),
+    h=st.integers(1, 9),
+    w=st.integers(1, 9),
+    reach=st.floats(0.0, 12.0),
+)
+def test_kernel_matches_numpy_and_torch_references(seed, b, h, w, reach):
+    s, shift, blocked = random_case(seed, b, h, w, reach)
+    out = transport(s, shift, blocked)
+    want = transport_numpy(s.numpy(), shift.numpy(), blocked.numpy())
+    np.testing.assert_allclose(out.numpy(), want, rtol=0, atol=1e-12)
+    torch.testing.assert_close(transport_reference(s, shift, blocked), out, rtol=0, atol=1e-12)
+    # conserved, never negative, and no mass into or out of a fully blocked pixel
+    torch.testing.assert_close(out.sum((1, 2)), s.sum((1, 2)), rtol=1e-12, atol=1e-12)
+    assert out.min() >= 0
+    full = blocked == 1
+    assert torch.equal(out[full], s[full])
+
+
+def test_gradcheck_float64_against_finite_differences():
+    s, shift, blocked = random_case(3, 2, 7, 8, 3.0)
+    s.requires_grad_(True)
+    shift.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, d: transport(a, d, blocked), (s, shift))
+    # and the same gradients as autograd through the torch reference
+    g = torch.randn(2, 7, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    got = torch.autograd.grad((transport(s, shift, blocked) * g).sum(), (s, shift))
+    ref = torch.autograd.grad((transport_reference(s, shift, blocked) * g).sum(), (s, shift))
+    for a, r in zip(got, ref, strict=True):
+        torch.testing.assert_close(a, r, rtol=0, atol=1e-12)
+
+
+def test_float32_broadcast_blocked_and_batch_independence():
+    s, shift, _ = random_case(5, 4, 16, 12, 5.0, torch.float32)
+    wall = torch.zeros(16, 12)
+    wall[6:9, 4:7] = 1.0
+    out = transport(s, shift, wall)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.sum((1, 2)), s.sum((1, 2)), rtol=1e-6, atol=0)
+    # a field's result does not depend on the others in its batch (byte for byte)
+    assert torch.equal(transport(s[2:3], shift[2:3], wall), out[2:3])
+    assert torch.equal(transport(s, shift, wall), out)  # repeatable
+    assert torch.equal(out[:, 6:9, 4:7], s[:, 6:9, 4:7])
+
+
+def test_whole_pixel_shift_moves_mass_exactly():
+    s = torch.zeros(1, 5, 5, dtype=torch.float64)
+    s[0, 1, 1] = 0.7
+    shift = torch.zeros(1, 2, 5, 5, dtype=torch.float64)
+    shift[0, :, 1, 1] = torch.tensor([2.0, 1.0])
+    out = transport(s, shift)
+    assert out[0, 3, 2] == pytest.approx(0.7) and out.sum() == pytest.approx(0.7)
+    shift[0, :, 1, 1] = torch.tensor([9.0, 0.0])  # off the image: stays
+    assert transport(s, shift)[0, 1, 1] == pytest.approx(0.7)
+
+
+def test_bad_input_raises():
+    s = torch.zeros(2, 4, 4)
+    with pytest.raises(ValueError, match="shift must be"):
+        transport(s, torch.zeros(2, 4, 4))
+    with pytest.raises(ValueError, match="blocked must be"):
+        transport(s, torch.zeros(2, 2, 4, 4), torch.zeros(3, 4, 4))
+    with pytest.raises(ValueError, match="NaN"):
+        transport(s, torch.full((2, 2, 4, 4), float("nan")))
+
+
+# -- the transport head ------------------------------------------------------------------
+
+
+def _shaken(model: NFDModel, seed: int) -> NFDModel:
+    """The model with large random output weights: shifts of several pixels everywhere."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        model.out.weight.copy_(torch.randn(model.out.weight.shape, generator=gen) * 2.0)
+        model.out.bias.copy_(torch.randn(model.out.bias.shape, generator=gen))
+    return model
+
+
+def _pushes(grid: Grid, centre: np.ndarray, gen: np.random.Generator, n: int) -> torch.Tensor:
+    """``n`` pushes of 13 waypoints: straight and turning, through, beside and away from
+    ``centre``."""
+    out = []
+    for k in range(n):
+        kind = k % 3
+        heading = gen.uniform(-math.pi, math.pi)
+        d = np.array([math.cos(heading), math.sin(heading)])
+        offset = {0: 0.0, 1: 0.06, 2: 0.25}[kind]  # through, beside, away
+        start = centre - 0.12 * d + offset * np.array([-d[1], d[0]])
+        turn = gen.uniform(-2.6, 2.6) if k % 2 else 0.0
+        t = np.linspace(0, 1, 13)
+        yaw = heading + turn * t
+        xy = (
+            start
+            + 0.24
+            * np.stack([np.cos(heading + turn * t / 2), np.sin(heading + turn * t / 2)], 1)
+            * t[:, None]
+        )
+        xy[:, 0] = np.clip(xy[:, 0], grid.x_min, grid.x_max)
+        xy[:, 1] = np.clip(xy[:, 1], grid.y_min, grid.y_max)
+        out.append(np.concatenate([xy, yaw[:, None]], 1))
+    return torch.tensor(np.stack(out), dtype=torch.float32)
+
+
+@pytest.mark.parametrize("rect", [False, True])
+def test_transport_model_conserves_mass_on_recorded_fields(rect):
+    base = Grid()
+    with h5py.File(HELDOUT, "r") as f:
+        fields = torch.from_numpy(np.asarray(f["s_t"][::17], dtype=np.float32))  # [8, 64, 64]
+    model = _shaken(NFDModel(base, ModelConfig(head="transport")), 0)
+    grid = Grid.rect(0.5, 1.0, base.resolution) if rect else base
+    if rect:  # the recorded piles placed at random in the 80 × 160 field
+        gen = torch.Generator().manual_seed(1)
+        big = torch.zeros(len(fields), *grid.shape)
+        for b, f in enumerate(fields):
+            i = int(torch.randint(0, grid.shape[0] - 64 + 1, (1,), generator=gen))
+            j = int(torch.randint(0, grid.shape[1] - 64 + 1, (1,), generator=gen))
+            big[b, i : i + 64, j : j + 64] = f
+        fields = big
+        model = model.on_grid(grid)
+    gen = np.random.default_rng(2)
+    for b in range(len(fields)):
+        s0 = fields[b : b + 1].expand(6, -1, -1).contiguous()
+        w = s0[0] / s0[0].sum()
+        centre = np.array(
+            [float((grid.pixel_centers()[0] * w).sum()), float((grid.pixel_centers()[1] * w).sum())]
+        )
+        poses = _pushes(grid, centre, gen, 6)
+        with torch.no_grad():
+            for crop in (None, 32):
+                frames = model.rollout(s0, poses, crop=crop, crop_margin=4 if crop else 0)
+                mass = frames.sum((2, 3)) / s0.sum((1, 2))[:, None]
+                assert (mass - 1).abs().max() < 1e-4, (b, crop)
+                assert frames.min() >= 0
+                moved = (frames[:, -1] - s0).abs().sum((1, 2)) / s0.sum((1, 2))
+                assert moved.max() > 1e-2  # the shaken net does move mass
+
+
+def test_transport_head_starts_at_identity_and_round_trips(tmp_path):
+    model = NFDModel(Grid(), ModelConfig(head="transport", max_shift=6.0))
+    s = torch.rand(2, 64, 64)
+    poses = torch.tensor([[[0.4, 0.0, 0.0], [0.43, 0.0, 0.3]]] * 2)
+    assert torch.equal(model.rollout(s, poses)[:, -1], s)
+    _shaken(model, 3).save(tmp_path / "m.pt")
+    back = NFDModel.load(tmp_path / "m.pt")
+    assert back.config.head == "transport" and back.config.max_shift == 6.0
+    with torch.no_grad():
+        assert torch.equal(back.rollout(s, poses), model.rollout(s, poses))
+    with pytest.raises(ValueError, match="max_shift"):
+        ModelConfig(head="transport", max_shift=0.0)
