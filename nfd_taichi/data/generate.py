@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..distributed import Backend, LocalBackend
+from ..locking import hold_lock
 from ..sim.env import EnvConfig, PileEnv
 
 
@@ -300,17 +301,28 @@ def write_episodes(
     to ``make_writer(out + ".partial", resume)`` (an ``EpisodeWriter``) until at least
     ``rows_wanted`` rows, then renamed to ``out``. ``resume`` continues a partial file (or
     extends a finished one); the same settings give the same bytes whatever the backend or
-    interruptions. The stats name the rows ``rows_name``; the progress bar counts ``unit``."""
-    from tqdm import tqdm
-
+    interruptions. The stats name the rows ``rows_name``; the progress bar counts ``unit``.
+    One run writes ``out`` at a time (an advisory lock, ``out + ".lock"`` while it runs):
+    another raises ``locking.InUse``."""
     if workers < 1:
         raise ValueError(f"workers must be positive, got {workers}")
     partial = out + ".partial"
     if not resume and (os.path.exists(out) or os.path.exists(partial)):
         raise ValueError(f"{out} (or its .partial) exists: pass resume=True/--resume or remove it")
-    if resume and os.path.exists(out) and not os.path.exists(partial):
-        os.replace(out, partial)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with hold_lock(out + ".lock", f"dataset {out}"):  # one run writes a dataset at a time
+        if not resume and (os.path.exists(out) or os.path.exists(partial)):  # started meanwhile
+            raise ValueError(f"{out} (or its .partial) exists: pass resume=True/--resume")
+        if resume and os.path.exists(out) and not os.path.exists(partial):
+            os.replace(out, partial)
+        return _write_held(out, partial, rows_wanted, make_writer, task_args, run, workers,
+                           resume, progress, max_episodes, backend, rows_name, unit)  # fmt: skip
+
+
+def _write_held(out, partial, rows_wanted, make_writer, task_args, run, workers, resume,
+                progress, max_episodes, backend, rows_name, unit) -> dict:  # fmt: skip
+    from tqdm import tqdm
+
     backend = backend if backend is not None else LocalBackend(workers)
     writer = make_writer(partial, resume)
     faults: Counter = Counter()

@@ -5,7 +5,8 @@ Every finished trial is appended to ``OUT/trials.jsonl`` and a rerun skips the t
 there (resumable). Trials run trial-major (trial 0 of every configuration, then trial 1, ...),
 so a run stopped early still covers every configuration. ``OUT/report.{md,json}`` is
 rewritten after every trial. Each trial is one task of a ``nfd_taichi.distributed`` backend
-(default: one after another in this process); only this process writes ``OUT``.
+(default: one after another in this process); only this process writes ``OUT``, and only
+one process at a time (an advisory lock held for the run: a second one is refused).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from ..sim.env import EnvConfig
 from . import seeds
 from .episode import env_for_model, run_episode
 from .report import write_rollout_report
-from .store import append_record, read_records
+from .store import append_record, check_unique_keys, owned_folder, read_records
 
 # the EnvConfig fields a rollout may change: objects, pusher, physics and what is observed
 SCENE_OPTIONS = (
@@ -386,20 +387,27 @@ def run_rollouts(
     """Run every missing trial of ``config`` with ``model`` into ``OUT/trials.jsonl``; returns
     all records of the store. ``command`` heads the report. Trials run on ``backend`` (a
     ``nfd_taichi.distributed`` backend; None: one after another in this process, in one
-    env); ``progress`` shows a bar over the missing trials."""
+    env); ``progress`` shows a bar over the missing trials. The run holds ``OUT`` (an advisory
+    lock, ``store.owned_folder``): another run on it raises ``locking.InUse`` (a
+    ``ValueError``) before anything is written, and a torn last record (a killed run's) is
+    cut off and its trial run again."""
+    config = for_model(config, model)  # before anything is written
+    with owned_folder(out) as out:  # one run a folder: no trial recorded twice
+        return _run_owned(config, model, out, command, on_trial, backend, progress)
+
+
+def _run_owned(config, model, out: Path, command, on_trial, backend, progress) -> list[dict]:
     from tqdm import tqdm
 
-    config = for_model(config, model)  # before anything is written
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     # one entry a scene, so the runs of a preset sharing OUT each keep their settings
     configs = (
         json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else {}
     )
     configs[scene_label(config.scene) or "training"] = {"command": command, **config.to_dict()}
-    atomic_write_json(out / "config.json", configs)
     store = out / "trials.jsonl"
     records = read_records(store)
+    check_unique_keys(records, store)  # before anything is written
+    atomic_write_json(out / "config.json", configs)
     todo = pending_trials(config, model, {r["key"] for r in records})
     commit = git_commit()
     env = None

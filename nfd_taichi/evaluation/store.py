@@ -1,15 +1,76 @@
 """The result store of resumable runs: one JSON record a line, appended and fsynced, so a
-crash loses at most the line being written and a rerun skips what is there. Finished runs
-are archived as gzipped JSONL (``write_archive``) and read back the same way."""
+crash loses at most the line being written and a rerun skips what is there. A run folder has
+one writer at a time (``owned_folder``: an advisory lock), so a store never holds two records
+of one key; a store that does is refused (``check_unique_keys``). Finished runs are archived
+as gzipped JSONL (``write_archive``) and read back the same way."""
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import json
 import os
+from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 from ..atomic_io import atomic_write
+from ..locking import hold_lock
+
+# the lock file of a run folder, present while a run holds it
+LOCK_NAME = ".lock"
+
+
+@contextlib.contextmanager
+def owned_folder(folder: str | os.PathLike) -> Iterator[Path]:
+    """``folder`` (made if missing) held by this process for the block, with any torn last
+    line of its stores cut off; another run holding it raises ``locking.InUse`` (a
+    ``ValueError``) naming that run's host and pid."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with hold_lock(folder / LOCK_NAME, f"run folder {folder}"):
+        for store in folder.glob("*.jsonl"):
+            cut_torn_tail(store)
+        yield folder
+
+
+def cut_torn_tail(path: str | os.PathLike) -> int:
+    """Cut a torn last line (a record a kill left half written) off the JSONL file ``path``,
+    so the next record starts a line of its own; returns the bytes cut. Only for a store this
+    process holds (``owned_folder``)."""
+    path = Path(path)
+    if not path.exists():
+        return 0
+    with open(path, "rb") as f:
+        size = f.seek(0, os.SEEK_END)
+        end = size
+        while end > 0:  # back to the last newline, a block at a time
+            start = max(0, end - 65536)
+            f.seek(start)
+            cut = f.read(end - start).rfind(b"\n")
+            if cut >= 0:
+                end = start + cut + 1
+                break
+            end = start
+    if end == size:
+        return 0
+    os.truncate(path, end)
+    return size - end
+
+
+def check_unique_keys(records: list[dict], source: str | os.PathLike) -> None:
+    """``ValueError`` if two of ``records`` (one store's, read from ``source``) share a trial
+    key: two runs wrote into one folder, and its trials would count twice."""
+    lines = defaultdict(list)
+    for k, r in enumerate(records, 1):
+        lines[r.get("key")].append(k)
+    repeated = {key: at for key, at in lines.items() if key is not None and len(at) > 1}
+    if repeated:
+        key, at = next(iter(repeated.items()))
+        raise ValueError(
+            f"{source} holds {len(at)} records of trial {key} (records {at}; {len(repeated)} "
+            "trials repeated in all): two runs wrote into one folder; keep one record a trial"
+        )
 
 
 def read_records(path: str | os.PathLike) -> list[dict]:
@@ -52,11 +113,16 @@ def write_archive(path: str | os.PathLike, records: list[dict]) -> None:
 
 def records_of(source: str | os.PathLike) -> list[dict]:
     """The records of a rollout folder (its ``trials.jsonl``) or of a ``.jsonl[.gz]`` file;
-    none found raises ``ValueError``."""
+    ``ValueError`` if none is found, or if a store (a folder's or a ``.jsonl`` file) holds
+    two records of one trial key. An archive (``.gz``) may: it merges sources, and two models
+    or commits share keys."""
     path = Path(source)
-    found = read_records(path / "trials.jsonl" if path.is_dir() else path)
+    store = path / "trials.jsonl" if path.is_dir() else path
+    found = read_records(store)
     if not found:
         raise ValueError(f"no trial records in {source}")
+    if store.suffix != ".gz":
+        check_unique_keys(found, store)
     return found
 
 

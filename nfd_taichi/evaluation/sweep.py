@@ -17,7 +17,7 @@ from . import seeds
 from .episode import env_for_model
 from .render import sweep_table
 from .rollout import run_key
-from .store import append_record, read_records
+from .store import append_record, check_unique_keys, owned_folder, read_records
 
 
 def run_sample_sweep(
@@ -32,15 +32,27 @@ def run_sample_sweep(
     on_record: Callable[[dict], None] | None = None,
 ) -> list[dict]:
     """Run every missing (trial, planner, count) into ``OUT/sweep.jsonl`` and write
-    ``OUT/report.{md,json}``; returns all records."""
+    ``OUT/report.{md,json}``; returns all records. The run holds ``OUT``
+    (``store.owned_folder``): another run on it raises ``locking.InUse``."""
     if not counts or any(c < 1 for c in counts):
         raise ValueError(f"sample counts must be positive integers, got {counts}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    settings = {"counts": counts, "planners": planners, "trials": trials, "split": split}
-    atomic_write_json(out / "config.json", {"command": command, **settings, "iters": iters})
+    if trials < 1:
+        raise ValueError(f"trials must be at least 1, got {trials}")
+    seeds.scene_seed(split, trials - 1)  # the split holds this many scenes
+    for planner in planners:  # every configuration builds before anything is written
+        for n in counts:
+            config_for_model(model, planner=planner, samples=n, refine=max(1, n // 8), iters=iters)
+    with owned_folder(out) as out:  # one run a folder: no record written twice
+        return _sweep_owned(model, counts, planners, trials, split, iters, out, command,
+                            on_record)  # fmt: skip
+
+
+def _sweep_owned(model, counts, planners, trials, split, iters, out: Path, command, on_record):
     path = out / "sweep.jsonl"
     records = read_records(path)
+    check_unique_keys(records, path)
+    settings = {"counts": counts, "planners": planners, "trials": trials, "split": split}
+    atomic_write_json(out / "config.json", {"command": command, **settings, "iters": iters})
     done = {r["key"] for r in records}
     env = env_for_model(model)
     try:

@@ -1,0 +1,134 @@
+"""Run folders with one writer: two evaluations started on one folder record each trial once
+(the second is refused, naming the first), a store holding a trial twice is refused, and a
+record torn by a kill is cut off and its trial run again."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from nfd_taichi.evaluation.store import LOCK_NAME, read_records, write_archive
+from nfd_taichi.locking import InUse, hold_lock
+
+ROOT = Path(__file__).resolve().parents[1]
+TRIALS = 12
+ARGV = ["rollout", "--split", "dev", "--trials", str(TRIALS), "--settings", "gather"]
+ARGV += ["--planners", "rs", "--pushes", "2", "--num-objects", "6", "--samples", "4"]
+ARGV += ["--refine", "1", "--iters", "0", "--short-points", "0", "--threads", "1"]
+
+
+def _keys(folder: Path) -> list[str]:
+    return [json.loads(line)["key"] for line in (folder / "trials.jsonl").open()]
+
+
+def _start(out: Path) -> subprocess.Popen:
+    env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON"}
+    cmd = [sys.executable, str(ROOT / "scripts" / "evaluate.py"), *ARGV, "--out", str(out)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+@pytest.fixture(scope="module")
+def shared_run(tmp_path_factory) -> tuple[Path, list[tuple[int, str]]]:
+    """Two evaluations of one configuration into one folder, the second started while the
+    first runs its trials: the folder, and each process's exit status and stderr."""
+    out = tmp_path_factory.mktemp("shared") / "run"
+    first = _start(out)
+    deadline = time.time() + 300
+    while not (out / "config.json").exists():  # written once the run has started
+        assert first.poll() is None, first.communicate()[1]
+        assert time.time() < deadline, "the first evaluation never started its trials"
+        time.sleep(0.05)
+    second = _start(out)
+    done = [(p.wait(timeout=600), p.communicate()[1]) for p in (first, second)]
+    return out, done
+
+
+def test_two_evaluations_on_one_folder_record_each_trial_once(shared_run):
+    out, ((code1, err1), (code2, err2)) = shared_run
+    assert code1 == 0, err1
+    keys = _keys(out)
+    assert len(keys) == len(set(keys)) == TRIALS  # every trial, each once
+    assert sorted(r["trial"] for r in read_records(out / "trials.jsonl")) == list(range(TRIALS))
+    # the second found the folder held: refused before writing, naming the holder
+    assert code2 == 2, err2
+    (line,) = err2.strip().splitlines()[-1:]
+    assert "in use by pid" in line and socket.gethostname() in line and "rollout" in line
+    assert not (out / LOCK_NAME).exists()  # released with the run
+
+
+def test_a_held_folder_is_refused_and_left_as_it_was(shared_run, tmp_path, capsys):
+    from nfd_taichi.cli import evaluate
+
+    out = tmp_path / "run"
+    shutil.copytree(shared_run[0], out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with hold_lock(out / LOCK_NAME, "test"):
+        assert evaluate.main([*ARGV, "--trials", str(TRIALS + 1), "--out", str(out)]) == 2
+        assert f"in use by pid {os.getpid()} on host {socket.gethostname()}" in (
+            capsys.readouterr().err
+        )
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_a_store_holding_a_trial_twice_is_refused(shared_run, tmp_path, capsys):
+    from nfd_taichi.cli import evaluate
+
+    out = tmp_path / "run"
+    shutil.copytree(shared_run[0], out)
+    lines = (out / "trials.jsonl").read_text().splitlines(keepends=True)
+    (out / "trials.jsonl").write_text("".join([*lines, lines[3]]))  # trial 3 recorded twice
+    argv = ["summarize", str(out), "--report", str(tmp_path / "summary")]
+    assert evaluate.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "2 records of trial dev/gather" in err and "trial3" in err and "[4, 13]" in err
+    assert not list(tmp_path.glob("summary*"))
+    # an archive merges sources, whose trials may share keys (two models): not refused
+    records = read_records(shared_run[0] / "trials.jsonl")
+    other = [{**r, "model_weights": "0" * 8} for r in records]
+    write_archive(tmp_path / "merged.jsonl.gz", records + other)
+    assert evaluate.main(["summarize", str(tmp_path / "merged.jsonl.gz"), *argv[2:]]) == 0
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert sorted(r["trials"] for r in rows) == [TRIALS, TRIALS]
+    before = (out / "trials.jsonl").read_bytes()
+    assert evaluate.main([*ARGV, "--out", str(out)]) == 2  # resuming it is refused too
+    assert "2 records of trial" in capsys.readouterr().err
+    assert (out / "trials.jsonl").read_bytes() == before
+
+
+def test_a_record_torn_by_a_kill_is_cut_off_and_its_trial_run_again(shared_run, tmp_path):
+    from nfd_taichi.cli import evaluate
+
+    out = tmp_path / "run"
+    shutil.copytree(shared_run[0], out)
+    store = out / "trials.jsonl"
+    lines = store.read_text().splitlines(keepends=True)
+    torn = json.loads(lines[-1])
+    # a kill between the writes of one long record leaves its first part, no newline
+    store.write_text("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+    assert len(read_records(store)) == TRIALS - 1
+    assert evaluate.main([*ARGV, "--out", str(out)]) == 0
+    text = store.read_text()
+    assert text.endswith("\n") and text.startswith("".join(lines[:-1]))
+    records = [json.loads(line) for line in text.splitlines()]  # every line a whole record
+    assert [r["key"] for r in records] == _keys(shared_run[0])  # the torn trial, once, last
+    again = records[-1]
+    assert again["key"] == torn["key"]
+    # the same trial, replanned from its seeds
+    assert again["pushes"][-1]["waypoints"] == torn["pushes"][-1]["waypoints"]
+
+
+def test_a_dataset_being_written_is_refused_to_a_second_run(tmp_path):
+    from nfd_taichi.data.generate import generate_dataset
+
+    out = tmp_path / "d.h5"
+    with hold_lock(f"{out}.lock", "test"), pytest.raises(InUse, match=f"pid {os.getpid()}"):
+        generate_dataset(str(out), 5, resume=True, progress=False)
+    assert list(tmp_path.iterdir()) == []
