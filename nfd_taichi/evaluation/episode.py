@@ -9,11 +9,21 @@ import numpy as np
 import torch
 
 from ..grid import Grid
-from ..planning import PlannerConfig, Task, Weights, model_on_grid
+from ..planning import PlannerConfig, Task, Weights, model_on_grid, predicted_cost
 from ..policies import Observation, Planner, check_task, make_planner
 from ..scene import sample_scene
 from ..sim.bodies import footprint_radius
 from ..sim.env import EnvConfig, PileEnv
+
+# a push that realises less than this share of its predicted gain has failed; it is avoided
+# while the observed field's mass has moved by less than UNCHANGED_SHARE of the total
+FAILED_SHARE = 0.5
+UNCHANGED_SHARE = 0.05
+
+
+def _unchanged(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether field ``b`` differs from ``a`` by less than ``UNCHANGED_SHARE`` of its mass."""
+    return float(np.abs(b - a).sum()) < UNCHANGED_SHARE * max(float(np.abs(a).sum()), 1e-9)
 
 
 def env_for_model(model, grid: Grid | None = None, **config) -> PileEnv:
@@ -46,6 +56,7 @@ def run_episode(
     weights: Weights | None = None,
     min_goal_distance: float = 0.0,
     planner: Planner | None = None,
+    stop_at_success: bool = True,
 ) -> dict:
     """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute), on the
     env's grid (the model runs on it, ``model_on_grid``).
@@ -57,10 +68,21 @@ def run_episode(
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
     executed and reached waypoints, the metrics after the push, and the final object poses.
+    Each push of a planner that predicts (``Plan.predicted_cost``) records its
+    ``predicted_gain`` and ``realised_gain``: the decrease of the planner's task cost
+    (``Task.still_cost``) from the observed field before the push to the predicted plan
+    cost and to the observed field after it (None for planners without a prediction).
     ``keep_frames`` adds ``"frames"`` (numpy fields seen during the pushes) for animations;
     ``goals`` replaces the random goal zones; ``weights`` the planning cost's weights;
     ``min_goal_distance`` places the pile that far from the goals (``sample_scene``).
     A physics blow-up (NaN object poses) raises ``ValueError``.
+
+    The loop ends early, with ``record["stopped"] = {"push", "why"}``, at full success
+    (``stop_at_success``, as the Gymnasium env terminates) or when the planner declines to
+    push (``Plan.stay``: a push entry with ``"stay": true`` and the metrics unchanged, no
+    executed waypoints). A push that realises less than ``FAILED_SHARE`` of its predicted
+    gain is remembered (``Observation.avoid``) while the field stays within
+    ``UNCHANGED_SHARE`` of the one it left, so the planner does not repeat it.
     """
     model = model_on_grid(model, env.grid)  # fields, tasks and rollouts on the env's grid
     if planner is None:
@@ -99,28 +121,60 @@ def run_episode(
     }
     frames = [info["true_field"]] if keep_frames else None
     frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
+    failed: list[tuple[np.ndarray, np.ndarray]] = []  # (start and end points, field after)
+    metrics = {"cost": cost0, "normalized_cost": 1.0, "success": record["initial"]["success"]}
     for k in range(pushes):
-        view = Observation(obs, info["object_poses"], radius, env.config.objects)
+        failed = [(p, f) for p, f in failed if _unchanged(f, obs)]
+        avoid = np.stack([p for p, _ in failed]) if failed else None
+        view = Observation(obs, info["object_poses"], radius, env.config.objects, avoid)
         plan = planner.plan(view, task, cfg, seed=seed * 1000 + k)
+        if plan.stay:
+            record["pushes"].append(
+                {"push": k, "stay": True, "planning_time": plan.planning_time,
+                 "predicted_cost": plan.predicted_cost, "still_cost": plan.still_cost,
+                 "waypoints": plan.waypoints.tolist(), "blocked": False, **metrics}
+            )  # fmt: skip
+            record["stopped"] = {"push": k, "why": "stay"}
+            break
+        before = torch.as_tensor(obs)
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
         if not np.isfinite(info["object_poses"]).all():  # its field and success mean nothing
             raise ValueError(f"scene seed {seed}, push {k}: the physics blew up (NaN poses)")
         cost = float(task.eval_cost(torch.from_numpy(info["true_field"]).double()))
+        metrics = {
+            "cost": cost,
+            "normalized_cost": cost / cost0 if cost0 > 0 else float("nan"),
+            "success": task.success(info["object_poses"][:, :2]),
+        }
+        predicted_gain = realised_gain = None
+        if plan.predicted_cost is not None:
+            steps = len(plan.waypoints) - 1
+            still = task.still_cost(before, before, steps)
+            predicted = plan.predicted_cost
+            if plan.later:  # a horizon's cost covers its later pushes: this push alone
+                predicted = predicted_cost(model, before, plan.waypoints, task, cfg)
+            predicted_gain = still - predicted
+            realised_gain = still - task.still_cost(torch.as_tensor(obs), before, steps)
+            if predicted_gain > 0 and realised_gain < FAILED_SHARE * predicted_gain:
+                ends = plan.waypoints[[0, -1], :2].numpy().astype(np.float32)
+                # the same push failing again: remembered once, against the newer field
+                failed = [(p, f) for p, f in failed if np.abs(p - ends).max() > 1e-6]
+                failed.append((ends, np.array(obs, copy=True)))
         record["pushes"].append(
             {
                 "push": k,
                 "planning_time": plan.planning_time,
                 "predicted_cost": plan.predicted_cost,
                 "initial_predicted_cost": plan.initial_cost,
+                "predicted_gain": predicted_gain,
+                "realised_gain": realised_gain,
                 "feasible": plan.feasible,
                 "waypoints": plan.waypoints.tolist(),
                 # the pushes planned to follow (a horizon of more than one push)
                 "later": [w.tolist() for w in plan.later],
                 "reached": np.asarray(info["reached"]).tolist(),
                 "blocked": bool(info["blocked"]),
-                "cost": cost,
-                "normalized_cost": cost / cost0 if cost0 > 0 else float("nan"),
-                "success": task.success(info["object_poses"][:, :2]),
+                **metrics,
             }
         )
         if keep_frames:
@@ -128,6 +182,9 @@ def run_episode(
             frame_poses.extend(np.asarray(info["reached"])[1:].tolist())
             frames.append(info["true_field"])
             frame_poses.append(None)
+        if stop_at_success and metrics["success"] >= 1.0:
+            record["stopped"] = {"push": k, "why": "success"}
+            break
     record["final_object_poses"] = info["object_poses"].tolist()
     if keep_frames:
         record["frames"] = frames

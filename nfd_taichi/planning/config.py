@@ -96,6 +96,9 @@ class PlannerConfig:
     # the learned policy's checkpoint (``policies.transporter``): planner "transporter" and
     # init "transporter" need one
     policy_checkpoint: str | None = None
+    # stay (push nothing, ``Plan.stay``) when the best push found is predicted to lower the
+    # plan cost by no more than this (plan-cost units; None: always push)
+    min_gain: float | None = 0.0
 
     def __post_init__(self) -> None:
         if self.planner not in ALL_PLANNERS:
@@ -154,6 +157,8 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.edge_margin must be None or in [0, 0.5) m, got {self.edge_margin}"
             )
+        if self.min_gain is not None and not math.isfinite(self.min_gain):
+            raise ValueError(f"PlannerConfig.min_gain must be None or finite, got {self.min_gain}")
         if not (0 < self.min_length <= self.max_length) or not (self.lr > 0):
             raise ValueError(
                 "need 0 < min_length <= max_length and lr > 0, got "

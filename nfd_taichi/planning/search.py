@@ -50,6 +50,11 @@ class Plan:
     # the pushes planned to follow it (a horizon of K > 1), each [T+1, 3]; only the first
     # push is executed before the planner looks again
     later: list[torch.Tensor] = field(default_factory=list)
+    # the planner declines to push: no push found is predicted to lower the plan cost by
+    # more than ``PlannerConfig.min_gain`` (the loop executes nothing)
+    stay: bool = False
+    # the plan cost of the observed field as it stands (None: a planner without a model)
+    still_cost: float | None = None
 
 
 @dataclass
@@ -62,6 +67,7 @@ class _Scene:
     movable: torch.Tensor  # [H, W]: mass still outside the goals
     drift: torch.Tensor | None  # [1, T, H, W] for whole-field rollouts with drift correction
     lost_price: float  # Task.lost_mass_price(s0)
+    avoid: torch.Tensor | None = None  # [n, 2, 2]: start and end points of failed pushes
 
 
 def model_on_grid(model, grid: Grid):
@@ -78,7 +84,12 @@ def model_on_grid(model, grid: Grid):
     return model.on_grid(grid)
 
 
-def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
+# a draw whose start and end both lie this close (m) to those of a push that failed on a
+# field like the observed one is put behind every other feasible draw
+AVOID_RADIUS = 0.02
+
+
+def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int, avoid=None) -> _Scene:
     if cfg.planner not in PLANNERS:
         raise ValueError(
             f"planner {cfg.planner!r} does not search through the model: run it with "
@@ -112,7 +123,10 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int) -> _Scene:
     if cfg.drift_correction and cfg.crop is None:
         with torch.no_grad():
             drift = model.drift(s0[None], steps)
-    return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0))
+    if avoid is not None:
+        avoid = torch.as_tensor(np.asarray(avoid), dtype=torch.float32).reshape(-1, 2, 2)
+        avoid = avoid.to(device) if len(avoid) else None
+    return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0), avoid)
 
 
 def check_spacing(model, cfg: PlannerConfig) -> None:
@@ -229,11 +243,14 @@ def _evaluate(model, scene: _Scene, pushes: list[torch.Tensor], cfg: PlannerConf
         contact = terms.contact if contact is None else contact
         cost = task.plan_cost_of(field_, state, blade, s0, scene.lost_price)
         costs_.append(cost)
-        keys.append(
+        key = (
             cost.detach().double()
             + 1e12 * (violation > FEASIBLE_OVERLAP).double()
             + 1e9 * (contact < FEASIBLE_OVERLAP).double()
         )
+        if k == 0 and scene.avoid is not None:
+            key = key + 1e6 * _near_failed(pushes[0].detach(), scene.avoid).double()
+        keys.append(key)
     if len(pushes) == 1:
         cost, key, used = costs_[0], keys[0], torch.ones_like(keys[0], dtype=torch.long)
     else:
@@ -244,6 +261,14 @@ def _evaluate(model, scene: _Scene, pushes: list[torch.Tensor], cfg: PlannerConf
         cost = cost + cfg.horizon_weight * extra
         key = key + cfg.horizon_weight * extra.detach().double()
     return cost, key, used
+
+
+def _near_failed(poses: torch.Tensor, avoid: torch.Tensor) -> torch.Tensor:
+    """Whether each push ``[B, T+1, 3]`` starts and ends within ``AVOID_RADIUS`` of the
+    start and end of one of the pushes ``avoid [n, 2, 2]``, ``[B]`` bool."""
+    start = (poses[:, None, 0, :2] - avoid[None, :, 0]).norm(dim=-1) < AVOID_RADIUS
+    end = (poses[:, None, -1, :2] - avoid[None, :, 1]).norm(dim=-1) < AVOID_RADIUS
+    return (start & end).any(1)
 
 
 def _evaluate_chunked(model, scene: _Scene, controls: torch.Tensor, basis, cfg: PlannerConfig):
@@ -380,13 +405,20 @@ def plan_push(
     cfg: PlannerConfig,
     seed: int | None = None,
     proposals: torch.Tensor | None = None,
+    avoid: np.ndarray | None = None,
 ) -> Plan:
     """Plan one push for the observed field ``[H, W]`` on the task's grid (the model runs on
     it: ``model_on_grid``); deterministic for ``(cfg.seed, seed, proposals)``.
 
     ``proposals [k, 2, 2]``: start and end points of pushes (a learned policy's,
     ``PlannerConfig.init``) that replace as many random draws, each in the group its length
-    falls in (``sampling.proposal_groups``), so the budget is unchanged.
+    falls in (``sampling.proposal_groups``), so the budget is unchanged. ``avoid [n, 2, 2]``:
+    start and end points of pushes that failed on a field like this one; draws near them
+    (``AVOID_RADIUS``) are chosen only where no other feasible draw is left.
+
+    With ``cfg.min_gain`` set, a plan whose predicted cost lowers the observed field's own
+    plan cost (``Plan.still_cost``) by no more than it comes back with ``stay``: the loop
+    then pushes nothing.
 
     With ``cfg.short_points`` a group of short pushes is searched too and the better push of
     the two groups (by the same selection key) is returned. With ``cfg.horizon`` K > 1 the
@@ -395,7 +427,7 @@ def plan_push(
     device; the plan comes back on the CPU."""
     t0 = time.perf_counter()
     model = model_on_grid(model, task.grid)  # the task's workspace, which may be the model's
-    scene = _scene(model, field_, task, cfg, cfg.num_points - 1)
+    scene = _scene(model, field_, task, cfg, cfg.num_points - 1, avoid)
     g = torch.Generator().manual_seed(
         int(cfg.seed) * 1_000_003 + (0 if seed is None else int(seed))
     )
@@ -406,6 +438,7 @@ def plan_push(
     ]
     (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
     pushes = curve_basis(won).poses(ctrl).detach()  # [K, T+1, 3]
+    still = scene.task.still_cost(scene.s0[0], scene.s0[0], pushes.shape[1] - 1)
     return Plan(
         waypoints=pushes[0],
         control_points=ctrl[0],
@@ -415,4 +448,6 @@ def plan_push(
         history=history,
         planning_time=time.perf_counter() - t0,
         feasible=bool(key < 1e8),
+        stay=cfg.min_gain is not None and still - cost <= cfg.min_gain,
+        still_cost=still,
     )

@@ -22,12 +22,15 @@ class Observation:
     the radius of an object's footprint, privileged state for scripted experts and the OC
     baseline (None where nothing gives them, e.g. a photo); ``object_kind`` the env's
     objects (``EnvConfig.objects``: cubes, octahedra, disk; None: not given). Goals and
-    obstacles travel in the ``Task``."""
+    obstacles travel in the ``Task``. ``avoid [n, 2, 2]``: start and end points of pushes
+    that achieved far less than predicted on a field like this one (the loop's memory of
+    its failures; searches choose them last)."""
 
     field: np.ndarray
     object_poses: np.ndarray | None = None
     object_radius: float | None = None
     object_kind: str | None = None
+    avoid: np.ndarray | None = None
 
 
 class Planner(Protocol):
@@ -66,7 +69,7 @@ class ModelPlanner:
                 )
             proposals = self.init.proposals(obs, task, cfg, cfg.init_proposals)
         return plan_push(self.field_model(obs, cfg, task.grid), obs.field, task, cfg, seed=seed,
-                         proposals=proposals)  # fmt: skip
+                         proposals=proposals, avoid=obs.avoid)  # fmt: skip
 
     def field_model(self, obs: Observation, cfg: PlannerConfig, grid=None):
         """The model the search scores: a field model itself; a particle model

@@ -1,0 +1,104 @@
+"""The closed loop's own judgement, in the real pybullet scene: predicted against realised
+gains, declining to push, stopping at success, and not repeating a push that failed."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from nfd_taichi.evaluation.episode import run_episode
+from nfd_taichi.planning import Plan, Task, config_for_model, plan_push
+from nfd_taichi.planning.search import AVOID_RADIUS, _near_failed
+from nfd_taichi.sim.env import EnvConfig, PileEnv
+
+
+@pytest.fixture
+def env():
+    e = PileEnv(EnvConfig(num_objects=12))
+    yield e
+    e.close()
+
+
+def test_each_push_records_its_predicted_and_realised_gain(env, model):
+    cfg = config_for_model(model, planner="opt", samples=16, refine=4, iters=2, seed=0)
+    rec = run_episode(env, model, "gather", cfg, seed=11, pushes=2)
+    for p in rec["pushes"]:
+        assert p["predicted_gain"] > 0  # the chosen push was predicted to help
+        # realised: the still-field plan cost before less the one after, on observed fields
+        assert np.isfinite(p["realised_gain"]) and p["realised_gain"] != p["predicted_gain"]
+    # the first push of a 12-cube pile moves mass toward the goal in reality too
+    assert rec["pushes"][0]["realised_gain"] > 0
+
+
+def test_a_planner_that_predicts_no_gain_stays_and_the_loop_stops(env, model):
+    cfg = config_for_model(model, planner="rs", samples=8, seed=0, min_gain=1e9)
+    rec = run_episode(env, model, "gather", cfg, seed=11, pushes=3)
+    assert rec["stopped"] == {"push": 0, "why": "stay"}
+    (push,) = rec["pushes"]
+    assert push["stay"] and push["success"] == rec["initial"]["success"]
+    assert push["normalized_cost"] == 1.0 and "reached" not in push  # nothing executed
+    # the field is as it was: no push reached the table
+    assert np.allclose(rec["final_object_poses"], rec["initial"]["object_poses"], atol=1e-6)
+
+
+class _Scripted:
+    """A planner that executes the given pushes in turn and records what it was told to
+    avoid (the loop's memory of failed pushes)."""
+
+    tasks = ("gather",)
+
+    def __init__(self, pushes, predicted_cost):
+        self.pushes, self.predicted_cost, self.avoided = pushes, predicted_cost, []
+
+    def plan(self, obs, task, cfg, seed=None):
+        self.avoided.append(None if obs.avoid is None else obs.avoid.copy())
+        w = self.pushes[min(len(self.avoided) - 1, len(self.pushes) - 1)]
+        return Plan(w, w[[0, -1], :2], predicted_cost=self.predicted_cost, initial_cost=None)
+
+
+def test_a_push_that_moved_nothing_is_avoided_while_the_field_is_unchanged(env, model):
+    # a push along the far side of the table, nowhere near the pile: nothing moves, while
+    # the planner claimed a large gain (a cost far below the field's own)
+    t = torch.linspace(0, 1, 9)[:, None]
+    far = torch.cat([torch.full_like(t, 0.32), -0.15 + 0.1 * t, torch.zeros_like(t)], 1)
+    planner = _Scripted([far], predicted_cost=-1e4)
+    cfg = config_for_model(model, planner="opt", seed=0)
+    rec = run_episode(env, model, "gather", cfg, seed=11, pushes=3, planner=planner)
+    first = rec["pushes"][0]
+    assert first["predicted_gain"] > 1e3 and abs(first["realised_gain"]) < 0.01 * 1e3
+    assert planner.avoided[0] is None
+    np.testing.assert_allclose(planner.avoided[1], far[[0, -1], :2][None].numpy(), atol=1e-6)
+    # failed again on a field that barely changed: still avoided, remembered once
+    np.testing.assert_allclose(planner.avoided[2], planner.avoided[1])
+
+
+def test_the_search_chooses_a_push_near_a_failed_one_last(model):
+    from nfd_taichi import Grid
+
+    grid = Grid()
+    s = grid.disk_mask((0.45, -0.06), 0.03).float() * 0.8
+    task = Task("gather", grid, [{"center": (0.58, 0.08), "half_size": (0.06, 0.06)}])
+    cfg = config_for_model(model, planner="rs", samples=32, seed=0)
+    plan = plan_push(model, s, task, cfg, seed=1)
+    ends = plan.waypoints[[0, -1], :2].numpy()[None]
+    again = plan_push(model, s, task, cfg, seed=1, avoid=ends)
+    assert not _near_failed(again.waypoints[None], torch.as_tensor(ends))[0]
+    assert again.predicted_cost >= plan.predicted_cost  # the best draw is the one avoided
+    d = np.hypot(*(again.waypoints[[0, -1], :2].numpy() - ends[0]).T)
+    assert (d >= AVOID_RADIUS).any()
+
+
+def test_the_loop_stops_at_success_unless_told_to_go_on(model):
+    env = PileEnv(EnvConfig(num_objects=1))  # one cube: the scripted expert finishes fast
+    try:
+        cfg = replace(config_for_model(model, planner="expert", seed=0))
+        rec = run_episode(env, model, "gather", cfg, seed=5, pushes=6)
+        on = run_episode(env, model, "gather", cfg, seed=5, pushes=6, stop_at_success=False)
+    finally:
+        env.close()
+    k = rec["stopped"]["push"]
+    assert rec["stopped"]["why"] == "success" and rec["pushes"][-1]["success"] == 1.0
+    assert len(rec["pushes"]) == k + 1 < 6
+    assert len(on["pushes"]) == 6 and "stopped" not in on
+    assert all(p["predicted_gain"] is None for p in rec["pushes"])  # the expert predicts nothing
