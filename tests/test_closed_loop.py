@@ -102,3 +102,36 @@ def test_the_loop_stops_at_success_unless_told_to_go_on(model):
     assert len(rec["pushes"]) == k + 1 < 6
     assert len(on["pushes"]) == 6 and "stopped" not in on
     assert all(p["predicted_gain"] is None for p in rec["pushes"])  # the expert predicts nothing
+
+
+def _push(k, success, cost, predicted=None, realised=None, ends=((0.4, 0.0), (0.5, 0.0))):
+    (a, b), (c, d) = ends
+    return {"push": k, "success": success, "cost": cost, "predicted_gain": predicted,
+            "realised_gain": realised, "waypoints": [[a, b, 0.0], [c, d, 0.0]]}  # fmt: skip
+
+
+def test_optimism_statistics_on_hand_made_records():
+    from nfd_taichi.evaluation.optimism import (
+        gain_stats,
+        lost_after_full,
+        padded_success,
+        repeats_null_push,
+    )
+
+    far = ((0.3, 0.1), (0.3, 0.2))
+    a = {"initial": {"cost": 100.0}, "push_budget": 4, "stopped": {"push": 1, "why": "success"},
+         "pushes": [_push(0, 0.5, 60.0, 50.0, 40.0), _push(1, 1.0, 20.0, 30.0, 40.0)]}  # fmt: skip
+    b = {"initial": {"cost": 100.0}, "push_budget": 4,
+         "pushes": [_push(0, 1.0, 10.0, 100.0, 90.0), _push(1, 0.9, 10.05, 20.0, 0.0, far),
+                    _push(2, 0.94, 10.0, 20.0, 5.0, far), _push(3, 0.96, 9.0, 5.0, 1.0)]}  # fmt: skip
+    g = gain_stats([a, b])
+    assert g["pushes"] == 6 and g["total_predicted"] == 225.0 and g["total_realised"] == 176.0
+    assert g["realised_share"] == pytest.approx(176 / 225)
+    assert g["under_half"] == 3  # 0 < ½·20, 5 < ½·20, 1 < ½·5; 40 ≥ ½·30 is not
+    assert g["mean_predicted"] == pytest.approx(37.5)
+    assert not lost_after_full(a) and lost_after_full(b)  # 1.0 → 0.9: lost 0.1 > 0.05
+    # b's push 1 moved the cost by 0.05 (< 0.2 % of 100) and push 2 repeats it
+    assert repeats_null_push(b) and not repeats_null_push(a)
+    by_push = padded_success([a, b])  # a stopped at success: its 1.0 carried on
+    np.testing.assert_allclose(by_push, [[0.5, 1.0, 1.0, 1.0], [1.0, 0.9, 0.94, 0.96]])
+    assert gain_stats([{"pushes": [_push(0, 0.1, 1.0)]}]) is None  # a planner without predictions

@@ -117,6 +117,7 @@ def run_episode(
             "success": task.success(info["object_poses"][:, :2]),
             "object_poses": info["object_poses"].tolist(),
         },
+        "push_budget": int(pushes),
         "pushes": [],
     }
     frames = [info["true_field"]] if keep_frames else None

@@ -76,6 +76,29 @@ def by_push_table(rows: list[dict]) -> str:
     return markdown_table(headers, body)
 
 
+def optimism_table(rows: list[dict]) -> str:
+    """Each row's predicted against realised gains and the loop's failures (rows whose
+    planner predicts; ``optimism.gain_stats``)."""
+    headers = ["split", "setting", "scene", "model", "planner", "budget", "trials", "pushes",
+               "predicted gain ± s.e.", "realised gain ± s.e.", "realised / predicted (total)",
+               "pushes realising < ½ of the prediction", "trials losing > 0.05 after success 1",
+               "trials repeating a push that changed nothing", "stopped: success / stay"]  # fmt: skip
+    body = []
+    for r in rows:
+        g = r.get("gain")
+        if g is None:
+            continue
+        stopped = r.get("stopped") or {}
+        body.append(
+            [*_group_cells(r), g["pushes"], _pm(g["mean_predicted"], g["se_predicted"], 1),
+             _pm(g["mean_realised"], g["se_realised"], 1), f"{g['realised_share']:.3f}",
+             f"{g['under_half']} ({g['share_under_half']:.3f})", r["lost_after_full"],
+             r["repeated_null_push"],
+             f"{stopped.get('success', 0)} / {stopped.get('stay', 0)}"]
+        )  # fmt: skip
+    return markdown_table(headers, body) if body else ""
+
+
 def worst_trial_table(rows: list[dict], worst: list[tuple[dict, dict]], figures: list[str]) -> str:
     """Each row's worst trial (``summary.worst_trials``) with its episode figure."""
     headers = ["split", "setting", "scene", "model", "planner", "budget", "trials",

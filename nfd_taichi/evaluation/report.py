@@ -10,6 +10,7 @@ from . import seeds
 from .render import (
     by_push_table,
     distance_table,
+    optimism_table,
     rollout_table,
     split_gap_table,
     worst_trial_table,
@@ -48,6 +49,14 @@ def write_rollout_report(
         + by_push_table(rows)
         + f"\n![success after each push]({figure.name})\n"
     )
+    optimism = optimism_table(rows)
+    if optimism:
+        body += (
+            "\n## Predicted against realised gain\n\nPer push, the decrease of the planner's "
+            "own plan cost it predicted and the one the observed field after the push shows "
+            "(plan-cost units, ± standard error over pushes); a trust check of the model where "
+            "the optimiser looks.\n\n" + optimism
+        )
     gaps = split_gaps(rows)
     if gaps:
         body += (

@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import metrics
 from ..grid import Grid
+from .optimism import gain_stats, lost_after_full, padded_success, repeats_null_push
 
 # the paper's Tables 1-2 (w/o obstacle) and 4 (w/ obstacle): (cost, success) by (setting,
 # planner, model family); the family of a row's model label: ``model_family``
@@ -128,8 +129,7 @@ def summarize(records: list[dict]) -> list[dict]:
         times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
         paper_cost, paper_success = paper_numbers(setting, planner, scene, model or "NFD")
         left = [record_leftovers(r) for r in rs if r["goals"]]
-        shortest = min(len(r["pushes"]) for r in rs)  # by-push means over pushes all trials have
-        by_push = np.array([[p["success"] for p in r["pushes"][:shortest]] for r in rs])
+        by_push = padded_success(rs)
         cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
         success, success_se = mean_and_se([p["success"] for p in last])
         rows.append(
@@ -150,6 +150,13 @@ def summarize(records: list[dict]) -> list[dict]:
                 "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
                 "paper_cost": paper_cost,
                 "paper_success": paper_success,
+                "gain": gain_stats(rs),
+                "lost_after_full": sum(lost_after_full(r) for r in rs),
+                "repeated_null_push": sum(repeats_null_push(r) for r in rs),
+                "stopped": {
+                    why: sum(r.get("stopped", {}).get("why") == why for r in rs)
+                    for why in ("success", "stay")
+                },  # fmt: skip
             }
         )
     return rows

@@ -1,0 +1,87 @@
+"""How far the planner can be trusted, from trial records: each push's predicted gain
+against its realised one (``run_episode``), success lost after the pile was once all in, and
+pushes repeated after they changed nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+
+# a push "changed nothing" when the evaluation cost moved by less than this share of the
+# trial's start cost; a later push repeats it when its start and end lie this close (m)
+NULL_CHANGE = 0.002
+REPEAT_RADIUS = 0.02
+# success lost after first reaching 1.0 that counts as undoing a finished pile
+LOST_AFTER_FULL = 0.05
+
+
+def gain_stats(records: list[dict]) -> dict | None:
+    """Over every executed push with a prediction: the mean predicted and realised gain
+    (± standard error over pushes), their totals and ratio (realised / predicted), and how
+    many pushes predicted to gain realised less than half of it; None where no push of
+    ``records`` carries a prediction."""
+    pairs = [
+        (p["predicted_gain"], p["realised_gain"])
+        for r in records
+        for p in r["pushes"]
+        if p.get("predicted_gain") is not None and not p.get("stay")
+    ]
+    if not pairs:
+        return None
+    pred, real = np.asarray(pairs, dtype=np.float64).T
+    n = len(pred)
+
+    def se(v: np.ndarray) -> float:
+        return float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+
+    hopeful = pred > 0
+    short = hopeful & (real < 0.5 * pred)
+    return {
+        "pushes": n,
+        "mean_predicted": float(pred.mean()),
+        "se_predicted": se(pred),
+        "mean_realised": float(real.mean()),
+        "se_realised": se(real),
+        "total_predicted": float(pred.sum()),
+        "total_realised": float(real.sum()),
+        "realised_share": float(real.sum() / pred.sum()) if pred.sum() > 0 else float("nan"),
+        "under_half": int(short.sum()),
+        "share_under_half": float(short.sum() / max(int(hopeful.sum()), 1)),
+    }
+
+
+def lost_after_full(record: dict) -> bool:
+    """Whether the trial lost more than ``LOST_AFTER_FULL`` success after first reaching 1."""
+    success = [p["success"] for p in record["pushes"]]
+    full = next((k for k, s in enumerate(success) if s >= 1.0), None)
+    return full is not None and min(success[full:]) < 1.0 - LOST_AFTER_FULL
+
+
+def repeats_null_push(record: dict) -> bool:
+    """Whether a push of the trial repeats (``REPEAT_RADIUS``) an earlier push that changed
+    nothing (``NULL_CHANGE``); False for records without costs or waypoints."""
+    cost0 = record.get("initial", {}).get("cost")
+    if cost0 is None:
+        return False
+    before, null = cost0, []
+    for p in record["pushes"]:
+        if p.get("stay") or "waypoints" not in p:
+            continue
+        w = np.asarray(p["waypoints"], dtype=np.float64)[[0, -1], :2]
+        if any(np.hypot(*(w - n).T).max() < REPEAT_RADIUS for n in null):
+            return True
+        if abs(p["cost"] - before) < NULL_CHANGE * max(cost0, 1e-9):
+            null.append(w)
+        before = p["cost"]
+    return False
+
+
+def padded_success(records: list[dict]) -> np.ndarray:
+    """Success after each push ``[trials, pushes]`` over the pushes every trial's budget
+    (``push_budget``; the pushes made where a record has none) has: a trial that stopped
+    early (at success, or staying) keeps its last value for the pushes it did not make."""
+    n = min(r.get("push_budget", len(r["pushes"])) for r in records)
+    rows = []
+    for r in records:
+        s = [p["success"] for p in r["pushes"]][:n]
+        rows.append(s + [s[-1]] * (n - len(s)))
+    return np.asarray(rows, dtype=np.float64)
