@@ -20,6 +20,9 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+# the lock file of a run folder, present while a run holds it
+LOCK_NAME = ".lock"
+
 
 class InUse(ValueError):
     """What a run would write is held by another process."""

@@ -395,7 +395,7 @@ def test_bad_calibration_files_raise(tmp_path):
         (tmp_path / name).write_text(text)
         with pytest.raises(ValueError, match=name):
             Calibration.load(tmp_path / name)
-    with pytest.raises(ValueError, match="not a readable"):
+    with pytest.raises(ValueError, match="none.json does not exist"):
         Calibration.load(tmp_path / "none.json")
     with pytest.raises(ValueError, match="both intrinsics and table_plane"):
         calibrate_from_corners(CORNERS, GRID, image_size=(640, 480), intrinsics=np.eye(3))

@@ -17,7 +17,7 @@ import importlib
 import json
 import sys
 
-from .common import entry_point, make_parser
+from .common import check_checkpoint_file, entry_point, make_parser
 
 SECTIONS = ("kernels", "sim", "correlation", "planner", "models")
 
@@ -57,6 +57,7 @@ def _main(args, command: str) -> int:
             raise ValueError("--policy-checkpoint seeds the models section: add --only models")
         from ..benchmarks.models import policy_and_data
 
+        check_checkpoint_file(args.policy_checkpoint, "--policy-checkpoint")
         policy_and_data(args.policy_checkpoint)  # it, or the data its step reads, fails first
     if args.baseline:
         from ..benchmarks.models import baseline_name
@@ -65,6 +66,7 @@ def _main(args, command: str) -> int:
         if "models" not in sections:
             raise ValueError("--baseline is timed in the models section: add --only models")
         for path in args.baseline:  # a missing, damaged or non-baseline checkpoint fails first
+            check_checkpoint_file(path, "--baseline")
             baseline_name(load_model(path))
     results, bodies = {}, {}
     for name in sections:

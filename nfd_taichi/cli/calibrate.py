@@ -45,7 +45,10 @@ def _main(args, command: str) -> int:
     import numpy as np
 
     from ..perception import calibrate_from_corners, read_rgb, write_rgb
+    from ..perception.images import check_image_suffix
 
+    if args.preview:  # its format is checked before the calibration is written
+        check_image_suffix(args.preview)
     rgb = read_rgb(args.image)
     grid = Grid(size=args.grid_size, n=args.grid_n, center=tuple(args.grid_center))
     k = None

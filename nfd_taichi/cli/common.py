@@ -235,6 +235,8 @@ def parse_weights(items: list[str]) -> Weights:
             v = float(value) if kind == "float" else bool(int(value))
         except ValueError as e:
             raise ValueError(f"weight {item!r}: {value!r} is not a {kind}") from e
+        if not math.isfinite(v):  # a cost weighted by nan or inf ranks every push alike
+            raise ValueError(f"weight {item!r}: must be a finite number")
         out = replace(out, **{name.strip(): v})
     return out
 
@@ -288,11 +290,46 @@ def torch_device(name: str):
     return device
 
 
+# what torch.save's legacy (non-zip) format begins with: a pickled magic number
+_LEGACY_TORCH_MAGIC = b"\x80\x02\x8a\x0al\xfc\x9cF\xf9 j\xa8P\x19"
+
+
+def check_checkpoint_file(path: str | os.PathLike | None, option: str = "--checkpoint") -> None:
+    """``ValueError`` in one line naming ``path`` (given as ``option``) unless it is a file
+    ``torch.save`` could have written (a zip archive with a ``data.pkl``, or the legacy
+    format); None (the shipped checkpoint) passes. Checked before the loader reads it, so a
+    foreign file gets this line rather than the unpickler's advice."""
+    import zipfile
+
+    if path is None:
+        return
+    if not os.path.isfile(path):
+        raise ValueError(f"{option} {path} does not exist")
+    if zipfile.is_zipfile(path):
+        try:
+            with zipfile.ZipFile(path) as z:
+                names = z.namelist()
+        except (zipfile.BadZipFile, OSError):
+            names = []
+        if not any(n.endswith("/data.pkl") for n in names):
+            raise ValueError(
+                f"{option} {path} is not a checkpoint: a zip archive, not torch.save's"
+            )
+        return
+    with open(path, "rb") as f:
+        head = f.read(len(_LEGACY_TORCH_MAGIC))
+    if head != _LEGACY_TORCH_MAGIC:
+        raise ValueError(
+            f"{option} {path} is not a checkpoint: damaged, or not a file torch.save writes"
+        )
+
+
 def planning_model(checkpoint: str | None, device: str = "cpu"):
     """``load_model(checkpoint)`` on ``device`` with its weights frozen: planners
     differentiate the poses only."""
     from ..models import load_model
 
+    check_checkpoint_file(checkpoint)
     model = load_model(checkpoint).to(torch_device(device))
     for p in model.parameters():
         p.requires_grad_(False)
@@ -325,6 +362,11 @@ def cpu_count() -> int:
     return os.cpu_count() or 1
 
 
+def one_line(text: str) -> str:
+    """``text`` on one line: its lines joined by spaces (a wrapped library message included)."""
+    return " ".join(text.split())
+
+
 def entry_point(
     build_parser: Callable[[], argparse.ArgumentParser],
     body: Callable[[argparse.Namespace, str], int],
@@ -333,7 +375,8 @@ def entry_point(
     """The ``main(argv)`` of a command: parse (argparse exits 2 on bad syntax), then run
     ``body(args, command)``; a ``ValueError`` (bad input) becomes one line on stderr and
     status 2. ``command`` is the line as ``python scripts/SCRIPT ...``, for reports. Every
-    command keeps its freed memory for reuse (``allocator.keep_freed_memory``)."""
+    command keeps its freed memory for reuse (``allocator.keep_freed_memory``). A body
+    checks its input before it writes anything, so a refusal leaves the disk as it was."""
 
     def main(argv: list[str] | None = None) -> int:
         keep_freed_memory()
@@ -343,7 +386,7 @@ def entry_point(
         try:
             return body(args, command_line(f"python scripts/{script}", argv))
         except ValueError as e:
-            print(f"{prog}: error: {e}", file=sys.stderr)
+            print(f"{prog}: error: {one_line(str(e))}", file=sys.stderr)
             return 2
 
     return main

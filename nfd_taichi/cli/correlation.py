@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 
-from .common import entry_point, make_parser, positive_int
+from .common import check_checkpoint_file, entry_point, make_parser, positive_int
 
 
 def build_parser():
@@ -43,21 +43,29 @@ def _main(args, command: str) -> int:
     import os
     from pathlib import Path
 
+    from ..analysis.curves import distance_bin_edges
     from ..analysis.locality import analyse
     from ..analysis.report import correlation_table, curve_records, plot_curves
     from ..data.dataset import TransitionDataset
     from ..data.generate import ensure_dataset
-    from ..models import DEFAULT_CHECKPOINT
+    from ..grid import Grid
+    from ..models import DEFAULT_CHECKPOINT, NFDModel
     from ..reports import provenance, write_report
 
     out = Path(args.out)
     checkpoint = None if args.no_trained else Path(args.checkpoint or DEFAULT_CHECKPOINT)
     if checkpoint is not None and not checkpoint.is_file():
         raise ValueError(f"checkpoint {checkpoint} does not exist (--no-trained skips it)")
+    dataset = TransitionDataset(args.data) if args.data else None
+    grid = dataset.grid if dataset else Grid()  # a generated dataset's
+    if checkpoint is not None:  # the model and the binning are checked before data is made
+        check_checkpoint_file(checkpoint)
+        NFDModel.load(checkpoint, grid)
+    distance_bin_edges(grid, args.bins, args.max_distance)
     data = args.data or ensure_dataset(
         out / "generated_small.h5", seed=args.seed, progress=not args.no_progress
     )
-    dataset = TransitionDataset(data)
+    dataset = dataset or TransitionDataset(data)
     curves, fits = analyse(
         dataset,
         samples=args.samples,

@@ -33,6 +33,7 @@ from .common import (
     add_weight_argument,
     add_workspace_argument,
     backend_from_args,
+    check_checkpoint_file,
     comma_list,
     entry_point,
     make_parser,
@@ -260,6 +261,8 @@ def _rollout(args, command: str) -> int:
     scenes = list(PRESETS[args.preset].values()) if args.preset else [scene]
     if args.preset and scene:
         raise ValueError(f"--preset {args.preset} sets the scene; drop {sorted(scene)}")
+    if "transporter" in (*args.planners, *args.other_planners) or args.init != "none":
+        check_checkpoint_file(args.policy_checkpoint, "--policy-checkpoint")
     configs = [
         RolloutConfig(
             settings=args.settings,
@@ -335,16 +338,20 @@ def _summarize(args, command: str) -> int:
     if args.policies:
         from ..policies.transporter import policy_costs
 
+        for path in args.policies:
+            check_checkpoint_file(path, "--policies")
         policies = policy_costs(args.policies)
+    rows = None
+    if base is not None:  # refused before anything is written
+        rows = paired_comparison(records, base)
+        if not rows:
+            raise ValueError("--paired: no trial of the base folders matches these trials")
     write_rollout_report(args.report, records, command, worst_figures=args.worst_figures,
                          policies=policies)  # fmt: skip
     if args.archive:
         write_archive(args.archive, records)
     print(Path(args.report).with_suffix(".md").read_text())
-    if base is not None:
-        rows = paired_comparison(records, base)
-        if not rows:
-            raise ValueError("--paired: no trial of the base folders matches these trials")
+    if rows is not None:
         stem = f"{args.report}_paired"
         body = paired_table(rows) + (
             "\nPer-trial difference in final success against the base folders' trial of the "
@@ -394,6 +401,9 @@ def _prediction(args, command: str) -> int:
         raise ValueError(
             "--test-data scores the sweep; with --checkpoint use --data FILE --all-rows"
         )
+    for path in args.checkpoint or []:
+        if path != "oc":
+            check_checkpoint_file(path)
     set_threads(args.threads)
     ds = TransitionDataset(args.data)
     stem = Path(args.out)
@@ -401,10 +411,11 @@ def _prediction(args, command: str) -> int:
     if args.checkpoint:
         if args.all_rows:
             prov["seeds"]["description"] = f"every row of {args.data}"
+        models = {path: prediction_model(path, ds) for path in args.checkpoint}  # all load first
         results = {}
-        for path in args.checkpoint:
-            results[path] = evaluate_checkpoint(prediction_model(path, ds), ds, args.val_fraction,
-                                                args.seed, args.all_rows, args.crops, args.every)  # fmt: skip
+        for path, model in models.items():
+            results[path] = evaluate_checkpoint(model, ds, args.val_fraction, args.seed,
+                                                args.all_rows, args.crops, args.every)  # fmt: skip
             print(json.dumps({path: results[path]}, indent=1), flush=True)
         body = checkpoint_table(results, args.crops)
         names = ", ".join(args.checkpoint)

@@ -37,6 +37,7 @@ from .common import (
     add_threads_argument,
     add_weight_argument,
     add_workspace_argument,
+    check_checkpoint_file,
     cpu_count,
     entry_point,
     make_parser,
@@ -164,6 +165,9 @@ def _main(args, command: str) -> int:
 
     _check_observation_options(args)
     check_task(args.planner, args.task)
+    if args.split:  # every episode's trial lies in the split
+        scene_seed(args.split, args.seed)
+        scene_seed(args.split, args.seed + args.episodes - 1)
     sides = None if args.workspace is None else workspace_sides(args.workspace)
     set_threads(args.threads)
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
@@ -172,6 +176,7 @@ def _main(args, command: str) -> int:
     if cfg.uses_policy:  # a missing or damaged policy fails before anything is written
         from ..policies.transporter import load_policy
 
+        check_checkpoint_file(cfg.policy_checkpoint, "--policy-checkpoint")
         load_policy(cfg.policy_checkpoint)
         if cfg.seeded:
             check_task(cfg.init, args.task)
@@ -200,15 +205,8 @@ def _main(args, command: str) -> int:
     )
 
     out = Path(args.out)
-    atomic_write_json(
-        out / "config.json",
-        {
-            "command": command,
-            "args": vars(args),
-            "planner": asdict(cfg),
-            "env": env.config.to_dict(),
-        },
-    )
+    config = {"command": command, "args": vars(args), "planner": asdict(cfg),
+              "env": env.config.to_dict()}  # fmt: skip
     episodes = []
     try:
         for e in range(args.episodes):
@@ -230,6 +228,8 @@ def _main(args, command: str) -> int:
                     + ("  (blocked)" if p["blocked"] else ""),
                     flush=True,
                 )
+            if e == 0:  # once the first episode ran: a refusal in its set-up writes nothing
+                atomic_write_json(out / "config.json", config)
             png, gif = out / f"episode_{e}.png", out / f"episode_{e}.gif"
             save_episode_figure(rec, model.grid, png)
             save_episode_gif(rec, model.grid, gif)

@@ -24,11 +24,19 @@ import json
 import sys
 from dataclasses import asdict
 
+from ..locking import LOCK_NAME, hold_lock
 from ..models import MODELS, PARTICLE_MODELS
 from ..models.dpi import DPIConfig
 from ..models.nfd import HEADS, SKIPS, ModelConfig
 from ..training.loop import LR_SCHEDULES, TrainConfig
-from .common import add_threads_argument, entry_point, make_parser, positive_int, set_threads
+from .common import (
+    add_threads_argument,
+    check_checkpoint_file,
+    entry_point,
+    make_parser,
+    positive_int,
+    set_threads,
+)
 
 
 def build_parser():
@@ -236,18 +244,50 @@ def _main(args, command: str) -> int:
         arch = asdict(model_config)
     else:
         model_config = arch = {"width": args.width, "latent": args.latent}
-    atomic_write_json(
-        Path(args.out) / "config.json",
-        {"command": command, "model_name": args.model, "train": asdict(config), "model": arch},
-    )
-    _, result = train_dynamics(
-        args.data, config, model_config, args.out, args.resume, not args.no_progress, args.model
-    )
+    _check_run(args, config, model_config)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with hold_lock(out / LOCK_NAME, f"run folder {out}"):  # one training a folder
+        atomic_write_json(
+            out / "config.json",
+            {"command": command, "model_name": args.model, "train": asdict(config), "model": arch},
+        )
+        _, result = train_dynamics(
+            args.data, config, model_config, args.out, args.resume, not args.no_progress, args.model
+        )
     print(json.dumps({"best_val_mse": result["best_val_mse"], "steps": result["global_step"]}))
     if args.export:
         load_model(f"{args.out}/best.pt").save(args.export)
         print(f"exported {args.out}/best.pt -> {args.export}")
     return 0
+
+
+def _check_run(args, config: TrainConfig, model_config) -> None:
+    """What ``train_dynamics`` refuses (data, split, architecture, stride, ``--init``,
+    ``--resume``), checked before the run folder is made, so a refusal writes nothing."""
+    from pathlib import Path
+
+    from ..data.dataset import TransitionDataset
+    from ..models import build_model, load_model
+    from ..training.loop import stride_record
+
+    ds = TransitionDataset(args.data)
+    ds.split_by_episode(config.val_fraction, config.seed, config.dataset_rows)
+    build_model(args.model, ds.grid, ds.pusher, model_config)
+    if args.model in PARTICLE_MODELS and (config.unroll > 1 or config.augment):
+        raise ValueError("a particle model trains on single steps: no --unroll, no --augment")
+    if config.augment and not ds.grid.is_square:
+        raise ValueError("--augment applies the 8 symmetries of a square: the grid is not one")
+    if not config.whole_push:
+        stride_record(ds.pusher, config.stride, args.data)
+    if config.init is not None:
+        check_checkpoint_file(config.init, "--init")
+        load_model(config.init, ds.grid)
+    last = Path(args.out) / "last.pt"
+    if args.resume:
+        if not last.is_file():
+            raise ValueError(f"--resume: no last.pt in {args.out}")
+        check_checkpoint_file(last, "--resume:")
 
 
 _nfd_main = entry_point(build_parser, _main, "train.py")

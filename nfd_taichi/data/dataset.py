@@ -185,9 +185,19 @@ class TransitionWriter(EpisodeWriter):
 def check_episode_file(path: str, names, kind: str) -> tuple[dict, dict | None, int]:
     """``(meta, stats or None, rows)`` of an ``EpisodeWriter`` file holding arrays ``names``;
     ``ValueError`` where it is unreadable, truncated (arrays of different lengths, rows past
-    the last completed episode) or lacks an array."""
+    the last completed episode) or lacks an array; a missing, non-HDF5 or foreign HDF5 file
+    gets one line saying which."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path} is not a readable {kind} dataset: no such file")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"{path} is not a readable {kind} dataset: not an HDF5 file")
     try:
         with h5py.File(path, "r") as f:
+            if "meta" not in f.attrs or "episodes_done" not in f:
+                raise ValueError(
+                    f"{path} is not a readable {kind} dataset: an HDF5 file, but not one "
+                    "generate_data.py wrote (no meta, no episodes_done)"
+                )
             meta = json.loads(f.attrs["meta"])
             missing = [name for name in names if name not in f]
             if missing:

@@ -313,18 +313,24 @@ def write_episodes(
     with hold_lock(out + ".lock", f"dataset {out}"):  # one run writes a dataset at a time
         if not resume and (os.path.exists(out) or os.path.exists(partial)):  # started meanwhile
             raise ValueError(f"{out} (or its .partial) exists: pass resume=True/--resume")
-        if resume and os.path.exists(out) and not os.path.exists(partial):
+        reopened = resume and os.path.exists(out) and not os.path.exists(partial)
+        if reopened:  # a finished file grows as a partial one
             os.replace(out, partial)
-        return _write_held(out, partial, rows_wanted, make_writer, task_args, run, workers,
-                           resume, progress, max_episodes, backend, rows_name, unit)  # fmt: skip
+        try:
+            writer = make_writer(partial, resume)
+        except BaseException:
+            if reopened and os.path.exists(partial):  # refused: the file goes back as it was
+                os.replace(partial, out)
+            raise
+        return _write_held(out, partial, rows_wanted, writer, task_args, run, workers, progress,
+                           max_episodes, backend, rows_name, unit)  # fmt: skip
 
 
-def _write_held(out, partial, rows_wanted, make_writer, task_args, run, workers, resume,
-                progress, max_episodes, backend, rows_name, unit) -> dict:  # fmt: skip
+def _write_held(out, partial, rows_wanted, writer, task_args, run, workers, progress,
+                max_episodes, backend, rows_name, unit) -> dict:  # fmt: skip
     from tqdm import tqdm
 
     backend = backend if backend is not None else LocalBackend(workers)
-    writer = make_writer(partial, resume)
     faults: Counter = Counter()
     start_rows, first = writer.rows, writer.next_episode
     t0 = time.time()

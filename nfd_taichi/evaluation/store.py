@@ -15,10 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from ..atomic_io import atomic_write
-from ..locking import hold_lock
-
-# the lock file of a run folder, present while a run holds it
-LOCK_NAME = ".lock"
+from ..locking import LOCK_NAME, hold_lock
 
 
 @contextlib.contextmanager

@@ -227,16 +227,20 @@ class Calibration:
     @classmethod
     def load(cls, path: str | os.PathLike) -> Calibration:
         """Read a calibration JSON file; unreadable or invalid files raise ``ValueError``."""
+        if not Path(path).is_file():
+            raise ValueError(f"calibration {path} does not exist")
         try:
             d = json.loads(Path(path).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path}: not a readable calibration JSON file ({e})") from e
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            raise ValueError(f"{path} is not a calibration: not a JSON file") from None
         if not isinstance(d, dict):
-            raise ValueError(f"{path}: a calibration file holds one JSON object")
+            raise ValueError(
+                f"{path} is not a calibration: a calibration file holds one JSON object"
+            )
         try:
             return cls.from_dict(d)
         except ValueError as e:
-            raise ValueError(f"{path}: {e}") from e
+            raise ValueError(f"{path} is not a calibration nfd-calibrate wrote: {e}") from e
 
 
 def calibrate_from_corners(

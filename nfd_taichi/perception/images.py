@@ -14,9 +14,11 @@ from ..atomic_io import atomic_write
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """uint8 RGB ``[h, w, 3]`` of an 8-bit colour image file (an alpha channel is dropped)."""
+    if not Path(path).is_file():
+        raise ValueError(f"image {path} does not exist")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"{path}: not a readable image file")
+        raise ValueError(f"{path} is not an image: OpenCV reads no image format from it")
     if img.dtype != np.uint8:
         raise ValueError(f"{path}: an 8-bit colour image is needed, got {img.dtype} pixels")
     if img.ndim != 3 or img.shape[2] not in (3, 4):
@@ -26,9 +28,18 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     return cv2.cvtColor(img, code)
 
 
+def check_image_suffix(path: str | os.PathLike) -> None:
+    """``ValueError`` unless OpenCV writes images of ``path``'s format (its suffix; none:
+    PNG), checked before a command writes anything."""
+    suffix = Path(path).suffix or ".png"
+    if not cv2.haveImageWriter(f"x{suffix}"):
+        raise ValueError(f"{path}: OpenCV cannot write {suffix} images (use .png or .jpg)")
+
+
 def write_rgb(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write uint8 RGB ``[h, w, 3]`` as an image file of the path's format (PNG: lossless)."""
     suffix = Path(path).suffix or ".png"
+    check_image_suffix(path)
     ok, data = cv2.imencode(suffix, cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"{path}: OpenCV cannot write {suffix} images")
