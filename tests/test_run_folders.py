@@ -132,3 +132,33 @@ def test_a_dataset_being_written_is_refused_to_a_second_run(tmp_path):
     with hold_lock(f"{out}.lock", "test"), pytest.raises(InUse, match=f"pid {os.getpid()}"):
         generate_dataset(str(out), 5, resume=True, progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_held_training_or_sweep_folder_is_refused(tmp_path, capsys):
+    from nfd_taichi.cli import evaluate, train
+
+    out = tmp_path / "run"
+    out.mkdir()
+    data = str(ROOT / "tests" / "data" / "heldout_small.h5")
+    with hold_lock(out / LOCK_NAME, "test"):
+        assert train.main(["--data", data, "--out", str(out), "--no-progress"]) == 2
+        assert f"run folder {out} is in use by pid {os.getpid()}" in capsys.readouterr().err
+        argv = ["sweep", "--samples", "4", "--trials", "1", "--out", str(out)]
+        assert evaluate.main(argv) == 2
+        assert f"run folder {out} is in use by pid {os.getpid()}" in capsys.readouterr().err
+        assert [p.name for p in out.iterdir()] == [LOCK_NAME]
+    assert list(out.iterdir()) == []  # the lock file goes with its holder
+
+
+def test_only_a_torn_last_line_is_cut(tmp_path):
+    from nfd_taichi.evaluation.store import cut_torn_tail
+
+    path = tmp_path / "s.jsonl"
+    for text, kept in [('{"a": 1}\n{"b": 2', '{"a": 1}\n'), ('{"a"', ""), ('{"a": 1}\n', None)]:
+        path.write_text(text)
+        assert cut_torn_tail(path) == len(text) - len(kept if kept is not None else text)
+        assert path.read_text() == (text if kept is None else kept)
+    long = "x" * 200_000  # a line longer than the block read back at a time
+    path.write_text(f"{long}\n{long}")
+    assert cut_torn_tail(path) == len(long) and path.read_text() == f"{long}\n"
+    assert cut_torn_tail(tmp_path / "missing.jsonl") == 0
