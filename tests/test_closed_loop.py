@@ -66,7 +66,8 @@ def test_a_push_that_moved_nothing_is_avoided_while_the_field_is_unchanged(env, 
     cfg = config_for_model(model, planner="opt", seed=0)
     rec = run_episode(env, model, "gather", cfg, seed=11, pushes=3, planner=planner)
     first = rec["pushes"][0]
-    assert first["predicted_gain"] > 1e3 and abs(first["realised_gain"]) < 0.01 * 1e3
+    assert first["predicted_gain"] > 1e3
+    assert abs(first["realised_gain"]) < 0.01 * first["predicted_gain"]
     assert planner.avoided[0] is None
     np.testing.assert_allclose(planner.avoided[1], far[[0, -1], :2][None].numpy(), atol=1e-6)
     # failed again on a field that barely changed: still avoided, remembered once

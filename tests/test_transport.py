@@ -203,3 +203,46 @@ def test_transport_head_starts_at_identity_and_round_trips(tmp_path):
         assert torch.equal(back.rollout(s, poses), model.rollout(s, poses))
     with pytest.raises(ValueError, match="max_shift"):
         ModelConfig(head="transport", max_shift=0.0)
+
+
+def test_transport_rollouts_move_no_mass_into_an_obstacle():
+    grid = Grid()
+    model = _shaken(NFDModel(grid, ModelConfig(head="transport")), 4)
+    assert model.conserves_mass and not NFDModel(grid).conserves_mass
+    obstacle = grid.disk_mask((0.5, 0.0), 0.04).float()
+    s0 = (grid.disk_mask((0.44, 0.0), 0.05).float() * 0.7 * (1 - obstacle))[None].expand(3, -1, -1)
+    poses = torch.tensor(
+        [[[0.38, 0.0, 0.0], [0.41, 0.0, 0.0], [0.44, 0.0, 0.0], [0.47, 0.0, 0.0]]] * 3
+    )
+    with torch.no_grad():
+        for crop in (None, 32):
+            free = model.rollout(s0, poses, crop=crop, crop_margin=4 if crop else 0)
+            walled = model.rollout(
+                s0, poses, crop=crop, crop_margin=4 if crop else 0, blocked=obstacle
+            )
+            inside = obstacle.bool()
+            assert free[:, -1][:, inside].sum() > 1.0  # the shaken net does move mass there
+            assert walled[:, :, inside].abs().max() == 0  # with the wall, none arrives
+            torch.testing.assert_close(walled.sum((2, 3)), s0.sum((1, 2))[:, None].expand(3, 3))
+
+
+def test_a_transport_model_plans_round_an_obstacle_without_balancing():
+    from nfd_taichi.planning import Task, config_for_model, plan_push
+
+    grid = Grid()
+    model = _shaken(NFDModel(grid, ModelConfig(head="transport")), 5)
+    model.training_info = {"waypoint_spacing": 0.03}
+    obstacle = grid.disk_mask((0.5, 0.05), 0.03)
+    task = Task("gather", grid, [{"center": (0.58, 0.1), "half_size": (0.06, 0.06)}], obstacle)
+    s = grid.disk_mask((0.44, -0.05), 0.04).float() * 0.7
+    cfg = config_for_model(model, planner="opt", samples=8, refine=4, iters=2, seed=0)
+    plan = plan_push(model, s, task, cfg, seed=0)
+    assert np.isfinite(plan.predicted_cost) and plan.still_cost is not None
+    # the planner's cost is the task cost of the unscaled prediction (no mass balancing)
+    with torch.no_grad():
+        pred = model.rollout(
+            s[None], plan.waypoints[None], crop=cfg.crop, crop_margin=cfg.crop_margin,
+            blocked=obstacle,
+        )  # fmt: skip
+    assert pred[:, :, obstacle].abs().max() == 0
+    torch.testing.assert_close(pred[0, -1].sum(), s.sum())

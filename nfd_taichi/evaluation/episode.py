@@ -150,12 +150,12 @@ def run_episode(
         predicted_gain = realised_gain = None
         if plan.predicted_cost is not None:
             steps = len(plan.waypoints) - 1
-            still = task.still_cost(before, before, steps)
+            still = task.still_cost(before, steps)
             predicted = plan.predicted_cost
             if plan.later:  # a horizon's cost covers its later pushes: this push alone
                 predicted = predicted_cost(model, before, plan.waypoints, task, cfg)
             predicted_gain = still - predicted
-            realised_gain = still - task.still_cost(torch.as_tensor(obs), before, steps)
+            realised_gain = still - task.still_cost(torch.as_tensor(obs), steps)
             if predicted_gain > 0 and realised_gain < FAILED_SHARE * predicted_gain:
                 ends = plan.waypoints[[0, -1], :2].numpy().astype(np.float32)
                 # the same push failing again: remembered once, against the newer field

@@ -290,6 +290,11 @@ class NFDModel(nn.Module):
         return text + span_label(self)
 
     @property
+    def conserves_mass(self) -> bool:
+        """Whether every prediction keeps the field's total mass (the transport head)."""
+        return self.config.head == "transport"
+
+    @property
     def alignment(self) -> int:
         """Shifts (pixels) by which the net is exactly translation equivariant."""
         return self.config.stem * 2**self.levels
@@ -364,12 +369,14 @@ class NFDModel(nn.Module):
         crop: int | None = None,
         crop_margin: int = 0,
         pusher: torch.Tensor | None = None,
+        blocked: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Every predicted field ``[B, T, H, W]`` along ``poses [B, T+1, 3]`` from ``s0 [B, H, W]``.
 
         Predictions are fed back; the result is differentiable w.r.t. ``poses`` and ``s0``.
         ``pusher``: ``render(poses)`` if the caller has it already (planners score it too);
-        cropped rollouts render the blade into each window themselves.
+        cropped rollouts render the blade into each window themselves. ``blocked [H, W]``
+        (an obstacle mask): pixels the transport head moves no mass into or out of.
 
         With ``crop``, each step runs the net on a ``crop × crop`` window around the pusher
         (centred between its two poses, snapped to ``alignment``, kept inside the field) and
@@ -388,7 +395,7 @@ class NFDModel(nn.Module):
         if crop is not None:
             self._check_crop(crop, crop_margin)
             if crop < min(self.grid.shape):
-                return self.rollout_windows(s0, poses, crop, crop_margin).frames(s0)
+                return self.rollout_windows(s0, poses, crop, crop_margin, blocked).frames(s0)
         r = self.render(poses.to(s0.dtype)) if pusher is None else pusher  # [B, T+1, H, W]
         if r.shape != (*poses.shape[:2], *s0.shape[-2:]):
             raise ValueError(f"pusher must be [B, T+1, H, W] = render(poses), got {tuple(r.shape)}")
@@ -396,7 +403,7 @@ class NFDModel(nn.Module):
         # zero tensor of all T+1 frames
         frames, s, out = r.unbind(1), s0, []
         for t in range(poses.shape[1] - 1):
-            s = self(s, frames[t], frames[t + 1])
+            s = self(s, frames[t], frames[t + 1], blocked)
             out.append(s)
         return torch.stack(out, 1)
 
@@ -418,11 +425,17 @@ class NFDModel(nn.Module):
         return torch.minimum(origin.clamp(min=0), last).long()
 
     def rollout_windows(
-        self, s0: torch.Tensor, poses: torch.Tensor, crop: int, crop_margin: int = 0
+        self,
+        s0: torch.Tensor,
+        poses: torch.Tensor,
+        crop: int,
+        crop_margin: int = 0,
+        blocked: torch.Tensor | None = None,
     ) -> WindowedRollout:
-        """The cropped rollout of ``rollout(s0, poses, crop, crop_margin)`` kept in its
-        windows: the last field, and what each step wrote where, so that planners score the
-        frames and the blade without a whole-field tensor a step (see ``WindowedRollout``)."""
+        """The cropped rollout of ``rollout(s0, poses, crop, crop_margin, blocked=blocked)``
+        kept in its windows: the last field, and what each step wrote where, so that planners
+        score the frames and the blade without a whole-field tensor a step (see
+        ``WindowedRollout``)."""
         self._check_state(s0, "s0")
         self._check_crop(crop, crop_margin)
         crop, margin = int(crop), int(crop_margin)
@@ -439,6 +452,9 @@ class NFDModel(nn.Module):
 
         keep = inner(origin[..., 0], h)[..., :, None] & inner(origin[..., 1], w)[..., None, :]
         keep = keep.flatten(2).to(s0.dtype).unbind(1)
+        walls = None
+        if blocked is not None and self.config.head == "transport":
+            walls = blocked.to(s0.dtype).reshape(-1, h * w).expand(b, -1).reshape(-1)
         # the blade before and after each step rendered straight into that step's window:
         # the pose moved by the window's offset, on a crop-sized grid at the field's corner
         # (the same pixel centres as the full rendering, cropped)
@@ -460,9 +476,13 @@ class NFDModel(nn.Module):
             rows, cols = o[:, 0, None] + span, o[:, 1, None] + span  # [B, crop]
             idx = (base + (rows[:, :, None] * w + cols[:, None, :]).flatten(1)).flatten()
             window = s[idx].view(b, crop, crop)
-            # the transport head moves no mass across the unwritten margin: it conserves the
-            # field's mass through the windows too
-            wall = 1 - keep[t].view(b, crop, crop) if self.config.head == "transport" else None
+            # the transport head moves no mass across the unwritten margin (it conserves the
+            # field's mass through the windows too), nor into an obstacle
+            wall = None
+            if self.config.head == "transport":
+                wall = 1 - keep[t].view(b, crop, crop)
+                if walls is not None:
+                    wall = torch.maximum(wall, walls[idx].view(b, crop, crop))
             step = (self(window, r[:, 0], r[:, 1], wall) - window).flatten(1) * keep[t]
             s.index_add_(0, idx, step.flatten())
             index.append(idx.view(b, -1) - base)

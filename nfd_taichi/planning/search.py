@@ -68,6 +68,9 @@ class _Scene:
     drift: torch.Tensor | None  # [1, T, H, W] for whole-field rollouts with drift correction
     lost_price: float  # Task.lost_mass_price(s0)
     avoid: torch.Tensor | None = None  # [n, 2, 2]: start and end points of failed pushes
+    # a mass-conserving model (``conserves_mass``): no balancing of its predictions, and the
+    # obstacles passed to its rollouts as blocked pixels
+    conserving: bool = False
 
 
 def model_on_grid(model, grid: Grid):
@@ -126,7 +129,8 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int, avoid=None
     if avoid is not None:
         avoid = torch.as_tensor(np.asarray(avoid), dtype=torch.float32).reshape(-1, 2, 2)
         avoid = avoid.to(device) if len(avoid) else None
-    return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0), avoid)
+    conserving = bool(getattr(model, "conserves_mass", False))
+    return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0), avoid, conserving)
 
 
 def check_spacing(model, cfg: PlannerConfig) -> None:
@@ -169,10 +173,11 @@ def _push_terms(model, scene: _Scene, start, movable, poses, drift, cfg: Planner
     one = start.shape[0] == 1
     expanded = start.expand(poses.shape[0], *start.shape[-2:])
     o = None if task.obstacle_mask is None else task.obstacle_mask.to(start.dtype)
+    walls = {"blocked": o} if scene.conserving and o is not None else {}
     if cfg.crop is not None:
         # every term from the windows: ⟨·, s_t⟩ from the changes, ⟨·, r(x_i)⟩ from the blade
         # rendered in them; no whole-field frame or rendering
-        roll = model.rollout_windows(expanded, poses, cfg.crop, cfg.crop_margin)
+        roll = model.rollout_windows(expanded, poses, cfg.crop, cfg.crop_margin, **walls)
         state = None if o is None else roll.state_dots(start, o).sum(1)
         blade = None if o is None else roll.pusher_dots(o).sum(1)
         with torch.no_grad():
@@ -181,7 +186,7 @@ def _push_terms(model, scene: _Scene, start, movable, poses, drift, cfg: Planner
             contact = roll.pusher_dots(movable)[:, 1:].sum(1)
         return _PushTerms(roll.final, state, blade, violation, contact)
     pusher = model.render(poses)  # rendered once, for the rollout and the cost
-    fields = model.rollout(expanded, poses, pusher=pusher)
+    fields = model.rollout(expanded, poses, pusher=pusher, **walls)
     if drift is not None:
         fields = fields - drift[:, : fields.shape[1]]
     state = blade = None
@@ -241,7 +246,9 @@ def _evaluate(model, scene: _Scene, pushes: list[torch.Tensor], cfg: PlannerConf
         state, blade = _plus(state, terms.state), _plus(blade, terms.blade)
         violation = terms.violation if violation is None else violation + terms.violation
         contact = terms.contact if contact is None else contact
-        cost = task.plan_cost_of(field_, state, blade, s0, scene.lost_price)
+        # a conserving model's mass is the start's: nothing to balance
+        balance = None if scene.conserving else s0
+        cost = task.plan_cost_of(field_, state, blade, balance, scene.lost_price)
         costs_.append(cost)
         key = (
             cost.detach().double()
@@ -257,7 +264,8 @@ def _evaluate(model, scene: _Scene, pushes: list[torch.Tensor], cfg: PlannerConf
         key, best = torch.stack(keys, 1).min(1)
         cost, used = torch.stack(costs_, 1).gather(1, best[:, None])[:, 0], best + 1
     if middle and cfg.horizon_weight > 0:
-        extra = sum(task.plan_cost_of(f, None, None, s0, scene.lost_price) for f in middle)
+        balance = None if scene.conserving else s0
+        extra = sum(task.plan_cost_of(f, None, None, balance, scene.lost_price) for f in middle)
         cost = cost + cfg.horizon_weight * extra
         key = key + cfg.horizon_weight * extra.detach().double()
     return cost, key, used
@@ -438,7 +446,7 @@ def plan_push(
     ]
     (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
     pushes = curve_basis(won).poses(ctrl).detach()  # [K, T+1, 3]
-    still = scene.task.still_cost(scene.s0[0], scene.s0[0], pushes.shape[1] - 1)
+    still = scene.task.still_cost(scene.s0[0], pushes.shape[1] - 1)
     return Plan(
         waypoints=pushes[0],
         control_points=ctrl[0],

@@ -237,14 +237,14 @@ class Task:
             cost = cost + self.weights.alpha4 * pusher_overlap
         return cost
 
-    def still_cost(self, s: torch.Tensor, s0: torch.Tensor, steps: int) -> float:
-        """Eq. 2 of one field ``[H, W]`` standing still for ``steps`` steps (no pusher),
-        scored against the start field ``s0 [H, W]``: the observed field before a push (what
-        a push must improve on) and the one after it (what the push achieved)."""
+    def still_cost(self, s: torch.Tensor, steps: int) -> float:
+        """Eq. 2 of one observed field ``[H, W]`` standing still for ``steps`` steps (no
+        pusher, no mass balancing: a real field invents no mass): the field before a push
+        (what a push must improve on) and the one after it (what the push achieved)."""
         with torch.no_grad():
-            s, s0 = s.to(torch.float32), s0.to(torch.float32)
+            s = s.to(torch.float32)
             frames = s[None, None].expand(1, int(steps), *s.shape)
-            return float(self.plan_cost(frames, None, s0)[0])
+            return float(self.plan_cost(frames, None)[0])
 
     @staticmethod
     def mass_balanced(s_T: torch.Tensor, s0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
