@@ -56,6 +56,9 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         "curve",
         "--seed",
         "4",
+        "--keep-going",
+        "--min-gain",
+        "none",
         "--out",
         str(out),
     ]
@@ -329,3 +332,13 @@ def test_the_far_setting_reaches_the_scene(tmp_path, checkpoint):
     pile = np.array(rec["scene"]["pile_center"])
     goal = np.array(rec["scene"]["goals"][0]["center"])
     assert np.linalg.norm(pile - goal) >= FAR_FRACTION * rec["grid"]["size"]
+
+
+def test_a_planner_that_predicts_no_gain_stays_and_says_so(tmp_path, checkpoint, capsys):
+    out = tmp_path / "out"
+    argv = [*SMALL, "--checkpoint", checkpoint, "--min-gain", "1e9", "--out", str(out)]
+    assert load_script().main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "push 0: stay (no push is predicted to lower the plan cost" in printed
+    (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
+    assert ep["stopped"] == {"push": 0, "why": "stay"} and ep["pushes"][0]["stay"]

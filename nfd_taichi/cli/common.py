@@ -115,6 +115,7 @@ PLANNER_OPTIONS = (
     "init",
     "init_proposals",
     "policy_checkpoint",
+    "min_gain",
 )
 
 
@@ -201,6 +202,13 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=d.init_proposals,
         help="with --init: the policy's pushes among the draws",
+    )
+    g.add_argument(
+        "--min-gain",
+        type=optional_float,
+        default=d.min_gain,
+        help="stay (push nothing, the episode ends) when the best push is predicted to lower "
+        "the plan cost by no more than this (none: always push)",
     )
     g.add_argument(
         "--policy-checkpoint",

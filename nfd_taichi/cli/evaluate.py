@@ -99,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--first-trial", type=int, default=d.first_trial,
                    help="start at this trial (split one evaluation over processes)")  # fmt: skip
     r.add_argument("--pushes", type=positive_int, default=d.pushes, help="pushes a trial")
+    r.add_argument("--keep-going", action="store_true",
+                   help="go on pushing after full success (a trial stops there by default)")  # fmt: skip
     e = EnvConfig()
     g = r.add_argument_group("scene (zero-shot changes to the training scene)")
     g.add_argument(
@@ -272,6 +274,7 @@ def _rollout(args, command: str) -> int:
             trials=args.trials,
             first_trial=args.first_trial,
             pushes=args.pushes,
+            keep_going=args.keep_going,
             weights=parse_weights(args.weight),
             planner=planner_options(args),
             scene=sc,

@@ -66,6 +66,8 @@ def build_parser():
         "--episodes", type=positive_int, default=1, help="episodes (seeds seed, seed+1, ...)"
     )
     p.add_argument("--pushes", type=positive_int, default=10, help="pushes per episode")
+    p.add_argument("--keep-going", action="store_true",
+                   help="go on pushing after full success (an episode stops there by default)")  # fmt: skip
     p.add_argument(
         "--seed", type=int, default=0, help="scene and planner seed of the first episode"
     )
@@ -219,15 +221,29 @@ def _main(args, command: str) -> int:
             rec = run_episode(
                 env, model, args.task, plan_cfg, seed, args.pushes, args.obstacles,
                 keep_frames=True, goals=goals, weights=weights,
+                stop_at_success=not args.keep_going,
             )  # fmt: skip
             print(f"episode {e} (seed {seed}, {args.task}, {args.planner}):", flush=True)
             for p in rec["pushes"]:
+                if p.get("stay"):
+                    print(
+                        f"  push {p['push']}: stay (no push is predicted to lower the plan cost "
+                        f"{p['still_cost']:.1f}); planning {p['planning_time']:.2f} s",
+                        flush=True,
+                    )
+                    continue
+                gain = ""
+                if p.get("predicted_gain") is not None:
+                    gain = f"  gain predicted {p['predicted_gain']:.1f} / real {p['realised_gain']:.1f}"
                 print(
                     f"  push {p['push']}: normalized cost {p['normalized_cost']:.4f}  success "
                     f"{p['success']:.3f}  planning {p['planning_time']:.2f} s"
+                    + gain
                     + ("  (blocked)" if p["blocked"] else ""),
                     flush=True,
                 )
+            if rec.get("stopped", {}).get("why") == "success":
+                print(f"  all objects in: stopped after push {rec['stopped']['push']}", flush=True)
             if e == 0:  # once the first episode ran: a refusal in its set-up writes nothing
                 atomic_write_json(out / "config.json", config)
             png, gif = out / f"episode_{e}.png", out / f"episode_{e}.gif"

@@ -95,6 +95,9 @@ class RolloutConfig:
     trials: int = 20
     first_trial: int = 0
     pushes: int = 10
+    # go on pushing after full success (the loop stops there by default, as the Gymnasium
+    # env terminates)
+    keep_going: bool = False
     weights: Weights = field(default_factory=Weights)
     planner: dict = field(default_factory=dict)
     scene: dict = field(default_factory=dict)  # EnvConfig overrides (SCENE_OPTIONS)
@@ -216,9 +219,12 @@ def run_key(
     trial: int,
     weights=None,
     scene: dict | None = None,
+    keep_going: bool = False,
 ) -> str:
     """The identity of one trial in the store: split, setting, planner, budget, push shape,
-    changed weights, changed scene options and trial number. A planner without a search
+    changed weights, changed scene options, a loop that goes on after success (``+go``), a
+    planner that never stays (``+nostay``) or stays at another gain, and trial number. A
+    planner without a search
     (``search_of`` None: the scripted expert) has no budget: its push shape alone
     (``p9+short4+edge0.008``); the crop is the learned model's (a planner through another
     model rolls out whole fields)."""
@@ -236,6 +242,9 @@ def run_key(
     if search and cfg.sampler != "mass":
         budget += f"+{cfg.sampler}"
     budget += policy_tag(planner, cfg)
+    if search and cfg.min_gain != PlannerConfig.min_gain:
+        budget += "+nostay" if cfg.min_gain is None else f"+gain{cfg.min_gain:g}"
+    budget += "+go" if keep_going else ""
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
     return f"{split}/{setting}{where}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
@@ -277,6 +286,8 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
             label += f", policy {tag}"
         else:
             label += f", {cfg.init_proposals} draws from {cfg.init} {tag}"
+    if search is not None and cfg.min_gain != PlannerConfig.min_gain:
+        label += ", never stays" if cfg.min_gain is None else f", stays at gain ≤ {cfg.min_gain:g}"
     if cfg.edge_margin is not None:
         label += f", edge {cfg.edge_margin:g} m"
     if planner in PLANNERS and cfg.crop is not None:
@@ -334,7 +345,14 @@ def pending_trials(config: RolloutConfig, model, done: set[str]) -> list[Trial]:
             for planner in config.planners_for(setting):
                 cfg = config_for_model(model, planner=planner, **config.planner, seed=trial)
                 key = run_key(
-                    config.split, setting, planner, cfg, trial, config.weights, config.scene
+                    config.split,
+                    setting,
+                    planner,
+                    cfg,
+                    trial,
+                    config.weights,
+                    config.scene,
+                    config.keep_going,
                 )
                 if key not in done:
                     out.append(Trial(key, trial, setting, planner, cfg))
@@ -347,7 +365,7 @@ def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -
     seed = seeds.scene_seed(config.split, t.trial)
     rec = run_episode(
         env, model, kind, t.cfg, seed, config.pushes, obstacle, weights=config.weights,
-        min_goal_distance=far_distance(env.grid, far),
+        min_goal_distance=far_distance(env.grid, far), stop_at_success=not config.keep_going,
     )  # fmt: skip
     rec.update(
         key=t.key,
@@ -357,7 +375,8 @@ def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -
         model=planner_model_label(t.planner, model),
         # a planner with a model of its own does not plan with ``model``'s weights
         model_weights=None if own_model_label(t.planner) else weights_tag(model),
-        budget=budget_label(t.planner, t.cfg, config.weights),
+        budget=budget_label(t.planner, t.cfg, config.weights)
+        + (", on after success" if config.keep_going else ""),
         trial=t.trial,
         scene_options=dict(config.scene),
         scene_label=scene_label(config.scene),
