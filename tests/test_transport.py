@@ -246,3 +246,51 @@ def test_a_transport_model_plans_round_an_obstacle_without_balancing():
         )  # fmt: skip
     assert pred[:, :, obstacle].abs().max() == 0
     torch.testing.assert_close(pred[0, -1].sum(), s.sum())
+
+
+def test_spill_overflow_conserves_mass_caps_density_and_spares_blocked_pixels():
+    from nfd_taichi.fields.transport import spill_overflow
+
+    gen = torch.Generator().manual_seed(0)
+    s = torch.rand(2, 12, 12, generator=gen, dtype=torch.float64) * 0.6
+    s[:, 4:6, 4:6] = 2.5  # a pile-up of 4 pixels, 6 pixels of excess
+    wall = torch.zeros(12, 12, dtype=torch.float64)
+    wall[3, :] = 1.0
+    out = spill_overflow(s, wall, 4)
+    torch.testing.assert_close(out.sum((1, 2)), s.sum((1, 2)), rtol=1e-12, atol=1e-12)
+    assert out.max() <= 1 + 1e-12 and out.min() >= 0
+    assert torch.equal(out[:, 3], s[:, 3])  # a blocked row receives nothing
+    # a numpy loop of one round: each pixel's excess to its ring, by the room there
+    one = spill_overflow(s, wall, 1)[0].numpy()
+    f, o = s[0].numpy(), 1 - wall.numpy()
+    want = f.copy()
+    for i in range(12):
+        for j in range(12):
+            e = max(f[i, j] - 1, 0)
+            ring = [(a, b) for a in range(i - 1, i + 2) for b in range(j - 1, j + 2)
+                    if (a, b) != (i, j) and 0 <= a < 12 and 0 <= b < 12]  # fmt: skip
+            room = {q: max(1 - f[q], 0) * o[q] for q in ring}
+            total = sum(room.values())
+            if e > 0 and total > 0:
+                want[i, j] -= e
+                for q, r in room.items():
+                    want[q] += e * r / total
+    np.testing.assert_allclose(one, want, rtol=0, atol=1e-12)
+    s.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a: spill_overflow(a, wall, 2), (s,))
+
+
+def test_a_spilling_transport_model_keeps_mass_and_density_in_range():
+    model = _shaken(NFDModel(Grid(), ModelConfig(head="transport", spill_steps=4)), 6)
+    with h5py.File(HELDOUT, "r") as f:
+        s0 = torch.from_numpy(np.asarray(f["s_t"][:4], dtype=np.float32))
+    poses = torch.tensor([[[0.4, -0.05, 0.3], [0.43, -0.04, 0.5], [0.46, -0.02, 0.7]]] * 4)
+    with torch.no_grad():
+        plain = _shaken(NFDModel(Grid(), ModelConfig(head="transport")), 6).rollout(s0, poses)
+        spilt = model.rollout(s0, poses, crop=32, crop_margin=4)
+    assert plain.max() > 1.2  # the shaken net piles mass up
+    assert (
+        spilt.max() < plain.max() and (spilt > 1.01).float().mean() < (plain > 1.01).float().mean()
+    )
+    torch.testing.assert_close(spilt.sum((2, 3)), s0.sum((1, 2))[:, None].expand(4, 2))
+    assert "spill4" in model.label

@@ -65,6 +65,10 @@ def build_parser():
     p.add_argument("--channels", type=positive_int, nargs="+", default=m.channels,
                    help="U-Net widths from full resolution to the bottleneck (each level halves it)")  # fmt: skip
     p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
+    p.add_argument("--max-shift", type=float, default=m.max_shift,
+                   help="transport head: the largest shift of a pixel's mass a prediction (pixels)")  # fmt: skip
+    p.add_argument("--spill-steps", type=int, default=m.spill_steps,
+                   help="transport head: rounds of spilling density above 1 to neighbours with room")  # fmt: skip
     p.add_argument("--stem", type=positive_int, default=m.stem,
                    help="run the U-Net at 1/STEM resolution (space-to-depth in, depth-to-space out)")  # fmt: skip
     p.add_argument("--skip", choices=SKIPS, default=m.skip,
@@ -237,7 +241,9 @@ def _main(args, command: str) -> int:
         extra={"data": args.data, "command": command},
     )
     if args.model == "nfd":
-        model_config = ModelConfig(tuple(args.channels), args.head, args.stem, args.skip)
+        model_config = ModelConfig(
+            tuple(args.channels), args.head, args.stem, args.skip, args.max_shift, args.spill_steps
+        )
         arch = asdict(model_config)
     elif args.model == "dpi":
         model_config = DPIConfig(hidden=args.hidden, steps=args.rounds, radius=args.radius)

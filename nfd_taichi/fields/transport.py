@@ -8,11 +8,17 @@ neither send nor receive mass; mass offered to them or off the image stays where
 the total mass of every field is conserved to float rounding and nothing turns negative;
 where shifts converge the density may exceed 1 (mass piled up). ``transport_reference`` is
 the same map in plain torch (the tests' reference).
+
+``spill_overflow(s, blocked, steps)`` is the capacity bound: each step, every pixel above 1
+hands its excess to its eight neighbours in proportion to the room they have below 1 (none
+to a blocked pixel or off the image), so mass pushed together spreads sideways as objects
+do, and the total stays exact (what is handed out is what is received).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from ..ti_runtime import ensure_taichi
@@ -111,4 +117,30 @@ def transport_reference(
     return out.view(bsz, h, w)
 
 
-__all__ = ["transport", "transport_reference"]
+_RING = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+
+
+def spill_overflow(
+    s: torch.Tensor, blocked: torch.Tensor | None = None, steps: int = 4
+) -> torch.Tensor:
+    """``s [B, H, W]`` after ``steps`` rounds of handing each pixel's mass above 1 to its
+    eight neighbours, in proportion to their room below 1 (blocked pixels, ``[H, W]`` /
+    ``[1 or B, H, W]``, have none). Mass-conserving and differentiable; a pixel whose
+    neighbours are all full keeps its excess."""
+    if s.dim() != 3:
+        raise ValueError(f"s must be [B, H, W], got shape {tuple(s.shape)}")
+    if int(steps) != steps or steps < 0:
+        raise ValueError(f"steps must be a non-negative integer, got {steps}")
+    ring = _RING.to(s.dtype).to(s.device)[None, None]
+    open_ = 1.0 if blocked is None else 1.0 - blocked.to(s.dtype).reshape(-1, *s.shape[1:])
+    for _ in range(int(steps)):
+        excess = torch.relu(s - 1.0)
+        room = torch.relu(1.0 - s) * open_
+        around = F.conv2d(room[:, None], ring, padding=1)[:, 0]  # room of each pixel's ring
+        given = torch.where(around > 0, excess, torch.zeros_like(excess))
+        share = given / torch.where(around > 0, around, torch.ones_like(around))
+        s = s - given + room * F.conv2d(share[:, None], ring, padding=1)[:, 0]
+    return s
+
+
+__all__ = ["spill_overflow", "transport", "transport_reference"]

@@ -12,7 +12,9 @@ the step), output ``s_{t+1}``. Two output heads are available (``head``):
   (bilinear splatting, a Taichi kernel). The total mass of every prediction equals the
   input's to float rounding, mass never appears where none was within ``max_shift``, and
   pixels marked ``blocked`` (an obstacle, a rollout window's unwritten margin) neither send
-  nor receive mass; where mass converges the density may exceed 1.
+  nor receive mass; where mass converges the density may exceed 1, unless ``spill_steps``
+  rounds of ``fields.transport.spill_overflow`` hand the excess to neighbours with room
+  (the capacity bound, mass-conserving too).
 
 With ``L`` widths the net has ``L - 1`` 2× max-pool levels. A ``stem`` of ``k`` runs the
 whole U-Net at ``1/k`` resolution (space-to-depth in, depth-to-space out: the ``k × k`` block
@@ -37,7 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..fields.rasterize import default_softness, render_pusher
-from ..fields.transport import transport
+from ..fields.transport import spill_overflow, transport
 from ..grid import Grid
 from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint, save_atomic, span_label
 
@@ -57,6 +59,7 @@ class ModelConfig:
     stem: int = 2
     skip: str = "add"
     max_shift: float = 8.0  # the transport head's largest shift a prediction (pixels)
+    spill_steps: int = 0  # the transport head's rounds of spilling density above 1
 
     def __post_init__(self) -> None:
         if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
@@ -67,11 +70,14 @@ class ModelConfig:
             raise ValueError(f"stem must be a positive integer, got {self.stem}")
         if self.skip not in SKIPS:
             raise ValueError(f"skip must be one of {SKIPS}, got {self.skip!r}")
+        if int(self.spill_steps) != self.spill_steps or self.spill_steps < 0:
+            raise ValueError(f"spill_steps must be a non-negative integer, got {self.spill_steps}")
         if not (0 < self.max_shift < 1e3):
             raise ValueError(f"max_shift must be a positive number of pixels, got {self.max_shift}")
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
         object.__setattr__(self, "stem", int(self.stem))
         object.__setattr__(self, "max_shift", float(self.max_shift))
+        object.__setattr__(self, "spill_steps", int(self.spill_steps))
 
     def to_dict(self) -> dict:
         return {
@@ -80,6 +86,7 @@ class ModelConfig:
             "stem": self.stem,
             "skip": self.skip,
             "max_shift": self.max_shift,
+            "spill_steps": self.spill_steps,
         }
 
     @classmethod
@@ -91,6 +98,7 @@ class ModelConfig:
             d.get("stem", 1),
             d.get("skip", "concat"),
             d.get("max_shift", 8.0),
+            d.get("spill_steps", 0),
         )
 
 
@@ -274,7 +282,10 @@ class NFDModel(nn.Module):
         shift = shift.permute(0, 3, 4, 1, 5, 2).reshape(b, 2, hp, wp)
         wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
         wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
-        return transport(s, shift, wall)[:, :h, :w]
+        out = transport(s, shift, wall)
+        if self.config.spill_steps:
+            out = spill_overflow(out, wall, self.config.spill_steps)
+        return out[:, :h, :w]
 
     @property
     def label(self) -> str:
@@ -287,6 +298,7 @@ class NFDModel(nn.Module):
         if c.skip != "concat":
             text += f" {c.skip}"
         text += "" if c.head == "gated" else f" {c.head}"
+        text += f" spill{c.spill_steps}" if c.head == "transport" and c.spill_steps else ""
         return text + span_label(self)
 
     @property
