@@ -294,3 +294,17 @@ def test_a_spilling_transport_model_keeps_mass_and_density_in_range():
     )
     torch.testing.assert_close(spilt.sum((2, 3)), s0.sum((1, 2))[:, None].expand(4, 2))
     assert "spill4" in model.label
+
+
+def test_a_stay_gated_transport_model_starts_at_identity_and_keeps_mass():
+    config = ModelConfig(head="transport", stay_gate=True)
+    model = NFDModel(Grid(), config)
+    assert model.out.out_channels == 3 * 4 and "stay-gate" in model.label
+    s = torch.rand(2, 64, 64)
+    poses = torch.tensor([[[0.4, 0.0, 0.0], [0.43, 0.0, 0.3], [0.46, 0.01, 0.5]]] * 2)
+    with torch.no_grad():
+        torch.testing.assert_close(model.rollout(s, poses)[:, -1], s, rtol=0, atol=1e-6)
+        shaken = _shaken(model, 7).rollout(s, poses, crop=32, crop_margin=4)
+    torch.testing.assert_close(shaken.sum((2, 3)), s.sum((1, 2))[:, None].expand(2, 2))
+    assert shaken.min() >= 0 and (shaken[:, -1] - s).abs().sum() > 1.0
+    assert ModelConfig.from_dict(config.to_dict()) == config

@@ -67,6 +67,8 @@ def build_parser():
     p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
     p.add_argument("--max-shift", type=float, default=m.max_shift,
                    help="transport head: the largest shift of a pixel's mass a prediction (pixels)")  # fmt: skip
+    p.add_argument("--stay-gate", action="store_true",
+                   help="transport head: move a predicted share of each pixel's mass, the rest stays")  # fmt: skip
     p.add_argument("--spill-steps", type=int, default=m.spill_steps,
                    help="transport head: rounds of spilling density above 1 to neighbours with room")  # fmt: skip
     p.add_argument("--stem", type=positive_int, default=m.stem,
@@ -242,7 +244,13 @@ def _main(args, command: str) -> int:
     )
     if args.model == "nfd":
         model_config = ModelConfig(
-            tuple(args.channels), args.head, args.stem, args.skip, args.max_shift, args.spill_steps
+            tuple(args.channels),
+            args.head,
+            args.stem,
+            args.skip,
+            args.max_shift,
+            args.spill_steps,
+            args.stay_gate,
         )
         arch = asdict(model_config)
     elif args.model == "dpi":

@@ -60,6 +60,9 @@ class ModelConfig:
     skip: str = "add"
     max_shift: float = 8.0  # the transport head's largest shift a prediction (pixels)
     spill_steps: int = 0  # the transport head's rounds of spilling density above 1
+    # the transport head moves the share g = σ(z_g) of each pixel's mass and leaves the rest
+    # exactly in place (a pixel half under the blade splits; a still one does not blur)
+    stay_gate: bool = False
 
     def __post_init__(self) -> None:
         if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
@@ -78,6 +81,7 @@ class ModelConfig:
         object.__setattr__(self, "stem", int(self.stem))
         object.__setattr__(self, "max_shift", float(self.max_shift))
         object.__setattr__(self, "spill_steps", int(self.spill_steps))
+        object.__setattr__(self, "stay_gate", bool(self.stay_gate))
 
     def to_dict(self) -> dict:
         return {
@@ -87,6 +91,7 @@ class ModelConfig:
             "skip": self.skip,
             "max_shift": self.max_shift,
             "spill_steps": self.spill_steps,
+            "stay_gate": self.stay_gate,
         }
 
     @classmethod
@@ -99,6 +104,7 @@ class ModelConfig:
             d.get("skip", "concat"),
             d.get("max_shift", 8.0),
             d.get("spill_steps", 0),
+            d.get("stay_gate", False),
         )
 
 
@@ -206,12 +212,13 @@ class NFDModel(nn.Module):
             else:
                 setattr(self, f"up{k}", nn.Conv2d(c[k + 1], c[k], 1))
                 setattr(self, f"dec{k}", _conv(c[k], c[k]))
-        self.out = nn.Conv2d(c[0], (1 if self.config.head == "absolute" else 2) * k2, 1)
+        heads = {"absolute": 1, "gated": 2, "transport": 3 if self.config.stay_gate else 2}
+        self.out = nn.Conv2d(c[0], heads[self.config.head] * k2, 1)
         with torch.no_grad():  # start near the identity: most pixels do not change
             if self.config.head == "gated":
                 self.out.bias[0::2] = -4.0  # every sub-pixel's gate
             elif self.config.head == "transport":
-                self.out.weight.zero_()  # no shift anywhere
+                self.out.weight.zero_()  # no shift anywhere (half of the mass gated to move)
                 self.out.bias.zero_()
         # channels-last convolutions run ~2x faster on CPU at these widths (measured, 1 thread)
         self.to(memory_format=torch.channels_last)
@@ -273,16 +280,22 @@ class NFDModel(nn.Module):
     def _transport(
         self, s: torch.Tensor, z: torch.Tensor, blocked: torch.Tensor | None, h: int, w: int
     ) -> torch.Tensor:
-        """Move the (padded) field ``s`` by the shifts ``z`` encodes: channel ``(i·k + j)·2 +
-        a`` holds sub-pixel ``(i, j)``'s shift along axis ``a``. The padding is blocked, so
-        no mass leaves the ``h × w`` field."""
+        """Move the (padded) field ``s`` by the shifts ``z`` encodes: channel ``(i·k + j)·n +
+        a`` holds sub-pixel ``(i, j)``'s shift along axis ``a`` (``n`` = 2), then its gate
+        (``n`` = 3, ``stay_gate``). The padding is blocked, so no mass leaves the ``h × w``
+        field."""
         b, hp, wp = s.shape
-        k = self.config.stem
-        shift = (self.config.max_shift * torch.tanh(z)).reshape(b, k, k, 2, hp // k, wp // k)
-        shift = shift.permute(0, 3, 4, 1, 5, 2).reshape(b, 2, hp, wp)
+        k, n = self.config.stem, z.shape[1] // self.config.stem**2
+        z = z.reshape(b, k, k, n, hp // k, wp // k).permute(0, 3, 4, 1, 5, 2)
+        z = z.reshape(b, n, hp, wp)
+        shift = self.config.max_shift * torch.tanh(z[:, :2])
         wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
         wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
-        out = transport(s, shift, wall)
+        if self.config.stay_gate:
+            moving = torch.sigmoid(z[:, 2]) * s
+            out = (s - moving) + transport(moving, shift, wall)
+        else:
+            out = transport(s, shift, wall)
         if self.config.spill_steps:
             out = spill_overflow(out, wall, self.config.spill_steps)
         return out[:, :h, :w]
@@ -299,6 +312,7 @@ class NFDModel(nn.Module):
             text += f" {c.skip}"
         text += "" if c.head == "gated" else f" {c.head}"
         text += f" spill{c.spill_steps}" if c.head == "transport" and c.spill_steps else ""
+        text += " stay-gate" if c.head == "transport" and c.stay_gate else ""
         return text + span_label(self)
 
     @property
