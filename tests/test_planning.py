@@ -77,14 +77,26 @@ def test_plan_cost_gradcheck_float64(kind):
     assert torch.autograd.gradcheck(lambda a, b: task.plan_cost(a, b, s0), (s, r), fast_mode=True)
 
 
-def test_conserve_mass_scales_created_mass_away_and_charges_lost_mass():
+def test_conserve_mass_gives_created_mass_no_credit_and_charges_lost_mass():
     task = Task("gather", GRID, [GOAL])
-    s0 = blob()
+    assert task.created_mass_price() == pytest.approx(task.weights.alpha2)  # inside the goal
     moved = blob((0.52, 0.02))[None, None]
-    with_s0 = task.plan_cost(torch.cat([moved, 1.5 * moved]), None, s0)
-    torch.testing.assert_close(with_s0[0], with_s0[1])  # created mass is scaled away
+    s0 = moved[0, 0].roll((-11, -13), (0, 1))  # its mass, elsewhere
+    torch.testing.assert_close(s0.sum(), moved.sum())
     raw = task.plan_cost(torch.cat([moved, 1.5 * moved]), None)
     torch.testing.assert_close(raw[1], 1.5 * raw[0])
+    with_s0 = task.plan_cost(torch.cat([moved, 1.5 * moved]), None, s0)
+    extra = float(0.5 * moved.sum())
+    torch.testing.assert_close(with_s0[0], raw[0])
+    torch.testing.assert_close(float(with_s0[1]), float(raw[1]) + 2.0 * extra, rtol=1e-6, atol=1e-4)
+    # mass created anywhere, even inside the goal, never lowers the cost
+    inside = torch.zeros_like(s0)
+    inside[task.plan_goal_masks[0]] = 0.3
+    for created in (inside, 0.4 * blob((0.36, -0.15), 0.02), 0.2 * torch.ones_like(s0)):
+        assert (
+            float(task.plan_cost((s0 + created)[None, None], None, s0))
+            >= float(task.plan_cost(s0[None, None], None, s0)) - 1e-9
+        )
     # lost mass is charged at the EDF of the farthest mass: losing the far blob is no gain
     far, near = blob((0.36, -0.15), 0.02), blob((0.52, 0.02), 0.02)
     start = far + near

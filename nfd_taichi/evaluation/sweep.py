@@ -92,8 +92,6 @@ def _one_push(model, env, scene, seed, cfg, key, trial, planner) -> dict:
         predicted = model.rollout(s0, plan.waypoints[None])[0, -1]
         if cfg.drift_correction:  # scored as the planner scores it
             predicted = predicted - model.drift(s0, cfg.num_points - 1)[0, -1]
-        if task.weights.conserve_mass:
-            predicted = task.mass_balanced(predicted[None], s0)[0][0]
     obs, _, _, _, info = env.step(plan.waypoints.numpy())
     return {
         "key": key,

@@ -38,10 +38,11 @@ class Weights:
     # centres, and mass in the zone's outer band may belong to an object whose centre is
     # outside, so the planner aims mass at least one object size (1 cm cubes) inside.
     goal_inset: float = 0.01
-    # Score s_T against the start's mass: mass the model creates is scaled away, and mass it
-    # loses is charged at ``lost_mass_price`` — otherwise the learned model's mass errors
-    # outweigh where mass goes, and mass that vanishes at the workspace edge (the model never
-    # saw objects leave) would look like progress.
+    # Score s_T against the start's mass: mass the model creates is charged at
+    # ``created_mass_price`` and mass it loses at ``lost_mass_price``, so that neither can
+    # look like progress (a model that does not conserve mass otherwise buys pushes that
+    # invent mass in the goal, and mass that vanishes at the workspace edge, where the model
+    # never saw objects leave, lowers the cost).
     conserve_mass: bool = True
     # With obstacles, measure the planning distance to the goal around them (geodesic) rather
     # than straight through: mass held behind an obstacle then costs what it takes to get it
@@ -141,6 +142,7 @@ class Task:
             reach = self.weights.value_reach / self.grid.resolution
             pushes = torch.ceil(self._task_distance / reach - 1e-9) - self.weights.value_free
             self._value_map = reach * pushes.clamp(min=0)
+        self._created_price = self._largest_decrease()
 
     @classmethod
     def from_info(cls, kind: str, info: dict, grid: Grid, weights: Weights | None = None) -> Task:
@@ -203,8 +205,9 @@ class Task:
         """Eq. 2 of predicted fields ``[B, T, H, W]`` and pusher fields ``[B, T+1, H, W]`` → ``[B]``.
 
         With ``s0`` (the observed start field) and ``weights.conserve_mass``, the task term
-        scores ``s_T`` scaled down to ``Σs0`` where the model created mass, and adds
-        ``lost_mass_price(s0) · (Σs0 − Σs_T)`` where it lost mass."""
+        adds ``created_mass_price(s0) · (Σs_T − Σs0)`` where the model created mass and
+        ``lost_mass_price(s0) · (Σs0 − Σs_T)`` where it lost mass (a mass-conserving model's
+        planner passes no ``s0``: nothing to charge)."""
         state = pusher = None
         if self.obstacle_mask is not None:
             o = self.obstacle_mask.to(fields.dtype)
@@ -227,9 +230,10 @@ class Task:
         ``lost_price``: ``lost_mass_price(s0)`` if the caller has it (it depends on s0 only)."""
         lost_cost = 0.0
         if s0 is not None and self.weights.conserve_mass:
-            s_T, lost = self.mass_balanced(s_T, s0)
+            change = s_T.sum((-2, -1)) - s0.sum().to(s_T.dtype)
             price = self.lost_mass_price(s0) if lost_price is None else lost_price
-            lost_cost = price * lost
+            lost_cost = price * (-change).clamp(min=0)
+            lost_cost = lost_cost + self.created_mass_price() * change.clamp(min=0)
         cost = self.terminal_cost(s_T) + lost_cost
         if state_overlap is not None:
             cost = cost + self.weights.alpha3 * state_overlap
@@ -246,13 +250,19 @@ class Task:
             frames = s[None, None].expand(1, int(steps), *s.shape)
             return float(self.plan_cost(frames, None)[0])
 
-    @staticmethod
-    def mass_balanced(s_T: torch.Tensor, s0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Predicted fields ``[B, H, W]`` scaled down to the mass of ``s0`` where the model
-        created mass, and the mass ``[B]`` it lost (0 where it created mass)."""
-        m0 = s0.sum().to(s_T.dtype)
-        mass = s_T.sum((-2, -1))
-        return s_T * (m0 / torch.maximum(mass, m0))[:, None, None], (m0 - mass).clamp(min=0)
+    def created_mass_price(self) -> float:
+        """The largest decrease of ℓ_task one unit of mass can bring anywhere on the grid
+        (≥ 0; α2 for gather: a unit inside the goal): charged per unit of mass a prediction
+        creates, so that no created mass lowers the cost wherever the model puts it."""
+        return self._created_price
+
+    def _largest_decrease(self) -> float:
+        """``created_mass_price``, computed once: the task term is linear in ``s`` for gather
+        and split; spread's is taken at an empty field, where adding mass helps most."""
+        with torch.enable_grad():
+            s = torch.zeros(self.grid.shape, dtype=torch.float64, requires_grad=True)
+            (grad,) = torch.autograd.grad(self.terminal_cost(s[None]).sum(), s)
+        return max(-float(grad.min()), 0.0)
 
     def lost_mass_price(self, s0: torch.Tensor) -> float:
         """The largest marginal task cost ∂ℓ_task/∂s over the pixels holding mass in ``s0``
