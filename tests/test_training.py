@@ -313,6 +313,13 @@ def test_evaluating_a_checkpoint_on_data_of_another_grid_or_pusher_raises(tiny_d
         evaluate_checkpoint(NFDModel(Grid(size=0.4, n=32), small), ds)
     res = evaluate_checkpoint(NFDModel(ds.grid, small).eval(), ds, val_fraction=0.25)
     assert res["seq_mse"] > 0 and res["held_out"]["pushes"] > 0
+    # the push-end mass over the start's: a transport model keeps it, the simulator nearly
+    conserving = NFDModel(ds.grid, ModelConfig(channels=(2, 2, 2), head="transport"))
+    with torch.no_grad():
+        torch.nn.init.normal_(conserving.out.weight, std=1.0)
+    kept = evaluate_checkpoint(conserving.eval(), ds, val_fraction=0.25)["mass_ratio"]
+    assert abs(kept["min"] - 1) < 1e-5 and abs(kept["max"] - 1) < 1e-5
+    assert 0.9 < res["identity"]["true_mass_ratio"]["mean"] < 1.1
 
 
 def test_dvf_baselines_shapes_and_bad_input():

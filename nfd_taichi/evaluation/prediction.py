@@ -101,8 +101,10 @@ def sequential_mse(
 ) -> dict[str, float]:
     """Roll out every push among ``rows`` from its first field; MSE over all predicted fields.
 
-    Returns ``{"seq_mse", "seq_mse_se", "final_mse", "pushes", "fields"}`` (``seq_mse_se``:
-    the standard error over pushes; ``final_mse``: last field of each push only); for a
+    Returns ``{"seq_mse", "seq_mse_se", "final_mse", "pushes", "fields", "mass_ratio",
+    "true_mass_ratio"}`` (``seq_mse_se``: the standard error over pushes; ``final_mse``: last
+    field of each push only; the mass ratios: the predicted and the simulated push-end field's
+    mass over the start's, ``{"mean", "min", "max"}`` over pushes); for a
     particle model (``particle_model``) also ``seq_mse_render_floor``, the same fields scored
     against the recorded objects rendered as the model renders its own (what a perfect
     particle prediction scores). With
@@ -137,6 +139,7 @@ def sequential_mse(
     particles = particle_model(model)
     s_t, s_t1, x_t, x_t1 = dataset.s_t, dataset.s_t1, dataset.x_t, dataset.x_t1
     total, count, final, n_push, per_push = 0.0, 0, 0.0, 0, []
+    ratio, true_ratio = [], []
     has_drift = hasattr(model, "drift") and crop is None and not particles
     options = {} if crop is None else {"crop": crop[0], "crop_margin": crop[1]}
     corrected, drift_l1, change_l1, floor = 0.0, 0.0, 0.0, 0.0
@@ -152,6 +155,9 @@ def sequential_mse(
             target = torch.from_numpy(s_t1[idx].astype(np.float32))
             err = (pred - target) ** 2
             per_push += err.mean((1, 2, 3)).tolist()
+            m0 = s0.sum((1, 2)).clamp(min=1e-9)
+            ratio += (pred[:, -1].sum((1, 2)) / m0).tolist()
+            true_ratio += (target[:, -1].sum((1, 2)) / m0).tolist()
             total += float(err.sum())
             count += err.numel()
             final += float(err[:, -1].mean((-1, -2)).sum())
@@ -171,6 +177,8 @@ def sequential_mse(
         "final_mse": final / n_push,
         "pushes": n_push,
         "fields": count // (s0.shape[-1] * s0.shape[-2]),
+        "mass_ratio": _spread(ratio),
+        "true_mass_ratio": _spread(true_ratio),
     }
     if particles:
         out["seq_mse_render_floor"] = floor / count
@@ -181,6 +189,11 @@ def sequential_mse(
             change_l1=change_l1 / n_push,
         )
     return out
+
+
+def _spread(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values, dtype=np.float64)
+    return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())}
 
 
 def whole_push_model(model) -> bool:
@@ -242,19 +255,26 @@ def evaluate_model(
 
 def identity_baseline(dataset, val_rows: np.ndarray, val, every: int = 1) -> dict[str, float]:
     """The "nothing moves" predictor (s_{t+1} = s_t), the floor any model must beat; its
-    sequential MSE on the fields ``sequential_mse(..., every=every)`` compares."""
+    sequential MSE on the fields ``sequential_mse(..., every=every)`` compares, and the
+    simulated push-end field's mass over the start's (``true_mass_ratio``)."""
     single = float(((val.s_t - val.s_t1) ** 2).mean())
-    total, count, end = 0.0, 0, []
+    total, count, end, ratio = 0.0, 0, [], []
     for p in dataset.pushes(val_rows):
         s0 = dataset.s_t[p[0]]
         end.append(float(((dataset.s_t1[p[-1]] - s0) ** 2).mean()))
+        ratio.append(float(dataset.s_t1[p[-1]].sum()) / max(float(s0.sum()), 1e-9))
         ends = p[: len(p) // every * every][every - 1 :: every]
         if len(ends) == 0:
             continue
         err = (dataset.s_t1[ends] - s0[None]) ** 2
         total += float(err.sum())
         count += err.size
-    return {"single_mse": single, "seq_mse": total / count, "end_mse": float(np.mean(end))}
+    return {
+        "single_mse": single,
+        "seq_mse": total / count,
+        "end_mse": float(np.mean(end)),
+        "true_mass_ratio": _spread(ratio),
+    }
 
 
 def held_out_rows(dataset, model, val_fraction: float, seed: int) -> np.ndarray:

@@ -223,7 +223,8 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
     floor = any("seq_mse_render_floor" in r for r in results.values())
     headers = ["checkpoint", "model", "params", "MFLOP / prediction (whole field)", "stride",
                "single MSE", "seq MSE ± s.e."] + [f"seq MSE, crop {c}:{m}" for c, m in crops] + [
-               "push-end MSE ± s.e."] + ["seq MSE, recorded objects rendered"] * floor  # fmt: skip
+               "push-end MSE ± s.e.", "push-end mass / start: mean (min–max)"] + [
+               "seq MSE, recorded objects rendered"] * floor  # fmt: skip
 
     def seq(r: dict | None) -> str:
         return f"{r['seq_mse']:.2e} ± {r['seq_mse_se']:.1e}" if r and "seq_mse" in r else "–"
@@ -231,18 +232,22 @@ def checkpoint_table(results: dict, crops: list[tuple[int, int]]) -> str:
     def end(r: dict) -> str:
         return f"{r['end_mse']:.2e} ± {r['end_mse_se']:.1e}" if "end_mse" in r else "–"
 
+    def mass(m: dict | None) -> str:
+        return f"{m['mean']:.3f} ({m['min']:.3f}–{m['max']:.3f})" if m else "–"
+
     body = []
     for path, r in results.items():
         body.append([f"`{path}`", r.get("label", "–"), r.get("params", "–"),
                      f"{r['flops_per_prediction'] / 1e6:.1f}" if "flops_per_prediction" in r else "–",
                      r.get("stride", 1), f"{r['single_mse']:.2e}", seq(r)]
-                    + [seq(r.get(f"crop{c}m{m}")) for c, m in crops] + [end(r)]
+                    + [seq(r.get(f"crop{c}m{m}")) for c, m in crops] + [end(r), mass(r.get("mass_ratio"))]
                     + [f"{r['seq_mse_render_floor']:.2e}" if "seq_mse_render_floor" in r
                        else "–"] * floor)  # fmt: skip
     ident = next(iter(results.values()))["identity"]
     body.append(["nothing moves (s_t+1 = s_t)", "–", 0, "0", "–", f"{ident['single_mse']:.2e}",
                  f"{ident['seq_mse']:.2e}"] + ["–"] * len(crops)
                 + [f"{ident['end_mse']:.2e}" if "end_mse" in ident else "–"]
+                + [f"simulator: {mass(ident.get('true_mass_ratio'))}"]
                 + ["–"] * floor)  # fmt: skip
     return markdown_table(headers, body)
 
