@@ -12,28 +12,30 @@ ends on some pixel: the total is conserved to float rounding, and no pixel goes 
 
 The forward runs one thread per field and serial over its pixels, so the sums are in a
 fixed order (the same bytes on any thread count); the backward gathers per source pixel.
-Arithmetic is in f64 whatever the storage dtype ``fp``.
+Arithmetic is in the storage dtype ``fp`` (f32 planning, f64 for the gradient checks):
+positions are pixel indices plus shifts, exact enough in f32 on any field this size.
 """
 
 import taichi as ti
 
 
 @ti.func
-def _corner(i0, j0, a, c, fi, fj):
+def _corner(i0, j0, a: ti.template(), c: ti.template(), fi, fj, fp: ti.template()):
     """Corner ``(a, c)`` of the bilinear stencil: its pixel, weight and weight derivatives."""
-    wi = fi if a == 1 else 1.0 - fi
-    wj = fj if c == 1 else 1.0 - fj
-    dwi = 1.0 if a == 1 else -1.0
-    dwj = 1.0 if c == 1 else -1.0
+    one = ti.cast(1.0, fp)
+    wi = fi if ti.static(a == 1) else one - fi
+    wj = fj if ti.static(c == 1) else one - fj
+    dwi = one if ti.static(a == 1) else -one
+    dwj = one if ti.static(c == 1) else -one
     return i0 + a, j0 + c, wi * wj, dwi * wj, wi * dwj
 
 
 @ti.func
-def _open(blocked: ti.template(), bb, ti_, tj_, H, W):
+def _open(blocked: ti.template(), bb, ti_, tj_, H, W, fp: ti.template()):
     """The fraction of offered mass the pixel ``(ti_, tj_)`` takes: 0 off the image."""
-    o = 0.0
+    o = ti.cast(0.0, fp)
     if 0 <= ti_ < H and 0 <= tj_ < W:
-        o = 1.0 - ti.cast(blocked[bb, ti_, tj_], ti.f64)
+        o = ti.cast(1.0, fp) - blocked[bb, ti_, tj_]
     return o
 
 
@@ -53,23 +55,23 @@ def transport_forward(
         bb = b if blocked.shape[0] > 1 else 0
         for i in range(H):
             for j in range(W):
-                m = ti.cast(s[b, i, j], ti.f64)
+                m = s[b, i, j]
                 if m != 0.0:
-                    stay = m * ti.cast(blocked[bb, i, j], ti.f64)
+                    stay = m * blocked[bb, i, j]
                     move = m - stay
-                    pi = i + ti.cast(shift[b, 0, i, j], ti.f64)
-                    pj = j + ti.cast(shift[b, 1, i, j], ti.f64)
+                    pi = ti.cast(i, fp) + shift[b, 0, i, j]
+                    pj = ti.cast(j, fp) + shift[b, 1, i, j]
                     fi0 = ti.floor(pi)
                     fj0 = ti.floor(pj)
                     i0 = ti.cast(fi0, ti.i32)
                     j0 = ti.cast(fj0, ti.i32)
                     for a, c in ti.static(ti.ndrange(2, 2)):
-                        ti_, tj_, w, _, _ = _corner(i0, j0, a, c, pi - fi0, pj - fj0)
-                        o = _open(blocked, bb, ti_, tj_, H, W)
+                        ti_, tj_, w, _, _ = _corner(i0, j0, a, c, pi - fi0, pj - fj0, fp)
+                        o = _open(blocked, bb, ti_, tj_, H, W, fp)
                         if o > 0.0:
-                            out[b, ti_, tj_] += ti.cast(move * w * o, fp)
-                        stay += move * w * (1.0 - o)
-                    out[b, i, j] += ti.cast(stay, fp)
+                            out[b, ti_, tj_] += move * w * o
+                        stay += move * w * (ti.cast(1.0, fp) - o)
+                    out[b, i, j] += stay
 
 
 @ti.kernel
@@ -88,27 +90,28 @@ def transport_backward(
     W = s.shape[2]
     for b, i, j in ti.ndrange(s.shape[0], H, W):
         bb = b if blocked.shape[0] > 1 else 0
-        m = ti.cast(s[b, i, j], ti.f64)
-        k = ti.cast(blocked[bb, i, j], ti.f64)
-        g_src = ti.cast(grad_out[b, i, j], ti.f64)
-        pi = i + ti.cast(shift[b, 0, i, j], ti.f64)
-        pj = j + ti.cast(shift[b, 1, i, j], ti.f64)
+        m = s[b, i, j]
+        k = blocked[bb, i, j]
+        g_src = grad_out[b, i, j]
+        pi = ti.cast(i, fp) + shift[b, 0, i, j]
+        pj = ti.cast(j, fp) + shift[b, 1, i, j]
         fi0 = ti.floor(pi)
         fj0 = ti.floor(pj)
         i0 = ti.cast(fi0, ti.i32)
         j0 = ti.cast(fj0, ti.i32)
-        moved = 0.0  # d out / d (moved mass), projected on grad_out
-        gi = 0.0
-        gj = 0.0
+        moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
+        gi = ti.cast(0.0, fp)
+        gj = ti.cast(0.0, fp)
         for a, c in ti.static(ti.ndrange(2, 2)):
-            ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, pi - fi0, pj - fj0)
-            o = _open(blocked, bb, ti_, tj_, H, W)
+            ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, pi - fi0, pj - fj0, fp)
+            o = _open(blocked, bb, ti_, tj_, H, W, fp)
             g_t = g_src
             if o > 0.0:
-                g_t = o * ti.cast(grad_out[b, ti_, tj_], ti.f64) + (1.0 - o) * g_src
+                g_t = o * grad_out[b, ti_, tj_] + (ti.cast(1.0, fp) - o) * g_src
             moved += w * g_t
             gi += dwi * g_t
             gj += dwj * g_t
-        grad_s[b, i, j] = ti.cast(k * g_src + (1.0 - k) * moved, fp)
-        grad_shift[b, 0, i, j] = ti.cast(m * (1.0 - k) * gi, fp)
-        grad_shift[b, 1, i, j] = ti.cast(m * (1.0 - k) * gj, fp)
+        free = ti.cast(1.0, fp) - k
+        grad_s[b, i, j] = k * g_src + free * moved
+        grad_shift[b, 0, i, j] = m * free * gi
+        grad_shift[b, 1, i, j] = m * free * gj
