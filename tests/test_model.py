@@ -360,6 +360,8 @@ def test_every_shipped_checkpoint_loads_and_says_what_a_prediction_spans():
     labels = {p.name: load_model(p).label for p in shipped if p not in policies}
     assert labels["nfd_default.pt"].endswith("stride2")
     assert labels["nfd_8_16_single.pt"].endswith(" single")
+    conserving = load_model(CHECKPOINT_DIR / "nfd_transport.pt")
+    assert conserving.conserves_mass and labels["nfd_transport.pt"].endswith("stay-gate stride2")
     single = load_model(CHECKPOINT_DIR / "nfd_8_16_single.pt")
     cfg = config_for_model(single)
     assert (cfg.num_points, cfg.short_points, cfg.crop) == (2, 0, None)
