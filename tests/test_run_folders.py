@@ -1,6 +1,7 @@
 """Run folders with one writer: two evaluations started on one folder record each trial once
-(the second is refused, naming the first), a store holding a trial twice is refused, and a
-record torn by a kill is cut off and its trial run again."""
+(the second is refused, naming the first), a store holding a trial twice is refused, a
+record torn by a kill is cut off and its trial run again, and a checkpoint replaced under a
+run is neither read into it nor resumed into its folder."""
 
 from __future__ import annotations
 
@@ -162,3 +163,62 @@ def test_only_a_torn_last_line_is_cut(tmp_path):
     path.write_text(f"{long}\n{long}")
     assert cut_torn_tail(path) == len(long) and path.read_text() == f"{long}\n"
     assert cut_torn_tail(tmp_path / "missing.jsonl") == 0
+
+
+def test_a_checkpoint_replaced_under_a_run_is_not_mixed_into_it(tmp_path, monkeypatch, capsys):
+    """The model is read once, before the first trial: a checkpoint file replaced while the
+    run goes on changes none of its trials; resuming the folder with the replaced file (other
+    weights, the same trial keys) is refused, as it would skip the trials already there."""
+    import torch
+
+    from nfd_taichi.cli import evaluate
+    from nfd_taichi.models import load_model
+    from nfd_taichi.models.checkpoint import weights_tag
+
+    first, other = tmp_path / "first.pt", tmp_path / "other.pt"
+    model = load_model()
+    model.save(first)
+    with torch.no_grad():
+        next(model.parameters()).mul_(1.01)  # another training of the same architecture
+    model.save(other)
+    tags = weights_tag(load_model(first)), weights_tag(load_model(other))
+    assert tags[0] != tags[1]
+    checkpoint = tmp_path / "model.pt"
+    shutil.copyfile(first, checkpoint)
+    trial_line = evaluate.trial_line
+
+    def replace_after_first_trial(record: dict) -> str:
+        os.replace(shutil.copyfile(other, tmp_path / "next.pt"), checkpoint)
+        return trial_line(record)
+
+    monkeypatch.setattr(evaluate, "trial_line", replace_after_first_trial)
+    out = tmp_path / "run"
+
+    def argv(trials: int, folder: Path = out) -> list[str]:
+        return [
+            *ARGV,
+            "--trials",
+            str(trials),
+            "--checkpoint",
+            str(checkpoint),
+            "--out",
+            str(folder),
+        ]
+
+    assert evaluate.main(argv(3)) == 0
+    records = read_records(out / "trials.jsonl")
+    assert [r["trial"] for r in records] == [0, 1, 2]
+    assert {r["model_weights"] for r in records} == {tags[0]}  # every trial the first weights
+    # resumed with the replaced file: refused in one line naming both weights, nothing written
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert evaluate.main(argv(4)) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"planned with weights {tags[0]}, not this model's {tags[1]}" in line, line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # the other weights run in a folder of their own; the first weights resume this one
+    assert evaluate.main(argv(1, tmp_path / "other")) == 0
+    assert read_records(tmp_path / "other" / "trials.jsonl")[0]["model_weights"] == tags[1]
+    shutil.copyfile(first, checkpoint)
+    assert evaluate.main(argv(4)) == 0
+    assert [r["trial"] for r in read_records(out / "trials.jsonl")] == [0, 1, 2, 3]

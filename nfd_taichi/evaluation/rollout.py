@@ -385,6 +385,23 @@ def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -
     return rec
 
 
+def check_same_weights(records: list[dict], trials: list[Trial], model, store: Path) -> None:
+    """``ValueError`` if ``store`` holds one of ``trials`` planned with other weights than
+    ``model``'s (its ``weights_tag``): a run resumed with a changed checkpoint would skip
+    those trials and leave one evaluation made of two models' trials. Records without a
+    tag, and planners with a model of their own, are not compared."""
+    tag = weights_tag(model)
+    through_model = {t.key for t in trials if not own_model_label(t.planner)}
+    for r in records:
+        theirs = r.get("model_weights")
+        if r.get("key") in through_model and theirs is not None and theirs != tag:
+            raise ValueError(
+                f"{store} holds trial {r['key']} planned with weights {theirs}, not this "
+                f"model's {tag}: the checkpoint changed since the run began; evaluate it into "
+                "another --out"
+            )
+
+
 def trial_task(config: RolloutConfig, model, t: Trial, commit: str | None) -> dict:
     """``run_trial`` in an env of its own (a worker's task: its own pybullet client)."""
     model, env = scene_model_and_env(model, config.scene)
@@ -426,6 +443,7 @@ def _run_owned(config, model, out: Path, command, on_trial, backend, progress) -
     store = out / "trials.jsonl"
     records = read_records(store)
     check_unique_keys(records, store)  # before anything is written
+    check_same_weights(records, pending_trials(config, model, set()), model, store)
     atomic_write_json(out / "config.json", configs)
     todo = pending_trials(config, model, {r["key"] for r in records})
     commit = git_commit()
