@@ -173,3 +173,43 @@ def test_backend_options_without_ray_exit_2(tmp_path, capsys):
         RayBackend(workers=0)
     with pytest.raises(ValueError, match="num_cpus"):
         RayBackend(address="auto", num_cpus=2)
+
+
+def _die_in_trial_once(marker_dir: str, fn, config, model, trial, *args):
+    """``fn(config, model, trial, *args)``, but trial 1's first attempt kills its worker."""
+    marker = Path(marker_dir) / f"trial{trial.trial}"
+    if trial.trial == 1 and not marker.exists():
+        marker.write_text(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
+    return fn(config, model, trial, *args)
+
+
+class TrialKillingRayBackend(RayBackend):
+    """Runs every rollout trial through ``_die_in_trial_once``."""
+
+    def __init__(self, marker_dir: Path, **kw) -> None:
+        super().__init__(**kw)
+        self.marker_dir = str(marker_dir)
+
+    def imap(self, fn, tasks, common=()):
+        return super().imap(_die_in_trial_once, tasks, common=(self.marker_dir, fn, *common))
+
+
+@pytest.mark.ray
+def test_a_worker_killed_in_an_evaluation_gives_the_records_of_an_unbroken_run(
+    ray_session, model, tmp_path
+):
+    from nfd_taichi.evaluation.rollout import RolloutConfig, run_rollouts
+
+    config = RolloutConfig(settings=("gather",), planners=("rs",), split="dev", trials=3,
+                           pushes=1, planner={"samples": 4, "refine": 1, "iters": 0,
+                                              "short_points": 0},
+                           scene={"num_objects": 6})  # fmt: skip
+    unbroken = run_rollouts(config, model, tmp_path / "unbroken", "cmd")
+    backend = TrialKillingRayBackend(tmp_path, workers=2, max_retries=2)
+    killed = run_rollouts(config, model, tmp_path / "killed", "cmd", backend=backend)
+    assert (tmp_path / "trial1").exists(), "no worker was killed"
+    assert [r["trial"] for r in killed] == [0, 1, 2]  # each trial once, in order
+    assert [_without_timing(r) for r in killed] == [_without_timing(r) for r in unbroken]
+    lines = (tmp_path / "killed" / "trials.jsonl").read_text().splitlines()
+    assert [json.loads(line)["trial"] for line in lines] == [0, 1, 2]
