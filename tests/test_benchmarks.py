@@ -86,3 +86,29 @@ def test_a_policy_whose_expert_data_is_missing_fails_before_anything_is_timed(tm
     assert main(["--only", "models", "--policy-checkpoint", str(tmp_path / "policy.pt")]) == 2
     out = capsys.readouterr()
     assert "gone.h5" in out.err and "== models ==" not in out.out
+
+
+def test_soak_benchmark_quick_run_reports_a_slope_a_phase(tmp_path):
+    import json
+    import math
+
+    from nfd_taichi.benchmarks import soak
+    from nfd_taichi.cli.benchmark import main
+
+    assert main(["--only", "soak", "--quick", "--out", str(tmp_path / "soak")]) == 0
+    result = json.loads((tmp_path / "soak.json").read_text())["results"]["soak"]
+    for phase, unit in (("evaluation", "trial"), ("datagen", "episode")):
+        r = result[phase]
+        n = soak.SIZES[phase][1]
+        assert r[unit + "s"] == n == len(r["rss_mb"]) == len(r["seconds"])
+        assert 1 <= r["warmup"] <= n - 2
+        assert math.isfinite(r[f"slope_mb_per_{unit}"])  # a number, whatever its size
+        assert isinstance(r["pass"], bool) and len(r["rss_deciles_mb"]) == 11
+        assert r["rss_end_mb"] == pytest.approx(r["rss_mb"][-1], abs=0.06) and r["rss_peak_mb"] > 0
+    assert result["datagen"]["transitions"] > 0
+    md = (tmp_path / "soak.md").read_text()
+    assert "## soak" in md and "| evaluation |" in md and "| datagen |" in md
+    assert "A quick run" in md and result["quick"] is True
+    # the fit itself: an exact line, and fewer than two samples
+    assert soak.slope([3.0, 3.5, 4.0, 4.5]) == pytest.approx(0.5)
+    assert math.isnan(soak.slope([1.0]))

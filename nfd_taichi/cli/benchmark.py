@@ -4,6 +4,7 @@
     nfd-benchmark --only kernels --out docs/results/benchmark_kernels
     nfd-benchmark --only planner --out docs/results/benchmark_planner
     nfd-benchmark --only models --out docs/results/compute
+    nfd-benchmark --only soak --out docs/results/soak   # RSS over a long evaluation, datagen
     nfd-benchmark --only models --policy-checkpoint nfd_taichi/checkpoints/transporter_1k.pt --out OUT
     nfd-benchmark --only models --baseline runs/dpi/best.pt --baseline runs/dvf/best.pt --out OUT
 
@@ -19,7 +20,7 @@ import sys
 
 from .common import check_checkpoint_file, entry_point, make_parser
 
-SECTIONS = ("kernels", "sim", "correlation", "planner", "models")
+SECTIONS = ("kernels", "sim", "correlation", "planner", "models", "soak")
 
 
 def build_parser():
