@@ -75,7 +75,8 @@ def test_every_planner_and_model_pair_runs_one_closed_loop_trial(model, name, pl
     tiny budget (untrained baselines: the wiring, not the skill): the record names the
     search and holds a finite prediction and a cost measured in the sim."""
     m = model if name == "oc" else _baselines(model)[name]
-    cfg = config_for_model(m, planner=planner_name, samples=8, refine=4, iters=2)
+    # min_gain None: an untrained model may predict no gain, and this is about the wiring
+    cfg = config_for_model(m, planner=planner_name, samples=8, refine=4, iters=2, min_gain=None)
     env = env_for_model(m)
     try:
         rec = run_episode(env, m, "gather", cfg, seed=5, pushes=1)

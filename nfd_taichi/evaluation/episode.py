@@ -133,7 +133,8 @@ def run_episode(
             record["pushes"].append(
                 {"push": k, "stay": True, "planning_time": plan.planning_time,
                  "predicted_cost": plan.predicted_cost, "still_cost": plan.still_cost,
-                 "waypoints": plan.waypoints.tolist(), "blocked": False, **metrics}
+                 "feasible": plan.feasible, "waypoints": plan.waypoints.tolist(),
+                 "blocked": False, **metrics}
             )  # fmt: skip
             record["stopped"] = {"push": k, "why": "stay"}
             break
