@@ -20,6 +20,16 @@ import taichi as ti
 
 
 @ti.func
+def _target(shift: ti.template(), b, i, j, fp: ti.template()):
+    """Where pixel ``(i, j)``'s mass lands: the stencil's first corner and the fractions."""
+    pi = ti.cast(i, fp) + shift[b, 0, i, j]
+    pj = ti.cast(j, fp) + shift[b, 1, i, j]
+    fi0 = ti.floor(pi)
+    fj0 = ti.floor(pj)
+    return ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32), pi - fi0, pj - fj0
+
+
+@ti.func
 def _corner(i0, j0, a: ti.template(), c: ti.template(), fi, fj, fp: ti.template()):
     """Corner ``(a, c)`` of the bilinear stencil: its pixel, weight and weight derivatives."""
     one = ti.cast(1.0, fp)
@@ -59,14 +69,9 @@ def transport_forward(
                 if m != 0.0:
                     stay = m * blocked[bb, i, j]
                     move = m - stay
-                    pi = ti.cast(i, fp) + shift[b, 0, i, j]
-                    pj = ti.cast(j, fp) + shift[b, 1, i, j]
-                    fi0 = ti.floor(pi)
-                    fj0 = ti.floor(pj)
-                    i0 = ti.cast(fi0, ti.i32)
-                    j0 = ti.cast(fj0, ti.i32)
+                    i0, j0, fi, fj = _target(shift, b, i, j, fp)
                     for a, c in ti.static(ti.ndrange(2, 2)):
-                        ti_, tj_, w, _, _ = _corner(i0, j0, a, c, pi - fi0, pj - fj0, fp)
+                        ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
                         o = _open(blocked, bb, ti_, tj_, H, W, fp)
                         if o > 0.0:
                             out[b, ti_, tj_] += move * w * o
@@ -93,17 +98,12 @@ def transport_backward(
         m = s[b, i, j]
         k = blocked[bb, i, j]
         g_src = grad_out[b, i, j]
-        pi = ti.cast(i, fp) + shift[b, 0, i, j]
-        pj = ti.cast(j, fp) + shift[b, 1, i, j]
-        fi0 = ti.floor(pi)
-        fj0 = ti.floor(pj)
-        i0 = ti.cast(fi0, ti.i32)
-        j0 = ti.cast(fj0, ti.i32)
+        i0, j0, fi, fj = _target(shift, b, i, j, fp)
         moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
         gi = ti.cast(0.0, fp)
         gj = ti.cast(0.0, fp)
         for a, c in ti.static(ti.ndrange(2, 2)):
-            ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, pi - fi0, pj - fj0, fp)
+            ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, fi, fj, fp)
             o = _open(blocked, bb, ti_, tj_, H, W, fp)
             g_t = g_src
             if o > 0.0:

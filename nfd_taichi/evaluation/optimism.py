@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..planning.search import AVOID_RADIUS
+
 # a push "changed nothing" when the evaluation cost moved by less than this share of the
-# trial's start cost; a later push repeats it when its start and end lie this close (m)
+# trial's start cost; a later push repeats it when its start and end lie as close as the
+# search's avoided pushes (m)
 NULL_CHANGE = 0.002
-REPEAT_RADIUS = 0.02
+REPEAT_RADIUS = AVOID_RADIUS
 # success lost after first reaching 1.0 that counts as undoing a finished pile
 LOST_AFTER_FULL = 0.05
 
