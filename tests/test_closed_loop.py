@@ -42,6 +42,43 @@ def test_a_planner_that_predicts_no_gain_stays_and_the_loop_stops(env, model):
     assert np.allclose(rec["final_object_poses"], rec["initial"]["object_poses"], atol=1e-6)
 
 
+GOAL = {"center": (0.6, 0.1), "half_size": (0.06, 0.06)}
+
+
+def test_a_given_scene_is_posed_as_given(env, model):
+    scene = {"pile_center": (0.42, -0.08), "goals": [GOAL]}
+    cfg = config_for_model(model, planner="rs", samples=8, seed=0)
+    rec = run_episode(env, model, "gather", cfg, seed=3, pushes=1, scene=scene, keep_frames=True)
+    assert rec["scene"] == {**scene, "obstacles": []}
+    assert rec["goals"] == [{"center": [0.6, 0.1], "half_size": [0.06, 0.06]}]
+    field = torch.as_tensor(rec["frames"][0], dtype=torch.float64)
+    X, Y = (a.double() for a in env.grid.pixel_centers())
+    centre = np.array([(field * X).sum(), (field * Y).sum()]) / float(field.sum())
+    assert np.hypot(*(centre - scene["pile_center"])) < 0.015  # the pile dropped round it
+
+
+@pytest.mark.parametrize(
+    "scene, message",
+    [
+        ({"pile_center": (0.9, 0.0), "goals": [GOAL]}, "pile centre"),
+        ({"pile_center": (0.45, 0.0), "goals": [{**GOAL, "center": (0.68, 0.1)}]}, "goal zone"),
+        ({"pile_center": (0.45, 0.0)}, "needs exactly 1 goal"),
+        ({"pile_centre": (0.45, 0.0), "goals": [GOAL]}, "unknown keys"),
+    ],
+)
+def test_a_given_scene_off_the_table_is_refused(env, model, scene, message):
+    cfg = config_for_model(model, planner="rs", samples=8, seed=0)
+    with pytest.raises(ValueError, match=message):
+        run_episode(env, model, "gather", cfg, seed=3, pushes=1, scene=scene)
+
+
+def test_a_given_scene_is_not_also_sampled(env, model):
+    cfg = config_for_model(model, planner="rs", samples=8, seed=0)
+    scene = {"pile_center": (0.45, 0.0), "goals": [GOAL]}
+    with pytest.raises(ValueError, match="a given scene fixes"):
+        run_episode(env, model, "gather", cfg, seed=3, scene=scene, obstacle=True)
+
+
 class _Scripted:
     """A planner that executes the given pushes in turn and records what it was told to
     avoid (the loop's memory of failed pushes)."""

@@ -11,7 +11,7 @@ import torch
 from ..grid import Grid
 from ..planning import PlannerConfig, Task, Weights, model_on_grid, predicted_cost
 from ..policies import Observation, Planner, check_task, make_planner
-from ..scene import sample_scene
+from ..scene import check_goal, obstacle_mask, sample_scene
 from ..sim.bodies import footprint_radius
 from ..sim.env import EnvConfig, PileEnv
 
@@ -19,11 +19,51 @@ from ..sim.env import EnvConfig, PileEnv
 # while the observed field's mass has moved by less than UNCHANGED_SHARE of the total
 FAILED_SHARE = 0.5
 UNCHANGED_SHARE = 0.05
+SCENE_KEYS = ("pile_center", "goals", "obstacles")  # a given scene, as sample_scene draws one
 
 
 def _unchanged(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether field ``b`` differs from ``a`` by less than ``UNCHANGED_SHARE`` of its mass."""
     return float(np.abs(b - a).sum()) < UNCHANGED_SHARE * max(float(np.abs(a).sum()), 1e-9)
+
+
+def _inside(xy, grid: Grid, what: str) -> tuple[float, float]:
+    """``xy`` as a float pair, checked to be a finite point of the workspace."""
+    try:
+        x, y = (float(v) for v in xy)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what} must be a point (x, y), got {xy!r}") from e
+    if not grid.contains(np.array([x, y])):
+        raise ValueError(
+            f"{what} ({x}, {y}) lies outside the workspace x∈[{grid.x_min}, {grid.x_max}], "
+            f"y∈[{grid.y_min}, {grid.y_max}]"
+        )
+    return x, y
+
+
+def check_scene(scene: dict, kind: str, grid: Grid) -> dict:
+    """A validated copy of a given ``{"pile_center", "goals", "obstacles"}`` (the shape of
+    ``sample_scene``'s; ``goals`` and ``obstacles`` default to none): the pile centre, each
+    goal zone and each obstacle's centre in the workspace, as many goals as ``kind`` needs,
+    obstacles of a known shape. Anything else raises ``ValueError`` naming the problem."""
+    if not isinstance(scene, dict):
+        raise ValueError(f"scene must be a dict with keys {SCENE_KEYS}, got {type(scene).__name__}")
+    unknown = sorted(set(scene) - set(SCENE_KEYS))
+    if unknown:
+        raise ValueError(f"scene has unknown keys {unknown}: expected {SCENE_KEYS}")
+    if "pile_center" not in scene:
+        raise ValueError("scene needs a 'pile_center' (x, y)")
+    pile = _inside(scene["pile_center"], grid, "the scene's pile centre")
+    goals = [check_goal(g, grid) for g in scene.get("goals", [])]
+    Task(kind, grid, goals)  # the goal count the task needs
+    obstacles = []
+    for o in scene.get("obstacles", []):
+        if not isinstance(o, dict) or "center" not in o:
+            raise ValueError(f"an obstacle needs a 'shape' and a 'center' (x, y), got {o!r}")
+        o = {**o, "center": _inside(o["center"], grid, "an obstacle's centre")}
+        obstacle_mask([o], grid)  # its shape and sizes
+        obstacles.append(o)
+    return {"pile_center": pile, "goals": goals, "obstacles": obstacles}
 
 
 def env_for_model(model, grid: Grid | None = None, **config) -> PileEnv:
@@ -57,9 +97,16 @@ def run_episode(
     min_goal_distance: float = 0.0,
     planner: Planner | None = None,
     stop_at_success: bool = True,
+    scene: dict | None = None,
 ) -> dict:
-    """Closed loop: reset a random scene, then ``pushes`` × (observe, plan, execute), on the
-    env's grid (the model runs on it, ``model_on_grid``).
+    """Closed loop: reset a scene, then ``pushes`` × (observe, plan, execute), on the env's
+    grid (the model runs on it, ``model_on_grid``).
+
+    ``scene``: ``{"pile_center": (x, y), "goals": [...], "obstacles": [...]}`` posed as
+    given (``check_scene``; the pile's objects still drop round its centre as ``seed``
+    draws them); None: ``sample_scene`` draws it from ``seed``, with ``obstacle``, ``goals``
+    and ``min_goal_distance``, which a given scene replaces (passing them too raises
+    ``ValueError``).
 
     ``planner`` plans each push from an ``Observation`` (the observed field, and the true
     object poses that only the scripted expert and the OC baseline read); None:
@@ -90,10 +137,18 @@ def run_episode(
         if cfg.seeded:
             check_task(cfg.init, kind)
         planner = make_planner(cfg.planner, model, cfg)
+    if scene is None:
+        scene = sample_scene(
+            kind, np.random.default_rng(seed), env.grid, obstacle, goals, min_goal_distance
+        )
+    else:
+        if obstacle or goals is not None or min_goal_distance > 0:
+            raise ValueError(
+                "a given scene fixes the pile, goals and obstacles: pass no obstacle, goals "
+                "or min_goal_distance with it"
+            )
+        scene = check_scene(scene, kind, env.grid)
     radius = footprint_radius(env.config.objects, env.config.object_size)
-    scene = sample_scene(
-        kind, np.random.default_rng(seed), env.grid, obstacle, goals, min_goal_distance
-    )
     obs, info = env.reset(seed=seed, options=scene)
     task = Task.from_info(kind, info, env.grid, weights)
     # costs and frames from the true field: the observation may be a perceived one
