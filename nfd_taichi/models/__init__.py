@@ -1,10 +1,12 @@
 """Field dynamics models behind one interface: ``step(s, x_t, x_t1)``, ``rollout(s0, poses)``,
 ``render(poses)``, ``grid`` and the pusher shape (``pusher_length``, ``pusher_thickness``).
 
-``nfd`` (the NFD U-Net), ``dvf`` (the DVF baselines), ``mlp`` (fully connected, for the
-locality analysis); ``dpi``, a particle model on the object centres (``step_particles``,
-``rollout_particles``), the DPI-Net baseline; ``oc.OCModel``, the object-centric analytic
-baseline on the observed object centres (no weights; planned by ``policies.OCPlanner``).
+``nfd`` (the NFD U-Net; its settings in ``nfd_config``, output heads in ``nfd_heads``,
+cropped rollouts in ``nfd_windows``), ``dvf`` (the DVF baselines), ``mlp`` (fully connected,
+for the locality analysis); ``dpi``, a particle model on the object centres
+(``step_particles``, ``rollout_particles``), the DPI-Net baseline; ``oc.OCModel``, the
+object-centric analytic baseline on the observed object centres (no weights; planned by
+``policies.OCPlanner``).
 ``build_model`` makes a fresh one by name for a grid and pusher;
 ``load_model`` reads any checkpoint (the shipped one by default).
 """

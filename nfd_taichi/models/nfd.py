@@ -25,13 +25,15 @@ coarser features by a 1×1 convolution before upsampling, adds them and applies 
 convolution (a fraction of the work). The net is exactly translation equivariant for shifts
 by multiples of ``alignment = stem · 2^(L-1)`` pixels (away from the zero-padded border);
 inputs whose sides are not a multiple of it are padded and cropped back.
+
+The settings live in ``nfd_config``, the output heads in ``nfd_heads`` and the cropped
+rollouts (``rollout_windows``) in ``nfd_windows``.
 """
 
 from __future__ import annotations
 
 import copy
 import os
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -39,73 +41,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..fields.rasterize import default_softness, render_pusher
-from ..fields.transport import spill_overflow, transport
 from ..grid import Grid
 from .checkpoint import DEFAULT_CHECKPOINT, read_checkpoint, save_atomic, span_label
+from .nfd_config import HEADS, SKIPS, ModelConfig
+from .nfd_heads import apply_head, head_channels, init_head
+from .nfd_windows import WindowedRollout, check_crop, crop_windows, rollout_windows
 
 CHECKPOINT_FORMAT = "nfd_taichi.NFDModel"
 CHECKPOINT_VERSION = 1
-HEADS = ("absolute", "gated", "transport")
-SKIPS = ("concat", "add")
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Width of each U-Net level, from full resolution to the bottleneck (each level halves
-    the resolution), and the output head."""
-
-    channels: tuple[int, ...] = (8, 16)
-    head: str = "gated"
-    stem: int = 2
-    skip: str = "add"
-    max_shift: float = 8.0  # the transport head's largest shift a prediction (pixels)
-    spill_steps: int = 0  # the transport head's rounds of spilling density above 1
-    # the transport head moves the share g = σ(z_g) of each pixel's mass and leaves the rest
-    # exactly in place (a pixel half under the blade splits; a still one does not blur)
-    stay_gate: bool = False
-
-    def __post_init__(self) -> None:
-        if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
-            raise ValueError(f"channels must be two or more positive integers, got {self.channels}")
-        if self.head not in HEADS:
-            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
-        if int(self.stem) != self.stem or self.stem < 1:
-            raise ValueError(f"stem must be a positive integer, got {self.stem}")
-        if self.skip not in SKIPS:
-            raise ValueError(f"skip must be one of {SKIPS}, got {self.skip!r}")
-        if int(self.spill_steps) != self.spill_steps or self.spill_steps < 0:
-            raise ValueError(f"spill_steps must be a non-negative integer, got {self.spill_steps}")
-        if not (0 < self.max_shift < 1e3):
-            raise ValueError(f"max_shift must be a positive number of pixels, got {self.max_shift}")
-        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
-        object.__setattr__(self, "stem", int(self.stem))
-        object.__setattr__(self, "max_shift", float(self.max_shift))
-        object.__setattr__(self, "spill_steps", int(self.spill_steps))
-        object.__setattr__(self, "stay_gate", bool(self.stay_gate))
-
-    def to_dict(self) -> dict:
-        return {
-            "channels": list(self.channels),
-            "head": self.head,
-            "stem": self.stem,
-            "skip": self.skip,
-            "max_shift": self.max_shift,
-            "spill_steps": self.spill_steps,
-            "stay_gate": self.stay_gate,
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ModelConfig:
-        """The config of a checkpoint (``stem``/``skip`` absent: the classic U-Net)."""
-        return cls(
-            tuple(d["channels"]),
-            d["head"],
-            d.get("stem", 1),
-            d.get("skip", "concat"),
-            d.get("max_shift", 8.0),
-            d.get("spill_steps", 0),
-            d.get("stay_gate", False),
-        )
 
 
 def _double_conv(c_in: int, c_out: int) -> nn.Sequential:
@@ -119,58 +62,6 @@ def _double_conv(c_in: int, c_out: int) -> nn.Sequential:
 
 def _conv(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(inplace=True))
-
-
-@dataclass
-class WindowedRollout:
-    """A cropped rollout as its windows (``NFDModel.rollout_windows``), for ``B`` pushes of
-    ``T`` steps on ``crop × crop`` windows.
-
-    ``final [B, H, W]`` is the last field; step ``t`` added ``change[:, t]`` (zero in the
-    margin it does not write back) at the flat pixels ``index[:, t]`` of window ``t``, and
-    ``blade[:, t]`` is the pusher before and after step ``t`` rendered in that window. The
-    blade fits in its window (the crop is many blade lengths), so the pusher's overlap with
-    a map equals the whole-field rendering's."""
-
-    final: torch.Tensor  # [B, H, W]
-    index: torch.Tensor  # [B, T, crop²] long
-    change: torch.Tensor  # [B, T, crop²]
-    blade: torch.Tensor  # [B, T, 2, crop, crop]
-
-    def frames(self, s0: torch.Tensor) -> torch.Tensor:
-        """Every field ``[B, T, H, W]``, as ``NFDModel.rollout`` returns them."""
-        s, out = s0.flatten(1), []
-        for idx, change in zip(self.index.unbind(1), self.change.unbind(1), strict=True):
-            s = s.scatter_add(1, idx, change)
-            out.append(s.view_as(s0))
-        return torch.stack(out, 1)
-
-    def state_dots(self, s0: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """``⟨weight, s_t⟩`` for ``t = 1..T``, ``[B, T]``, from ``s0 [B or 1, H, W]`` and the
-        changes alone (``s_t`` is ``s_{t-1}`` plus step ``t``'s change); ``weight`` is one map
-        ``[H, W]`` for every push."""
-        w = weight.flatten().to(self.change.dtype)
-        return (s0.flatten(1) @ w)[:, None] + ((w[self.index] * self.change).sum(2)).cumsum(1)
-
-    def _at(self, weight: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        """``weight`` at the flat pixels ``index [B, ...]``: one map ``[H, W]`` (or
-        ``[1, H, W]``) for every push, or a map per push ``[B, H, W]``."""
-        w = weight.to(self.blade.dtype)
-        if w.dim() == 2 or w.shape[0] == 1:
-            return w.flatten()[index]
-        return w.flatten(1).gather(1, index.flatten(1)).view_as(index)
-
-    def start_dot(self, weight: torch.Tensor) -> torch.Tensor:
-        """``⟨weight, r(x_0)⟩`` ``[B]``: the blade where it is lowered, from window 0."""
-        return (self._at(weight, self.index[:, 0]) * self.blade[:, 0, 0].flatten(1)).sum(1)
-
-    def pusher_dots(self, weight: torch.Tensor) -> torch.Tensor:
-        """``⟨weight, r(x_i)⟩`` for the waypoints ``i = 0..T``, ``[B, T+1]``: waypoint ``t``
-        from window ``t``, the last from the last window. ``weight``: ``[H, W]`` or one map
-        a push ``[B, H, W]``."""
-        before = (self._at(weight, self.index) * self.blade[:, :, 0].flatten(2)).sum(2)
-        last = (self._at(weight, self.index[:, -1]) * self.blade[:, -1, 1].flatten(1)).sum(1)
-        return torch.cat([before, last[:, None]], 1)
 
 
 class NFDModel(nn.Module):
@@ -212,14 +103,8 @@ class NFDModel(nn.Module):
             else:
                 setattr(self, f"up{k}", nn.Conv2d(c[k + 1], c[k], 1))
                 setattr(self, f"dec{k}", _conv(c[k], c[k]))
-        heads = {"absolute": 1, "gated": 2, "transport": 3 if self.config.stay_gate else 2}
-        self.out = nn.Conv2d(c[0], heads[self.config.head] * k2, 1)
-        with torch.no_grad():  # start near the identity: most pixels do not change
-            if self.config.head == "gated":
-                self.out.bias[0::2] = -4.0  # every sub-pixel's gate
-            elif self.config.head == "transport":
-                self.out.weight.zero_()  # no shift anywhere (half of the mass gated to move)
-                self.out.bias.zero_()
+        self.out = nn.Conv2d(c[0], head_channels(self.config) * k2, 1)
+        init_head(self.out, self.config)
         # channels-last convolutions run ~2x faster on CPU at these widths (measured, 1 thread)
         self.to(memory_format=torch.channels_last)
 
@@ -265,40 +150,7 @@ class NFDModel(nn.Module):
             else:
                 up = F.interpolate(getattr(self, f"up{level}")(d), scale_factor=2.0, mode="nearest")
                 d = getattr(self, f"dec{level}")(skips[level] + up)
-        if self.config.head == "transport":
-            return self._transport(s, self.out(d), blocked, h, w)
-        # outputs per sub-pixel: channel (i·k + j)·heads + head; the head is applied on the
-        # blocks and depth-to-space is the one copy back to [B, H, W]
-        z = torch.sigmoid(self.out(d)).permute(0, 2, 3, 1)
-        z = z.reshape(b, hp // k, wp // k, k, k, -1)
-        if self.config.head == "absolute":
-            out = z[..., 0]
-        else:
-            out = torch.lerp(blocks(s), z[..., 1], z[..., 0])  # (1 − g)·s + g·c
-        return out.transpose(2, 3).reshape(b, hp, wp)[:, :h, :w]
-
-    def _transport(
-        self, s: torch.Tensor, z: torch.Tensor, blocked: torch.Tensor | None, h: int, w: int
-    ) -> torch.Tensor:
-        """Move the (padded) field ``s`` by the shifts ``z`` encodes: channel ``(i·k + j)·n +
-        a`` holds sub-pixel ``(i, j)``'s shift along axis ``a`` (``n`` = 2), then its gate
-        (``n`` = 3, ``stay_gate``). The padding is blocked, so no mass leaves the ``h × w``
-        field."""
-        b, hp, wp = s.shape
-        k, n = self.config.stem, z.shape[1] // self.config.stem**2
-        z = z.reshape(b, k, k, n, hp // k, wp // k).permute(0, 3, 4, 1, 5, 2)
-        z = z.reshape(b, n, hp, wp)
-        shift = self.config.max_shift * torch.tanh(z[:, :2])
-        wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
-        wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
-        if self.config.stay_gate:
-            moving = torch.sigmoid(z[:, 2]) * s
-            out = (s - moving) + transport(moving, shift, wall)
-        else:
-            out = transport(s, shift, wall)
-        if self.config.spill_steps:
-            out = spill_overflow(out, wall, self.config.spill_steps)
-        return out[:, :h, :w]
+        return apply_head(self.config, s, self.out(d), blocked, h, w)
 
     @property
     def label(self) -> str:
@@ -434,21 +286,11 @@ class NFDModel(nn.Module):
         return torch.stack(out, 1)
 
     def _check_crop(self, crop: int, margin: int) -> None:
-        a = self.alignment
-        if int(crop) != crop or crop < a or crop % a:
-            raise ValueError(
-                f"crop must be a positive multiple of the net's alignment {a}, got {crop}"
-            )
-        if int(margin) != margin or not 0 <= margin < crop / 2:
-            raise ValueError(f"crop_margin must be an integer in [0, crop/2), got {margin}")
+        check_crop(self.alignment, crop, margin)
 
     def crop_windows(self, poses: torch.Tensor, crop: int) -> torch.Tensor:
         """Window origins ``[B, T, 2]`` (pixel ``(i, j)``, long) of a cropped rollout."""
-        a, (h, w) = self.alignment, self.grid.shape
-        centre = self.grid.world_to_pixel((poses[:, :-1, :2] + poses[:, 1:, :2]).detach() / 2)
-        origin = torch.round((centre - crop / 2) / a) * a
-        last = origin.new_tensor([(h - crop) // a * a, (w - crop) // a * a])
-        return torch.minimum(origin.clamp(min=0), last).long()
+        return crop_windows(self, poses, crop)
 
     def rollout_windows(
         self,
@@ -463,62 +305,7 @@ class NFDModel(nn.Module):
         score the frames and the blade without a whole-field tensor a step (see
         ``WindowedRollout``)."""
         self._check_state(s0, "s0")
-        self._check_crop(crop, crop_margin)
-        crop, margin = int(crop), int(crop_margin)
-        b, (h, w) = s0.shape[0], self.grid.shape
-        if crop > min(h, w):
-            raise ValueError(f"crop {crop} is larger than the field {h}×{w}")
-        origin = self.crop_windows(poses, crop)  # [B, T, 2]
-        span = torch.arange(crop, device=s0.device)
-
-        def inner(o, n):  # the part of the window written back: margin off the inner sides
-            lo = torch.where(o > 0, margin, 0)[..., None]
-            hi = torch.where(o + crop < n, crop - margin, crop)[..., None]
-            return (span >= lo) & (span < hi)
-
-        keep = inner(origin[..., 0], h)[..., :, None] & inner(origin[..., 1], w)[..., None, :]
-        keep = keep.flatten(2).to(s0.dtype).unbind(1)
-        walls = None
-        if blocked is not None and self.config.head == "transport":
-            walls = blocked.to(s0.dtype).reshape(-1, h * w).expand(b, -1).reshape(-1)
-        # the blade before and after each step rendered straight into that step's window:
-        # the pose moved by the window's offset, on a crop-sized grid at the field's corner
-        # (the same pixel centres as the full rendering, cropped)
-        size = crop * self.grid.resolution
-        corner = Grid(
-            size=size, n=crop, center=(self.grid.x_min + size / 2, self.grid.y_min + size / 2)
-        )
-        shift = torch.zeros(*origin.shape[:2], 3, dtype=poses.dtype, device=poses.device)
-        shift[..., :2] = origin.to(poses.dtype) * self.grid.resolution
-        pair = torch.stack([poses[:, :-1] - shift, poses[:, 1:] - shift], 2).to(s0.dtype)
-        blade = render_pusher(
-            pair, corner, self.pusher_length, self.pusher_thickness, self.softness
-        )
-        # the state is updated in place through flat indices: indexing saves only the index,
-        # so no step copies the whole [B, H·W] field forward
-        base = (torch.arange(b, device=s0.device) * (h * w))[:, None]
-        s, index, change = s0.reshape(-1).clone(), [], []
-        for t, (o, r) in enumerate(zip(origin.unbind(1), blade.unbind(1), strict=True)):
-            rows, cols = o[:, 0, None] + span, o[:, 1, None] + span  # [B, crop]
-            idx = (base + (rows[:, :, None] * w + cols[:, None, :]).flatten(1)).flatten()
-            window = s[idx].view(b, crop, crop)
-            # the transport head moves no mass across the unwritten margin (it conserves the
-            # field's mass through the windows too), nor into an obstacle
-            wall = None
-            if self.config.head == "transport":
-                wall = 1 - keep[t].view(b, crop, crop)
-                if walls is not None:
-                    wall = torch.maximum(wall, walls[idx].view(b, crop, crop))
-            step = (self(window, r[:, 0], r[:, 1], wall) - window).flatten(1) * keep[t]
-            s.index_add_(0, idx, step.flatten())
-            index.append(idx.view(b, -1) - base)
-            change.append(step)
-        return WindowedRollout(
-            final=s.view(b, h, w),
-            index=torch.stack(index, 1),
-            change=torch.stack(change, 1),
-            blade=blade,
-        )
+        return rollout_windows(self, s0, poses, crop, crop_margin, blocked)
 
     def drift(self, s0: torch.Tensor, steps: int) -> torch.Tensor:
         """The change ``[B, steps, H, W]`` the model predicts with no pusher in the field:
@@ -619,4 +406,4 @@ class NFDModel(nn.Module):
         return cls.load(DEFAULT_CHECKPOINT, grid)
 
 
-__all__ = ["NFDModel", "ModelConfig", "CHECKPOINT_FORMAT"]
+__all__ = ["NFDModel", "ModelConfig", "WindowedRollout", "CHECKPOINT_FORMAT", "HEADS", "SKIPS"]
