@@ -6,7 +6,7 @@ cropped rollouts in ``nfd_windows``), ``dvf`` (the DVF baselines), ``mlp`` (full
 for the locality analysis); ``dpi``, a particle model on the object centres
 (``step_particles``, ``rollout_particles``), the DPI-Net baseline; ``oc.OCModel``, the
 object-centric analytic baseline on the observed object centres (no weights; planned by
-``policies.OCPlanner``).
+``policies.OCPlanner``), drawn as fields by ``object_render``.
 ``build_model`` makes a fresh one by name for a grid and pusher;
 ``load_model`` reads any checkpoint (the shipped one by default).
 """
