@@ -2,8 +2,9 @@
 
 ``config`` (planner choice and budget), ``trajectory`` (Bezier/B-spline bases from control
 points to SE(2) waypoints), ``task`` (the gather/split/spread objective of Eq. 2-3),
-``sampling`` (initial pushes behind mass), ``search`` (score, refine by Adam, pick). Nothing
-here runs pybullet or parses a command line.
+``sampling`` (initial pushes behind mass), ``scoring`` (a push's rollout, objective and
+selection key), ``search`` (draw, refine by Adam, pick). Nothing here runs pybullet or
+parses a command line.
 """
 
 from .config import (
