@@ -15,10 +15,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .. import metrics
-from .. import scene as scene_spec
+from .. import metrics, scene
 from ..grid import Grid
-from . import bodies as scene
+from . import bodies
 from .camera import TopDownCamera
 from .rgbd_camera import RGBDCamera, object_perception
 
@@ -46,7 +45,7 @@ class EnvConfig:
     lower_height: float = 0.03  # the pusher is lowered in / lifted out over this height
     lower_speed: float = 0.3
     goals: list[dict] = field(default_factory=list)  # {"center": (x, y), "half_size": (hx, hy)}
-    obstacles: list[dict] = field(default_factory=list)  # see scene.add_obstacle
+    obstacles: list[dict] = field(default_factory=list)  # see bodies.add_obstacle
     max_pushes: int = 10
     time_step: float = 1.0 / 240.0
     solver_iterations: int = 10
@@ -109,8 +108,8 @@ class PileEnv:
         self.grid = self.config.grid
         self.camera = TopDownCamera(self.grid, self.config.supersample)
         self.rgbd = RGBDCamera(self.grid) if self.config.observation == "camera" else None
-        self.client = scene.connect()
-        self.bodies: scene.SceneBodies | None = None
+        self.client = bodies.connect()
+        self.bodies: bodies.SceneBodies | None = None
         self.rng = np.random.default_rng()
         self.goals: list[dict] = []
         self.obstacles: list[dict] = []
@@ -138,11 +137,11 @@ class PileEnv:
         options = dict(options or {})
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        self.goals = [scene_spec.check_goal(g, self.grid) for g in options.get("goals", cfg.goals)]
+        self.goals = [scene.check_goal(g, self.grid) for g in options.get("goals", cfg.goals)]
         self.obstacles = [dict(o) for o in options.get("obstacles", cfg.obstacles)]
         c = self.client
-        scene.configure_world(c, cfg.time_step, cfg.solver_iterations)
-        table = scene.add_table(c, cfg.friction, self.grid.center, self.grid.sides)
+        bodies.configure_world(c, cfg.time_step, cfg.solver_iterations)
+        table = bodies.add_table(c, cfg.friction, self.grid.center, self.grid.sides)
         states = options.get("object_states")
         if states is not None:
             states = np.asarray(states, dtype=np.float64)
@@ -154,21 +153,21 @@ class PileEnv:
         else:
             center = options.get("pile_center", cfg.pile_center)
             pos, orn = self._drop_positions(np.asarray(center, dtype=np.float64))
-        objects = scene.add_objects(
+        objects = bodies.add_objects(
             c, cfg.objects, cfg.object_size, cfg.mass, cfg.friction, pos, orn
         )
-        obstacles = [scene.add_obstacle(c, o) for o in self.obstacles]
+        obstacles = [bodies.add_obstacle(c, o) for o in self.obstacles]
         for g in self.goals:
-            scene.add_goal_marker(c, g)
-        high = scene.pusher_center_z() + cfg.lower_height + 0.05
-        pusher, cid = scene.add_pusher(
+            bodies.add_goal_marker(c, g)
+        high = bodies.pusher_center_z() + cfg.lower_height + 0.05
+        pusher, cid = bodies.add_pusher(
             c, cfg.pusher_length, cfg.pusher_thickness, cfg.friction, high
         )
         # park the pusher far outside the workspace while the pile settles
         self._park = np.array([self.grid.x_min - 0.3, self.grid.center[1], high])
         c.resetBasePositionAndOrientation(pusher, self._park.tolist(), [0, 0, 0, 1])
-        c.changeConstraint(cid, self._park.tolist(), maxForce=scene.PUSHER_MAX_FORCE)
-        self.bodies = scene.SceneBodies(table, objects, pusher, cid, obstacles)
+        c.changeConstraint(cid, self._park.tolist(), maxForce=bodies.PUSHER_MAX_FORCE)
+        self.bodies = bodies.SceneBodies(table, objects, pusher, cid, obstacles)
         self.sim_steps = 0
         if states is None:
             self._settle()
@@ -189,7 +188,7 @@ class PileEnv:
         r = cfg.pile_spread * np.sqrt(self.rng.uniform(size=k))
         phi = self.rng.uniform(0, 2 * np.pi, size=k)
         xy = center + np.stack([r * np.cos(phi), r * np.sin(phi)], axis=1)
-        h = scene.object_half_height(cfg.objects, size)
+        h = bodies.object_half_height(cfg.objects, size)
         z = np.empty(k)
         clear = size * math.sqrt(2) * 1.05
         for i in range(k):
@@ -224,7 +223,7 @@ class PileEnv:
 
     def _perceive(self) -> np.ndarray:
         cfg = self.config
-        top = scene.object_top_height(cfg.objects, cfg.object_size)
+        top = bodies.object_top_height(cfg.objects, cfg.object_size)
         return self.rgbd.perceive(self.client, **object_perception(top))
 
     def true_field(self) -> np.ndarray:
@@ -253,9 +252,9 @@ class PileEnv:
         return np.array([p[0], p[1], yaw_of(q)])
 
     def _masks(self) -> None:
-        self.goal_masks = scene_spec.goal_masks(self.goals, self.grid)
+        self.goal_masks = scene.goal_masks(self.goals, self.grid)
         self.goal_mask = self.goal_masks.any(axis=0)
-        self.obstacle_mask = scene_spec.obstacle_mask(self.obstacles, self.grid)
+        self.obstacle_mask = scene.obstacle_mask(self.obstacles, self.grid)
 
     def _goal_distance_pixels(self) -> np.ndarray:
         """EDF of the goal zones in pixels (the evaluation cost's weights)."""
@@ -331,7 +330,7 @@ class PileEnv:
             b.pusher_constraint,
             aim.tolist(),
             jointChildFrameOrientation=c.getQuaternionFromEuler([0, 0, aim_yaw]),
-            maxForce=scene.PUSHER_MAX_FORCE,
+            maxForce=bodies.PUSHER_MAX_FORCE,
         )
         self._physics_step()
         p = c.getBasePositionAndOrientation(b.pusher)[0]
@@ -352,7 +351,7 @@ class PileEnv:
             raise ValueError("call reset() before step()")
         w = self.check_waypoints(waypoints)
         cfg, c, b = self.config, self.client, self.bodies
-        z_low = scene.pusher_center_z()
+        z_low = bodies.pusher_center_z()
         z_high = z_low + cfg.lower_height
         start = w[0]
         # teleport above the first pose (nothing is up there), then lower in
@@ -391,7 +390,7 @@ class PileEnv:
         self._vertical(last, z_low, z_high)
         park = self._park
         c.resetBasePositionAndOrientation(b.pusher, park.tolist(), [0, 0, 0, 1])
-        c.changeConstraint(b.pusher_constraint, park.tolist(), maxForce=scene.PUSHER_MAX_FORCE)
+        c.changeConstraint(b.pusher_constraint, park.tolist(), maxForce=bodies.PUSHER_MAX_FORCE)
         self.num_pushes += 1
         truth = self.true_field()
         obs = truth if self.rgbd is None else self._perceive()
