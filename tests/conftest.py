@@ -1,6 +1,8 @@
 import contextlib
 import os
+import re
 import resource
+from pathlib import Path
 
 import pytest
 
@@ -57,3 +59,14 @@ def disk_full():
     full disk, whatever the writer (Python ignores SIGXFSZ, so the write raises instead of
     killing the process)."""
     return _disk_full_after
+
+
+def _python_blocks(path: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", Path(path).read_text(), re.S)
+
+
+@pytest.fixture(scope="session")
+def python_blocks():
+    """``python_blocks(path)``: the ```python code blocks of a markdown file, in order (the
+    docs' examples, which their tests run as written)."""
+    return _python_blocks

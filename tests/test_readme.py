@@ -1,17 +1,12 @@
 """The README's tour runs as written (real pybullet scene, shipped model)."""
 
-import re
 from pathlib import Path
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def _python_blocks() -> list[str]:
-    return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
-
-
-def test_tour_runs_and_its_push_lowers_the_cost():
-    code, _ = _python_blocks()
+def test_tour_runs_and_its_push_lowers_the_cost(python_blocks):
+    code, _ = python_blocks(README)
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert tuple(scope["r"].shape) == (1, 64, 64)
@@ -22,8 +17,8 @@ def test_tour_runs_and_its_push_lowers_the_cost():
     scope["env"].close()
 
 
-def test_gymnasium_lines_run():
-    _, code = _python_blocks()
+def test_gymnasium_lines_run(python_blocks):
+    _, code = python_blocks(README)
     assert len(code.strip().splitlines()) == 3
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
