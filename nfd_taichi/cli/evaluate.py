@@ -19,230 +19,41 @@ import statistics
 import sys
 from pathlib import Path
 
-from ..evaluation.rollout import PRESETS, SCENE_OPTIONS, SETTINGS, WORKSPACE, RolloutConfig
-from ..evaluation.seeds import SPLITS, describe
-from ..models import MODELS
-from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
-from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
+from ..evaluation.rollout_config import PRESETS, SCENE_OPTIONS, WORKSPACE, RolloutConfig
+from ..evaluation.seeds import describe
+from ..sim.env import EnvConfig
 from .common import (
-    HelpFormatter,
-    add_backend_arguments,
-    add_device_argument,
-    add_planner_arguments,
-    add_threads_argument,
-    add_weight_argument,
-    add_workspace_argument,
     backend_from_args,
     check_checkpoint_file,
-    comma_list,
     entry_point,
     make_parser,
     parse_weights,
     planner_options,
     planning_model,
-    positive_int,
     set_threads,
     workspace_sides,
 )
-
-
-def model_rate(text: str) -> tuple[str, float]:
-    """An argparse type: ``MODEL=LR``, a model's own learning rate."""
-    name, sep, value = text.partition("=")
-    try:
-        lr = float(value)
-    except ValueError:
-        lr = float("nan")
-    if not sep or name not in MODELS or not lr > 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected MODEL=LR, MODEL among {MODELS}")
-    return name, lr
-
-
-def crop_pair(text: str) -> tuple[int, int]:
-    """An argparse type: ``SIZE:MARGIN`` of a cropped rollout (pixels)."""
-    size, sep, margin = text.partition(":")
-    try:
-        if not sep:
-            raise ValueError
-        out = (positive_int(size), int(margin))
-    except (ValueError, argparse.ArgumentTypeError) as e:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected SIZE:MARGIN like 32:4") from e
-    if out[1] < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: the margin must be non-negative")
-    return out
+from .evaluate_args import (
+    add_perception_parser,
+    add_prediction_parser,
+    add_rollout_parser,
+    add_summarize_parser,
+    add_sweep_parser,
+    crop_pair,
+    model_rate,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # the module docstring is the command's description; each subcommand's options are
+    # evaluate_args'
     parser = make_parser(__doc__)
     sub = parser.add_subparsers(dest="mode", required=True, metavar="MODE")
-    d = RolloutConfig()
-
-    r = sub.add_parser(
-        "rollout",
-        help="closed-loop pushing in pybullet (paper Tables 2, 4)",
-        description="Closed-loop rollouts: random piles and goals, planners × settings, "
-        "on a seed split. Resumable; OUT/report.{md,json} after every trial.",
-        formatter_class=HelpFormatter,
-    )
-    r.add_argument("--settings", type=comma_list(tuple(SETTINGS)), default=d.settings,
-                   help=f"comma-separated subset of {','.join(SETTINGS)}")  # fmt: skip
-    r.add_argument("--planners", type=comma_list(ALL_PLANNERS), default=d.planners,
-                   help="planners for gather (with and without an obstacle); expert: scripted, "
-                   "from the true object positions; oc-rs: the rs search through the "
-                   "object-centric analytic model (OC) on them; oc-opt: opt through the "
-                   "soft OC")  # fmt: skip
-    r.add_argument("--other-planners", type=comma_list(ALL_PLANNERS), default=d.other_planners,
-                   help="planners for split and spread (expert: split only)")  # fmt: skip
-    r.add_argument("--split", choices=sorted(SPLITS), default=d.split,
-                   help="scene seeds: dev for tuning, test for reported tables")  # fmt: skip
-    r.add_argument("--trials", type=positive_int, default=d.trials, help="trials 0..TRIALS-1")
-    r.add_argument("--first-trial", type=int, default=d.first_trial,
-                   help="start at this trial (split one evaluation over processes)")  # fmt: skip
-    r.add_argument("--pushes", type=positive_int, default=d.pushes, help="pushes a trial")
-    r.add_argument("--keep-going", action="store_true",
-                   help="go on pushing after full success (a trial stops there by default)")  # fmt: skip
-    e = EnvConfig()
-    g = r.add_argument_group("scene (zero-shot changes to the training scene)")
-    g.add_argument(
-        "--objects", choices=sorted(DEFAULT_SIZES), default=e.objects, help="object kind"
-    )
-    g.add_argument("--num-objects", type=positive_int, default=e.num_objects, help="objects")
-    g.add_argument("--object-size", type=float, help="object size, m (None: the kind's default)")
-    g.add_argument("--pusher-length", type=float, default=e.pusher_length,
-                   help="blade length, m (the model renders the same blade)")  # fmt: skip
-    g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")
-    g.add_argument("--friction", type=float, default=e.friction, help="lateral friction")
-    g.add_argument("--observation", choices=OBSERVATIONS, default=e.observation,
-                   help="the planner's field: the segmentation render, or the one perceived "
-                   "in the RGB-D camera's image (costs and success stay true)")  # fmt: skip
-    add_workspace_argument(g)
-    g.add_argument("--preset", choices=sorted(PRESETS),
-                   help="run each scene of a preset instead: " + "; ".join(
-                       f"{k}: {', '.join(v)}" for k, v in PRESETS.items()))  # fmt: skip
-    add_planner_arguments(r)
-    add_weight_argument(r)
-    r.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
-    r.add_argument("--out", required=True, help="folder of trials.jsonl, config.json, report")
-    add_threads_argument(r, 1)
-    add_device_argument(r)
-    add_backend_arguments(r, "trials")
-
-    s = sub.add_parser(
-        "summarize",
-        help="one report over the trials of one or more rollout folders",
-        description="Summarize the trials.jsonl of one or more rollout folders into one "
-        "report (means ± standard errors); --paired adds success differences against the "
-        "same trials of a base folder.",
-        formatter_class=HelpFormatter,
-    )
-    s.add_argument("dirs", nargs="+", metavar="SOURCE",
-                   help="rollout folders (their trials.jsonl) or .jsonl[.gz] record files")  # fmt: skip
-    s.add_argument("--report", required=True, help="report stem: writes STEM.md and STEM.json")
-    s.add_argument("--paired", metavar="BASE", nargs="+",
-                   help="base rollout folders or record files to pair the trials with")  # fmt: skip
-    s.add_argument("--archive", metavar="FILE.jsonl.gz",
-                   help="also write every record, gzipped, for later pairing and resuming")  # fmt: skip
-    s.add_argument("--policies", nargs="+", metavar="CKPT",
-                   help="add what these learned policies cost: expert pushes, parameters, "
-                   "epochs and training time")  # fmt: skip
-    s.add_argument("--worst-figures", action="store_true",
-                   help="add each row's worst trial with its episode figure (STEM_worst/)")  # fmt: skip
-    s.add_argument("--where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
-                   help="keep the records whose field (a dotted path, e.g. setting=far|gather, "
-                   "planner.horizon=1) has one of the values; repeatable, all must hold")  # fmt: skip
-    s.add_argument("--drop", action="append", nargs="+", default=[], metavar="FIELD=VALUE",
-                   help="drop the records matching all of these conditions (as --where), e.g. "
-                   "trials of a checkpoint since retrained: --drop 'model=DVF 8/256 single' "
-                   "commit=2d9b6cb4c364; repeatable, each one drops its own matches")  # fmt: skip
-    s.add_argument("--base-where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
-                   help="the same for the --paired base records")  # fmt: skip
-
-    w = sub.add_parser(
-        "sweep",
-        help="one gather push per trial at several sample counts",
-        description="The effect of the sample budget on one gather push (refine = samples/8).",
-        formatter_class=HelpFormatter,
-    )
-    w.add_argument("--samples", required=True, help="comma-separated counts, e.g. 32,128,256")
-    w.add_argument("--planners", type=comma_list(PLANNERS), default=("opt",), help="planners")
-    w.add_argument("--trials", type=positive_int, default=4, help="trials (scenes)")
-    w.add_argument("--split", choices=sorted(SPLITS), default="dev", help="scene seeds")
-    w.add_argument("--iters", type=int, default=PlannerConfig.iters, help="Adam steps")
-    w.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
-    w.add_argument("--out", required=True, help="folder of sweep.jsonl and the report")
-    add_threads_argument(w, 1)
-
-    p = sub.add_parser(
-        "prediction",
-        help="single-step and sequential MSE on held-out episodes (paper Fig. 4a)",
-        description="With --checkpoint: that model on the episodes it never trained on. "
-        "Without: train each of --models on nested subsets of --sizes transitions for "
-        "--steps Adam steps and compare (resumable through STEM.json).",
-        formatter_class=HelpFormatter,
-    )
-    p.add_argument("--data", required=True, help="HDF5 transition dataset")
-    p.add_argument("--checkpoint", nargs="+",
-                   help="evaluate these checkpoints (no training), one row each; 'oc': the "
-                   "analytic OC model; a particle model predicts from the recorded objects")  # fmt: skip
-    p.add_argument("--all-rows", action="store_true",
-                   help="with --checkpoint: every row of DATA (a file no model trained on)")  # fmt: skip
-    p.add_argument("--crops", type=crop_pair, nargs="*", default=[],
-                   help="with --checkpoint: also the sequential MSE of rollouts cropped SIZE:MARGIN")  # fmt: skip
-    p.add_argument("--every", type=positive_int,
-                   help="with --checkpoint: compare fields every EVERY recorded steps (default: each "
-                   "model's stride; set it to compare models of different strides)")  # fmt: skip
-    p.add_argument("--sizes", type=positive_int, nargs="+", default=[2000, 6000, 20000],
-                   help="training-set sizes (transitions, whole episodes)")  # fmt: skip
-    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="models")
-    p.add_argument("--steps", type=positive_int, default=600, help="Adam steps per model")
-    p.add_argument("--patience", type=positive_int,
-                   help="train each model to convergence instead: stop once this many epochs "
-                   "bring no better loss on a tenth of its data held back")  # fmt: skip
-    p.add_argument("--epochs", type=positive_int, default=300, help="with --patience: at most")
-    p.add_argument("--augment", nargs="*", choices=MODELS, metavar="MODEL",
-                   help="train these models with the 8 symmetries of the square (train.py "
-                   "--augment); with no model named, every one")  # fmt: skip
-    p.add_argument("--test-data",
-                   help="without --checkpoint: score every model on every row of this file (one "
-                   "no model trained on) in place of DATA's held-out episodes")  # fmt: skip
-    p.add_argument("--stride", type=positive_int, default=1,
-                   help="train every model to predict STRIDE recorded steps at once "
-                   "(train.py --stride)")  # fmt: skip
-    p.add_argument("--dvf-width", type=positive_int, default=8, help="DVF conv width")
-    p.add_argument("--dvf-latent", type=positive_int, default=256, help="DVF bottleneck units")
-    p.add_argument("--batch-size", type=positive_int, default=32, help="batch size")
-    p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate")
-    p.add_argument("--model-lr", nargs="+", type=model_rate, default=[], metavar="MODEL=LR",
-                   help="a model's own learning rate in place of --lr")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="split, subset and init seed")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out episodes")
-    p.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
-    p.add_argument("--runs", help="with --patience: the models' checkpoints, from which a rerun "
-                   "continues a cut-off training (default: STEM_runs beside the report)")  # fmt: skip
-    p.add_argument("--rollout-trials", type=positive_int,
-                   help="with --patience: also plan with each trained model in closed loop, "
-                   "trials 0..N-1 of the gather setting (the paper appendix's rollout loss), "
-                   "into RUNS/MODEL@SIZE/rollout (resumable)")  # fmt: skip
-    p.add_argument("--rollout-split", choices=sorted(SPLITS), default="test",
-                   help="with --rollout-trials: the scene seeds")  # fmt: skip
-    p.add_argument("--rollout-planner", choices=PLANNERS, default="rs",
-                   help="with --rollout-trials: the planner, at its default budget")  # fmt: skip
-    add_threads_argument(p, None)
-
-    c = sub.add_parser(
-        "perception",
-        help="the RGB-D camera's perceived field against the segmentation field",
-        description="Settled random piles of a seed split seen by the simulated RGB-D camera: "
-        "mean squared error, IoU and mass error of the perceived density field against the "
-        "segmentation field, as calibrated and with each camera fault on its own "
-        "(pose error, pixel noise, blur, lighting).",
-        formatter_class=HelpFormatter,
-    )
-    c.add_argument("--split", choices=sorted(SPLITS), default="test",
-                   help="scene seeds: dev for tuning, test for reported tables")  # fmt: skip
-    c.add_argument("--scenes", type=positive_int, default=200,
-                   help="scenes 0..SCENES-1 of the split (odd ones with an obstacle)")  # fmt: skip
-    c.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
+    add_rollout_parser(sub)
+    add_summarize_parser(sub)
+    add_sweep_parser(sub)
+    add_prediction_parser(sub)
+    add_perception_parser(sub)
     return parser
 
 
@@ -390,13 +201,9 @@ def _prediction(args, command: str) -> int:
     import json
 
     from ..data.dataset import TransitionDataset
-    from ..evaluation.prediction import (
-        evaluate_checkpoint,
-        prediction_model,
-        prediction_sweep,
-        sweep_runs,
-    )
+    from ..evaluation.prediction import evaluate_checkpoint, prediction_model
     from ..evaluation.render import checkpoint_table, prediction_table
+    from ..evaluation.size_sweep import prediction_sweep, sweep_runs
     from ..reports import provenance, write_report
     from ..training.loop import TrainConfig
 
@@ -496,6 +303,8 @@ def _perception(args, command: str) -> int:
 
 
 main = entry_point(build_parser, _dispatch, "evaluate.py")
+
+__all__ = ["build_parser", "crop_pair", "main", "model_rate", "trial_line"]
 
 if __name__ == "__main__":
     sys.exit(main())
