@@ -342,3 +342,24 @@ def test_a_planner_that_predicts_no_gain_stays_and_says_so(tmp_path, checkpoint,
     assert "push 0: stay (no push is predicted to lower the plan cost" in printed
     (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
     assert ep["stopped"] == {"push": 0, "why": "stay"} and ep["pushes"][0]["stay"]
+
+
+def test_the_transporter_planner_runs_the_shipped_policy_without_a_checkpoint(tmp_path, capsys):
+    from nfd_taichi.policies.transporter import checkpoint_tag, shipped_policy_path
+
+    out = tmp_path / "out"
+    argv = ["--planner", "transporter", "--pushes", "1", "--num-objects", "6", "--out", str(out)]
+    assert load_script().main(argv) == 0
+    shipped = shipped_policy_path()
+    assert f"learned policy: {shipped} ({checkpoint_tag(shipped)})" in capsys.readouterr().out
+    config = json.loads((out / "config.json").read_text())
+    assert config["policy"] == {"checkpoint": str(shipped), "tag": checkpoint_tag(shipped)}
+    (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
+    assert ep["planner"]["planner"] == "transporter" and len(ep["pushes"]) == 1
+    # a named checkpoint that is not there fails loudly, with nothing written
+    missing = tmp_path / "none.pt"
+    bad = tmp_path / "bad"
+    argv = [*argv[:-1], str(bad), "--policy-checkpoint", str(missing)]
+    assert load_script().main(argv) == 2
+    assert f"--policy-checkpoint {missing} does not exist" in capsys.readouterr().err
+    assert not bad.exists()

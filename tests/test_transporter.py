@@ -1,7 +1,7 @@
 """The Transporter-style push policy and its expert data: heatmap shapes, the rotation
 symmetry the architecture guarantees, augmentation that turns inputs and labels together,
 imitation that overfits one batch, deterministic and resumable expert files, checkpoints
-that fail loudly, plans inside the expert's constraints, NFD seeded by its proposals with
+that fail loudly (none named: the shipped one, under the same run keys), plans inside the expert's constraints, NFD seeded by its proposals with
 run keys unchanged without it, and one-trial runs of both from the command line."""
 
 from __future__ import annotations
@@ -31,10 +31,12 @@ from nfd_taichi.policies.transporter import (
     PolicyTrainConfig,
     TransporterConfig,
     TransporterNet,
+    checkpoint_tag,
     load_policy,
     losses,
     num_parameters,
     rotate_batch,
+    shipped_policy_path,
     train_transporter,
 )
 from nfd_taichi.scene import sample_scene
@@ -211,16 +213,34 @@ def test_checkpoint_record_training_determinism_and_loud_failures(
         load_policy(broken)
     with pytest.raises(ValueError, match="not a transporter policy"):
         load_policy(DEFAULT_CHECKPOINT)  # the shipped NFD model's
-    with pytest.raises(ValueError, match="policy_checkpoint"):
-        PlannerConfig(planner="transporter")
-    with pytest.raises(ValueError, match="policy_checkpoint"):
-        PlannerConfig(planner="opt", init="transporter")
     PlannerConfig(planner="expert", init="transporter")  # policies ignore init
     cfg = config_for_model(model, planner="transporter", policy_checkpoint=str(tmp_path / "x"))
     with pytest.raises(ValueError, match="does not exist"):
         make_planner("transporter", model, cfg)
     with pytest.raises(ValueError, match="gather"):
         check_task("transporter", "spread")
+
+
+def test_no_policy_checkpoint_means_the_shipped_policy_with_the_same_keys(model):
+    """None loads the shipped 1k policy, and a run without a checkpoint has the keys of one
+    naming the shipped file: stores keep their trials whichever way it was asked for."""
+    shipped = shipped_policy_path()
+    assert shipped.name == "transporter_1k.pt" and shipped.is_file()
+    net, record = load_policy(None)
+    named, named_record = load_policy(shipped)
+    for k, v in named.state_dict().items():
+        torch.testing.assert_close(net.state_dict()[k], v, rtol=0, atol=0)
+    assert record == named_record and checkpoint_tag(None) == checkpoint_tag(shipped)
+    for planner, extra in (("transporter", {}), ("opt", {"init": "transporter"})):
+        default = config_for_model(model, planner=planner, **extra)
+        assert default.policy_checkpoint is None and default.uses_policy
+        given = config_for_model(model, planner=planner, policy_checkpoint=str(shipped), **extra)
+        assert run_key("dev", "gather", planner, default, 0) == run_key(
+            "dev", "gather", planner, given, 0
+        )
+        assert budget_label(planner, default) == budget_label(planner, given)
+    planner = make_planner("transporter", model, config_for_model(model, planner="transporter"))
+    assert planner.record == named_record
 
 
 def test_policy_training_flushes_denormals_to_zero(expert_file, tmp_path):

@@ -195,7 +195,7 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         choices=INITS,
         default=d.init,
         help="transporter: the learned policy's best pushes replace as many random draws "
-        "(gather; needs --policy-checkpoint)",
+        "(gather; the policy of --policy-checkpoint)",
     )
     g.add_argument(
         "--init-proposals",
@@ -214,7 +214,8 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy-checkpoint",
         default=d.policy_checkpoint,
         help="the learned policy's checkpoint (train.py transporter), for --planner "
-        "transporter and --init transporter",
+        "transporter and --init transporter (None: the shipped "
+        "nfd_taichi/checkpoints/transporter_1k.pt)",
     )
 
 

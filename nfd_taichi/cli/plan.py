@@ -58,8 +58,9 @@ def build_parser():
         "--planner", choices=ALL_PLANNERS, default=PlannerConfig.planner,
         help="rs | opt | curve through the model; expert: scripted, from the true object "
         "positions (gather, split); transporter: the policy learned from the expert's pushes "
-        "(gather, --policy-checkpoint); oc-rs: rs through the object-centric analytic model "
-        "(OC) on those positions; oc-opt: opt through the soft OC",
+        "(gather, split; --policy-checkpoint, the shipped one by default); oc-rs: rs through "
+        "the object-centric analytic model (OC) on those positions; oc-opt: opt through the "
+        "soft OC",
     )  # fmt: skip
     add_planner_arguments(p)
     p.add_argument(
@@ -175,13 +176,9 @@ def _main(args, command: str) -> int:
     num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
     model = planning_model(args.checkpoint, args.device)
     cfg = config_for_model(model, planner=args.planner, **planner_options(args), seed=args.seed)
-    if cfg.uses_policy:  # a missing or damaged policy fails before anything is written
-        from ..policies.transporter import load_policy
-
-        check_checkpoint_file(cfg.policy_checkpoint, "--policy-checkpoint")
-        load_policy(cfg.policy_checkpoint)
-        if cfg.seeded:
-            check_task(cfg.init, args.task)
+    policy = _policy(cfg)
+    if cfg.seeded:
+        check_task(cfg.init, args.task)
     weights = parse_weights(args.weight)
     if args.pusher_length is not None:
         if not args.pusher_length > 0:
@@ -197,7 +194,7 @@ def _main(args, command: str) -> int:
         ]
         Task(args.task, model.grid, goals, weights=weights)  # the zones fit the task
     if args.observation == "image":
-        return _plan_from_image(args, command, model, cfg, goals or [], weights)
+        return _plan_from_image(args, command, model, cfg, goals or [], weights, policy)
 
     from ..evaluation.episode import env_for_model, run_episode
     from ..evaluation.media import save_episode_figure, save_episode_gif
@@ -208,7 +205,7 @@ def _main(args, command: str) -> int:
 
     out = Path(args.out)
     config = {"command": command, "args": vars(args), "planner": asdict(cfg),
-              "env": env.config.to_dict()}  # fmt: skip
+              "policy": policy, "env": env.config.to_dict()}  # fmt: skip
     episodes = []
     try:
         for e in range(args.episodes):
@@ -275,7 +272,27 @@ def _main(args, command: str) -> int:
     return 0
 
 
-def _plan_from_image(args, command: str, model, cfg, goals: list[dict], weights) -> int:
+def _policy(cfg: PlannerConfig) -> dict | None:
+    """The learned policy ``cfg`` runs (None where it runs none): its file, the shipped one
+    where ``--policy-checkpoint`` names none, and tag, printed and kept in the outputs. A
+    missing or damaged one fails here, before anything is written."""
+    if not cfg.uses_policy:
+        return None
+    from ..policies.transporter import checkpoint_tag, load_policy, policy_path
+
+    check_checkpoint_file(cfg.policy_checkpoint, "--policy-checkpoint")
+    load_policy(cfg.policy_checkpoint)
+    policy = {
+        "checkpoint": str(policy_path(cfg.policy_checkpoint)),
+        "tag": checkpoint_tag(cfg.policy_checkpoint),
+    }
+    print(f"learned policy: {policy['checkpoint']} ({policy['tag']})", flush=True)
+    return policy
+
+
+def _plan_from_image(
+    args, command: str, model, cfg, goals: list[dict], weights, policy: dict | None
+) -> int:
     """One push planned on the field of a photo, written for a robot controller."""
     import torch
 
@@ -316,6 +333,7 @@ def _plan_from_image(args, command: str, model, cfg, goals: list[dict], weights)
         task=args.task,
         goals=[{"center": list(g["center"]), "half_size": list(g["half_size"])} for g in goals],
         planner=asdict(cfg),
+        policy=policy,
         field_mass_pixels=float(field.sum()),
         eval_cost=cost0,
         predicted_plan_cost=plan.predicted_cost,

@@ -106,7 +106,8 @@ random rotations, early stopping on the held-out scenes' loss; deterministic for
 Writes OUT (the checkpoint: config, best weights, learning curve, data settings) whenever the
 validation loss improves, and OUT with .json for its suffix (the learning curve) at the end.
 Plan with it: plan.py --planner transporter --policy-checkpoint OUT, or seed NFD with it:
---init transporter --policy-checkpoint OUT.
+--init transporter --policy-checkpoint OUT (without --policy-checkpoint both run the shipped
+nfd_taichi/checkpoints/transporter_1k.pt).
 """
 
 

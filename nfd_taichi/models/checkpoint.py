@@ -1,5 +1,5 @@
 """Checkpoint files: read with every failure turned into a ``ValueError``, written atomically.
-The shipped model lives in ``nfd_taichi/checkpoints/``."""
+The shipped model and the shipped learned policy live in ``nfd_taichi/checkpoints/``."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from ..atomic_io import atomic_write
 
 CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nfd_default.pt"
+# the learned push policy read where none is named (``policies.transporter.load_policy``)
+DEFAULT_POLICY = CHECKPOINT_DIR / "transporter_1k.pt"
 
 
 def weights_tag(model) -> str | None:
@@ -79,17 +81,23 @@ def model_checkpoint(model, fmt: str, version: int, config: dict, pusher: dict) 
     }
 
 
-def unpack_checkpoint(ckpt, fmt: str, version: int, name: str) -> tuple:
-    """``(grid, config, pusher, state, training)`` of a ``model_checkpoint`` of format
-    ``fmt``; ``ValueError`` naming ``name`` for another format, version or a missing entry."""
-    from ..grid import Grid
-
+def check_format(ckpt, fmt: str, version: int, name: str) -> None:
+    """``ValueError`` naming ``name`` unless ``ckpt`` is a dict of format ``fmt`` and
+    ``version``."""
     if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
         raise ValueError(f"not a {name} checkpoint (missing or wrong 'format' entry)")
     if ckpt.get("version") != version:
         raise ValueError(
             f"{name} checkpoint version {ckpt.get('version')!r}, this code reads {version}"
         )
+
+
+def unpack_checkpoint(ckpt, fmt: str, version: int, name: str) -> tuple:
+    """``(grid, config, pusher, state, training)`` of a ``model_checkpoint`` of format
+    ``fmt``; ``ValueError`` naming ``name`` for another format, version or a missing entry."""
+    from ..grid import Grid
+
+    check_format(ckpt, fmt, version, name)
     try:
         grid, config = Grid.from_dict(ckpt["grid"]), dict(ckpt["config"])
         return (

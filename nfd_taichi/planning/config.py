@@ -93,8 +93,8 @@ class PlannerConfig:
     # "none": draws only. Policies ignore it.
     init: str = "none"
     init_proposals: int = 16
-    # the learned policy's checkpoint (``policies.transporter``): planner "transporter" and
-    # init "transporter" need one
+    # the learned policy's checkpoint (``policies.transporter``) for planner "transporter"
+    # and init "transporter"; None: the shipped one (``transporter.shipped_policy_path``)
     policy_checkpoint: str | None = None
     # stay (push nothing, ``Plan.stay``) when the best push found is predicted to lower the
     # plan cost by no more than this (plan-cost units; None: always push)
@@ -108,11 +108,6 @@ class PlannerConfig:
         if int(self.init_proposals) != self.init_proposals or self.init_proposals < 1:
             raise ValueError(
                 f"PlannerConfig.init_proposals must be a positive integer, got {self.init_proposals}"
-            )
-        if self.uses_policy and self.policy_checkpoint is None:
-            raise ValueError(
-                f"planner {self.planner!r} with init {self.init!r} needs the learned policy's "
-                "checkpoint: PlannerConfig.policy_checkpoint (--policy-checkpoint)"
             )
         for name in ("samples", "refine", "num_points", "degree", "chunk"):
             v = getattr(self, name)

@@ -52,7 +52,8 @@ def make_planner(name: str, model, cfg: PlannerConfig | None = None) -> Planner:
     """The planner ``name`` (a ``PlannerConfig.planner``) for ``model``: the NFD search
     through it (seeded by the learned policy where ``cfg.init`` names it), or a policy
     pushing the blade it renders on its grid's env (the learned one from
-    ``cfg.policy_checkpoint``: ``ValueError`` where it is missing or damaged)."""
+    ``cfg.policy_checkpoint``, the shipped one where it is None: ``ValueError`` where the
+    file is missing or damaged)."""
     planner_tasks(name)  # a known name
     if name in PLANNERS:
         init = None
