@@ -69,9 +69,9 @@ def test_the_compute_table_times_a_trained_baseline_in_place_of_the_built_one(tm
     assert built["DPI"].config == DPIConfig(hidden=8, steps=2, radius=0.045)
     assert built["DVF-improved"].num_parameters() < built["DVF"].num_parameters()
     with pytest.raises(ValueError, match="not a baseline"):
-        models.models(["nfd_taichi/checkpoints/nfd_default.pt"])
+        models.models(["nfd_taichi/checkpoints/nfd_8_16_gated.pt"])
     # bad input: exit 2 before anything is timed
-    assert main(["--only", "models", "--baseline", "nfd_taichi/checkpoints/nfd_default.pt"]) == 2
+    assert main(["--only", "models", "--baseline", "nfd_taichi/checkpoints/nfd_8_16_gated.pt"]) == 2
     assert main(["--only", "kernels", "--baseline", str(tmp_path / "dpi.pt")]) == 2
 
 

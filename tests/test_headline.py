@@ -58,6 +58,12 @@ def test_the_readme_block_is_the_generated_one(block):
     assert splice(text, block) == text, "stale: run `python scripts/readme_results.py`"
 
 
+def test_the_readme_fits_150_lines_none_over_the_line_limit():
+    lines = README.read_text().splitlines()
+    assert len(lines) <= 150
+    assert max(len(line) for line in lines) <= MAX_LINE
+
+
 def test_every_results_line_is_short_and_every_row_ends_in_its_report_link():
     lines = _block(README.read_text())
     assert max(len(line) for line in lines) <= MAX_LINE

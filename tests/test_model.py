@@ -358,7 +358,7 @@ def test_every_shipped_checkpoint_loads_and_says_what_a_prediction_spans():
         val = [h["val_loss"] for h in record["history"]]
         assert record["best_val_loss"] == min(val) and val[record["best_epoch"]] == min(val)
     labels = {p.name: load_model(p).label for p in shipped if p not in policies}
-    assert labels["nfd_default.pt"].endswith("stride2")
+    assert labels["nfd_8_16_gated.pt"].endswith("stride2")
     assert labels["nfd_8_16_single.pt"].endswith(" single")
     conserving = load_model(CHECKPOINT_DIR / "nfd_transport.pt")
     assert conserving.conserves_mass and labels["nfd_transport.pt"].endswith("stay-gate stride2")

@@ -341,7 +341,11 @@ def test_cropped_planning_lowers_the_cost_and_scores_by_cropped_rollouts(model):
     obstacle = GRID.disk_mask((0.53, 0.03), 0.03)
     hard = Task("gather", GRID, [GOAL], obstacle)
     poses = plan.waypoints[None]
-    frames = model.rollout(torch.as_tensor(s)[None], poses, crop=32, crop_margin=cfg.crop_margin)
+    # a mass-conserving model's rollouts treat the obstacle as blocked pixels
+    walls = {"blocked": hard.obstacle_mask} if model.conserves_mass else {}
+    frames = model.rollout(
+        torch.as_tensor(s)[None], poses, crop=32, crop_margin=cfg.crop_margin, **walls
+    )
     expected = hard.plan_cost(frames, model.render(poses), torch.as_tensor(s))
     assert float(expected) > float(hard.plan_cost(frames, None, torch.as_tensor(s)))
     windowed = predicted_cost(model, s, plan.waypoints, hard, cfg)

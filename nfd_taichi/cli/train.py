@@ -5,7 +5,7 @@ Transporter-style push policy on an expert dataset.
     nfd-train --data data/train.h5 --out runs/nfd --epochs 12
     nfd-train --data data/train.h5 --out runs/dvf --model dvf --epochs 200 --patience 10
     nfd-train --data data/train.h5 --out runs/nfd --epochs 12 --resume
-    nfd-train ... --export nfd_taichi/checkpoints/nfd_default.pt
+    nfd-train ... --head transport --stay-gate --export nfd_taichi/checkpoints/nfd_transport.pt
 
 Writes OUT/config.json (the resolved settings), OUT/last.pt (resumable) every epoch,
 OUT/best.pt on the best validation MSE and OUT/history.json; --export copies best.pt there

@@ -249,15 +249,15 @@ def closed_loop_caption(reports: Reports, records: Sequence[Record]) -> str:
     pushes = _only({len(r["mean_success_by_push"]) for r in records}, "pushes")
     budget = budget_in_words(_first(records, "a gradient search", planner="opt")["budget"])
     return (
-        f"{_split_and_trials(records)}, {pushes} pushes, {budget} (Opt, Curve);"
-        f" {_link('lookahead')}, {_link('sampler')}"
+        f"the U-Net `nfd_8_16_gated.pt`, {_split_and_trials(records)}, {pushes} pushes,"
+        f" {budget}; {_link('lookahead')}"
     )
 
 
 def zero_shot_caption(reports: Reports, records: Sequence[Record]) -> str:
     planner = _only({r["planner"] for r in records}, "planner")
     return (
-        f"NFD-{planner.capitalize()}, the shipped model, {_split_and_trials(records)}, one"
+        f"NFD-{planner.capitalize()}, the U-Net, {_split_and_trials(records)}, one"
         f" training-scene property changed; camera: {_link('rollout_camera')}"
     )
 
@@ -285,7 +285,7 @@ def compute_caption(reports: Reports, records: Sequence[Record]) -> str:
 
 # --- the tables: one line a row ----------------------------------------------------------
 
-NFD = "NFD 8/16 stem2 add stride2"  # the shipped model's label in the reports
+NFD = "NFD 8/16 stem2 add stride2"  # the U-Net's label in the reports (`nfd_8_16_gated.pt`)
 # the shipped policies' tags, as transporter.json's "policies" names them
 POLICY_TAGS = {"transporter_1k.pt": "c04b8139", "transporter_10k.pt": "28191f01"}
 POLICY_1K, POLICY_10K = POLICY_TAGS["transporter_1k.pt"], POLICY_TAGS["transporter_10k.pt"]
@@ -323,7 +323,7 @@ ZERO_SHOT_ROWS = (
 )  # fmt: skip
 
 PREDICTION_ROWS = (
-    row("NFD, shipped (2 recorded steps a prediction)", "prediction_test", label=NFD, stride=2),
+    row("NFD U-Net (`nfd_8_16_gated.pt`), 2 steps a prediction", "prediction_test", label=NFD, stride=2),
     row("DVF, step by step", "prediction_test", label="DVF 8/256 stride2"),
     row("DVF-improved, step by step", "prediction_test", label="DVF-improved 8/256 stride2"),
     row("DPI (particle GNN), true positions", "prediction_test", label="DPI 64x5 r3cm stride2"),

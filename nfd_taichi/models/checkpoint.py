@@ -15,7 +15,7 @@ from ..array_digest import array_digest
 from ..atomic_io import atomic_write
 
 CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"
-DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nfd_default.pt"
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "nfd_transport.pt"
 # the learned push policy read where none is named (``policies.transporter.load_policy``)
 DEFAULT_POLICY = CHECKPOINT_DIR / "transporter_1k.pt"
 

@@ -400,7 +400,7 @@ class NFDModel(nn.Module):
 
     @classmethod
     def pretrained(cls, grid: Grid | None = None) -> NFDModel:
-        """The default model shipped in ``nfd_taichi/checkpoints/nfd_default.pt`` (eval mode)."""
+        """The default model shipped in ``nfd_taichi/checkpoints/nfd_transport.pt`` (eval mode)."""
         if not DEFAULT_CHECKPOINT.exists():
             raise ValueError(f"the shipped checkpoint {DEFAULT_CHECKPOINT} is missing")
         return cls.load(DEFAULT_CHECKPOINT, grid)

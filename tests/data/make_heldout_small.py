@@ -3,9 +3,9 @@ shipped model never trained on, written with the project's ``TransitionWriter``.
 
     python tests/data/make_heldout_small.py [--source data/train.h5] [--episodes 6]
 
-Episodes are the first ones past the last the shipped model trained on
-(``max(training_info["train_episodes"])``): each episode's scene comes from its own seed,
-so they are scenes its training never saw.
+Episodes are the first ones the shipped model never trained on (its validation episodes,
+absent from ``training_info["train_episodes"]``): each episode's scene comes from its own
+seed, so they are scenes its training never saw.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ OUT = Path(__file__).with_name("heldout_small.h5")
 def build(source: str, episodes: int, out: Path = OUT) -> list[int]:
     ds = TransitionDataset(source)
     seen = set(load_model().training_info["train_episodes"])
-    later = [int(e) for e in np.unique(ds.episode) if e > max(seen)]
-    chosen = later[:episodes]
+    unseen = [int(e) for e in np.unique(ds.episode) if e not in seen]
+    chosen = unseen[:episodes]
     if len(chosen) < episodes:
         raise ValueError(f"only {len(chosen)} held-out episodes in {source}")
     if out.exists():
