@@ -201,6 +201,15 @@ def paper(r: Record) -> str:
     )
 
 
+def mass_range(r: Record) -> str:
+    """The predicted push-end mass over the start's: mean (min–max); a dash where the model
+    predicts no field sequence to weigh."""
+    m = r.get("mass_ratio")
+    if not m:
+        return DASH
+    return f"{m['mean']:.3f} ({m['min']:.2f}–{m['max']:.2f})"
+
+
 def xi(r: Record) -> str:
     """A correlation length, or "unbounded" where the correlation does not decay."""
     fit = r["fit"]
@@ -286,6 +295,7 @@ def compute_caption(reports: Reports, records: Sequence[Record]) -> str:
 # --- the tables: one line a row ----------------------------------------------------------
 
 NFD = "NFD 8/16 stem2 add stride2"  # the U-Net's label in the reports (`nfd_8_16_gated.pt`)
+TRANSPORT = "NFD 8/16 stem2 add transport stay-gate stride2"  # the default model's label
 # the shipped policies' tags, as transporter.json's "policies" names them
 POLICY_TAGS = {"transporter_1k.pt": "c04b8139", "transporter_10k.pt": "28191f01"}
 POLICY_1K, POLICY_10K = POLICY_TAGS["transporter_1k.pt"], POLICY_TAGS["transporter_10k.pt"]
@@ -323,6 +333,7 @@ ZERO_SHOT_ROWS = (
 )  # fmt: skip
 
 PREDICTION_ROWS = (
+    row("NFD, mass-conserving (default), 2 steps a prediction", "prediction_test", label=TRANSPORT),
     row("NFD U-Net (`nfd_8_16_gated.pt`), 2 steps a prediction", "prediction_test", label=NFD, stride=2),
     row("DVF, step by step", "prediction_test", label="DVF 8/256 stride2"),
     row("DVF-improved, step by step", "prediction_test", label="DVF-improved 8/256 stride2"),
@@ -373,6 +384,7 @@ TABLES = (
             ("MFLOP a prediction", value_of("flops_per_prediction", "{:.1f}", 1e-6, optional=True)),
             ("seq. MSE ± s.e.", plus_minus("seq_mse", "seq_mse_se", 2, 1e3, optional=True)),
             ("push-end MSE ± s.e.", plus_minus("end_mse", "end_mse_se", 2, 1e3)),
+            ("push-end mass / start", mass_range),
         ),
         PREDICTION_ROWS,
     ),
