@@ -177,7 +177,7 @@ def test_paper_numbers_follow_the_model_family_of_a_row():
 
 
 def test_by_push_legend_names_what_sets_each_row_apart(tmp_path):
-    from nfd_taichi.evaluation.report import save_by_push_figure, series_labels
+    from nfd_taichi.evaluation.by_push_figure import save_by_push_figure, series_labels
 
     base = "256/256/10, 8 steps"
 
@@ -185,16 +185,17 @@ def test_by_push_legend_names_what_sets_each_row_apart(tmp_path):
         return dict(split="test", setting=setting, model=model, planner=planner, budget=budget)
 
     rows = [
-        row("NFD"),
-        row("NFD", budget=f"{base}, 16 draws from transporter c04b8139"),
+        row("NFD [0123abcd]"),
+        row("NFD [0123abcd]", budget=f"{base}, 16 draws from transporter c04b8139"),
         row("DVF"),
         row("none (learned policy)", "transporter", "no search, policy 28191f01"),
         row("NFD", setting="split"),
     ]
-    labels = series_labels(rows)
-    assert labels == ["NFD opt", "NFD opt, 16 draws from transporter c04b8139", "DVF opt",
+    policies = [{"path": "nfd_taichi/checkpoints/transporter_1k.pt", "tag": "c04b8139"}]
+    labels = series_labels(rows, policies)
+    assert labels == ["NFD opt", "NFD opt, 16 draws from transporter 1k", "DVF opt",
                       "transporter", "NFD opt"]  # fmt: skip
     for r in rows:
         r["mean_success_by_push"], r["se_success_by_push"] = [0.2, 0.5], [0.01, 0.02]
-    save_by_push_figure(rows, tmp_path / "f.png")
+    save_by_push_figure(rows, tmp_path / "f.png", policies)
     assert (tmp_path / "f.png").stat().st_size > 1000

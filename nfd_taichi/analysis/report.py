@@ -8,31 +8,30 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic_io import atomic_write
 from ..reports import markdown_table
 from .curves import CorrelationCurve
 from .fit import ExpFit
 
-_STYLE = {"dataset": "k", "FCN (untrained)": "tab:red", "MLP (untrained)": "tab:blue"}
+# the data's curve in black; the models' in the shared palette's first colours
+_DATASET = "dataset"
 
 
 def plot_curves(path: str | Path, curves: list[CorrelationCurve], fits: list[ExpFit]) -> None:
     """A figure like the paper's Fig. 3: curves, exp(-d/ξ) fits (dotted) and the 1/e line."""
-    import matplotlib
+    from ..evaluation.figure_style import PALETTE, pyplot, save_figure, series_style
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.0, 3.6), dpi=150)
-    for k, (c, f) in enumerate(zip(curves, fits, strict=True)):
-        color = _STYLE.get(c.name, f"C{k + 2}")
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.0, 3.6), layout="constrained")
+    models = [c.name for c in curves if c.name != _DATASET]
+    for c, f in zip(curves, fits, strict=True):
+        style = series_style(models.index(c.name)) if c.name in models else {
+            "color": PALETTE[-2], "linestyle": "-", "marker": "o"}  # fmt: skip
         xi = "∞" if f.unbounded else f"{f.xi:.4f} m"
-        ax.plot(c.distance, c.value, "-o", ms=2.5, color=color, label=f"{c.name}  ξ={xi}")
+        ax.plot(c.distance, c.value, ms=2.5, label=f"{c.name}  ξ={xi}", **style)
         if c.spread is not None:
-            ax.fill_between(
-                c.distance, c.value - c.spread, c.value + c.spread, color=color, alpha=0.15, lw=0
-            )
-        ax.plot(c.distance, np.exp(-c.distance / f.xi_fitted), ":", color=color, lw=1)
+            ax.fill_between(c.distance, c.value - c.spread, c.value + c.spread,
+                            color=style["color"], alpha=0.15, lw=0)  # fmt: skip
+        ax.plot(c.distance, np.exp(-c.distance / f.xi_fitted), ":", color=style["color"], lw=1)
     ax.axhline(1 / math.e, ls="--", color="0.5", lw=1, label="1/e")
     ax.set_xlabel("distance d (m)")
     ax.set_ylabel("C(d) / C(0)")
@@ -42,10 +41,32 @@ def plot_curves(path: str | Path, curves: list[CorrelationCurve], fits: list[Exp
         "top", functions=(lambda d: d / curves[0].workspace, lambda f: f * curves[0].workspace)
     )
     top.set_xlabel("d / workspace side")
-    ax.legend(fontsize=7, frameon=False, loc="center right")
-    fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"), ".png")
-    plt.close(fig)
+    ax.legend(loc="center right")
+    save_figure(fig, path, dpi=120)
+
+
+def curves_from_records(records: list[dict]) -> tuple[list[CorrelationCurve], list[ExpFit]]:
+    """The curves and fits back from their report records (``curve_records``)."""
+    curves, fits = [], []
+    for r in records:
+        distance = np.asarray(r["distance_m"], dtype=float)
+        fraction = np.asarray(r["distance_fraction"], dtype=float)
+        k = int(np.argmax(fraction > 0))  # the workspace side from any bin away from 0
+        curves.append(CorrelationCurve(
+            r["name"], distance, np.asarray(r["value"], dtype=float),
+            np.asarray(r["pairs"]), np.asarray(r["edges_m"], dtype=float),
+            float(distance[k] / fraction[k]),
+            None if r.get("spread") is None else np.asarray(r["spread"], dtype=float),
+            r.get("info", {}),
+        ))  # fmt: skip
+
+        def num(x):
+            return math.inf if x is None else float(x)
+
+        f = r["fit"]
+        fits.append(ExpFit(num(f["xi_m"]), num(f["xi_fitted_m"]), float(f["rmse"]),
+                           num(f["one_over_e_m"]), bool(f["unbounded"])))  # fmt: skip
+    return curves, fits
 
 
 def correlation_table(curves: list[CorrelationCurve], fits: list[ExpFit]) -> str:

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..atomic_io import atomic_write
 from ..grid import Grid
+from .figure_style import GOAL, OBJECTS, OBSTACLE, PUSH
 
 
 def panel_inches(grid: Grid, longer: float = 4.2) -> tuple[float, float]:
@@ -45,12 +46,10 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
             )
         for g in record["goals"]:
             (cx, cy), (hx, hy) = g["center"], g["half_size"]
-            ax.add_patch(
-                Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec="tab:green", lw=2)
-            )
+            ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec=GOAL, lw=2))
         for o in record["scene"].get("obstacles", []):
             if o.get("shape") == "cylinder":
-                ax.add_patch(Circle(o["center"], o["radius"], color="tab:red", alpha=0.6))
+                ax.add_patch(Circle(o["center"], o["radius"], color=OBSTACLE, alpha=0.6))
         cmap = plt.get_cmap("viridis")
         n = max(len(record["pushes"]), 1)
         for k, p in enumerate(record["pushes"]):
@@ -60,7 +59,7 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
         obj = np.asarray(
             record["initial"]["object_poses"] if idx == 0 else record["final_object_poses"]
         )
-        ax.plot(obj[:, 0], obj[:, 1], ".", color="tab:orange", ms=2)
+        ax.plot(obj[:, 0], obj[:, 1], ".", color=OBJECTS, ms=2)
         ax.set_xlim(grid.x_min, grid.x_max)
         ax.set_ylim(grid.y_min, grid.y_max)
         ax.set_aspect("equal")
@@ -94,11 +93,11 @@ def save_plan_figure(
               vmax=1)  # fmt: skip
     for g in goals:
         (cx, cy), (hx, hy) = g["center"], g["half_size"]
-        ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec="tab:green",
+        ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec=GOAL,
                                lw=2))  # fmt: skip
     w = np.asarray(waypoints)
-    ax.plot(w[:, 0], w[:, 1], "-", color="tab:blue", lw=1.5)
-    ax.plot(w[0, 0], w[0, 1], "o", color="tab:blue", ms=4)
+    ax.plot(w[:, 0], w[:, 1], "-", color=PUSH, lw=1.5)
+    ax.plot(w[0, 0], w[0, 1], "o", color=PUSH, ms=4)
     ax.set_xlim(grid.x_min, grid.x_max)
     ax.set_ylim(grid.y_min, grid.y_max)
     ax.set_aspect("equal")

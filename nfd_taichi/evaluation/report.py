@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..atomic_io import atomic_write
 from ..reports import provenance, write_report
 from . import seeds
+from .by_push_figure import save_by_push_figure
 from .render import (
     by_push_table,
     distance_table,
@@ -42,7 +42,7 @@ def write_rollout_report(
     rows = summarize(records)
     commits = sorted({r.get("commit", "unknown") for r in records})
     figure = Path(f"{stem}_by_push.png")
-    save_by_push_figure(rows, figure)
+    save_by_push_figure(rows, figure, policies)
     body = rollout_table(rows) + (
         "\nMeans over trials of the last push; ± is the standard error of the mean. Trials "
         f"from commit(s) {', '.join(commits)}.\n\n## Success after each push\n\n"
@@ -123,64 +123,3 @@ def save_worst_figures(worst: list[tuple[dict, dict]], folder: Path) -> list[str
         save_episode_figure(rec, grid, folder / name)
         names.append(name)
     return names
-
-
-def series_labels(rows: list[dict]) -> list[str]:
-    """A legend label per row: model and planner, plus the budget terms that set it apart.
-
-    Rows of one model and planner in one (split, setting) differ in their budget string
-    (a seeding policy, a horizon, a weight); the terms they do not share go in the label.
-    """
-
-    def peers(r: dict) -> list[dict]:
-        key = (r["split"], r["setting"], r.get("model"), r["planner"])
-        return [q for q in rows if (q["split"], q["setting"], q.get("model"), q["planner"]) == key]
-
-    labels = []
-    for r in rows:
-        common = set.intersection(*(set(q["budget"].split(", ")) for q in peers(r)))
-        model = r.get("model") or ""
-        label = r["planner"] if model.startswith("none") or not model else f"{model} {r['planner']}"
-        label += f" [{r['scene']}]" if r.get("scene") else ""
-        label += "".join(f", {t}" for t in r["budget"].split(", ") if t not in common)
-        labels.append(label)
-    return labels
-
-
-def save_by_push_figure(rows: list[dict], path: Path) -> None:
-    """Success after each push: a panel per (split, setting), a line per row with its s.e. band."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    panels = list(dict.fromkeys((r["split"], r["setting"]) for r in rows))
-    cols = min(len(panels), 4)
-    rows_of_panels = -(-len(panels) // cols)
-    lines = max(sum((r["split"], r["setting"]) == p for r in rows) for p in panels)
-    fig, axes = plt.subplots(rows_of_panels, cols, squeeze=False, sharey=True, dpi=110,
-                             figsize=(4.8 * cols, (3.6 + 0.13 * lines) * rows_of_panels),
-                             layout="constrained")  # fmt: skip
-    drawn = [0] * len(panels)
-    for r, label in zip(rows, series_labels(rows), strict=True):
-        i = panels.index((r["split"], r["setting"]))
-        ax, drawn[i] = axes.flat[i], drawn[i] + 1
-        mean = np.asarray(r["mean_success_by_push"])
-        se = np.nan_to_num(np.asarray(r.get("se_success_by_push") or np.zeros_like(mean)))
-        k = np.arange(1, len(mean) + 1)
-        style = "-" if drawn[i] <= 10 else "--"  # the colour cycle has ten colours
-        (line,) = ax.plot(k, mean, style, marker="o", ms=3, label=label)
-        ax.fill_between(k, mean - se, mean + se, color=line.get_color(), alpha=0.15)
-    for ax in axes.flat[len(panels) :]:
-        ax.set_visible(False)
-    for ax, (split, setting) in zip(axes.flat, panels, strict=False):
-        ax.set_title(f"{setting} ({split})", fontsize=9)
-        ax.set_xlabel("push")
-        ax.set_ylim(0, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.14))
-    for ax in axes[:, 0]:
-        ax.set_ylabel("success (fraction of objects in the goal)")
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", bbox_inches="tight"), ".png")
-    plt.close(fig)

@@ -18,8 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic_io import atomic_write
-
 # the stretch of a curve its tail change is measured over (epochs)
 TAIL = 10
 
@@ -166,28 +164,46 @@ def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
     return headers, rows
 
 
+def curve_from_dict(d: dict[str, Any]) -> Curve:
+    """A curve back from its report record (``Curve.to_dict``)."""
+    return Curve(d["name"], d["model"], d["score"], list(d["epochs"]), list(d["val"]),
+                 list(d["train"]), list(d["epoch_seconds"]), d["max_epochs"],
+                 d["patience"])  # fmt: skip
+
+
 def save_curves_figure(curves: list[Curve], path: str | Path) -> None:
-    """Validation (solid) and training (dashed) score against epoch, one panel per score,
-    log scale."""
-    import matplotlib
+    """Validation (solid, marked) and training (thin dashed) score against epoch, log scale:
+    a panel per score, a crowded one split by model into panels of at most ``MAX_LINES``
+    runs; the ring marks each run's best epoch."""
+    from ..evaluation.figure_style import MAX_LINES, panels_of, pyplot, save_figure, series_style
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    scores = sorted({c.score for c in curves})
-    fig, axes = plt.subplots(1, len(scores), figsize=(6 * len(scores), 4.2), squeeze=False)
-    for ax, score in zip(axes[0], scores, strict=True):
-        for c in (c for c in curves if c.score == score):
-            (line,) = ax.plot(c.epochs, c.val, label=c.name)
-            ax.plot(c.epochs, c.train, "--", color=line.get_color(), alpha=0.5)
-            ax.plot([c.best_epoch], [c.best], "o", color=line.get_color())
+    plt = pyplot()
+    panels = []
+    for score in sorted({c.score for c in curves}):
+        runs = [c for c in curves if c.score == score]
+        parts = panels_of(runs, lambda c: c.model) if len(runs) > MAX_LINES else [([], runs)]
+        for models, part in parts:
+            panels.append((score + (f": {', '.join(dict.fromkeys(models))}" if models else ""),
+                           score, part))  # fmt: skip
+    cols = min(len(panels), 3)
+    grid_rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(grid_rows, cols, squeeze=False, layout="constrained",
+                             figsize=(4.6 * cols, 3.6 * grid_rows))  # fmt: skip
+    for ax, (title, score, runs) in zip(axes.flat, panels, strict=False):
+        for k, c in enumerate(runs):
+            style = series_style(k)
+            every = max(len(c.epochs) // 8, 1)
+            ax.plot(c.epochs, c.val, label=c.name, lw=1.4, ms=3.5, markevery=every, **style)
+            ax.plot(c.epochs, c.train, "--", color=style["color"], lw=0.8, alpha=0.6)
+            ax.plot([c.best_epoch], [c.best], "o", mfc="none", mec=style["color"], ms=7)
         ax.set_yscale("log")
+        ax.set_title(title)
         ax.set_xlabel("epoch")
         ax.set_ylabel(f"{score} (solid), train loss (dashed)")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), ".png")
-    plt.close(fig)
+        ax.legend(fontsize=6.5, loc="best")
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    save_figure(fig, path)
 
 
 def write_curves_report(paths: list[str | Path], stem: str | Path, command: str) -> Path:
