@@ -44,6 +44,7 @@ def test_every_option_has_help_and_shows_its_default(name):
         ("evaluate.py", ["sweep"]),
         ("evaluate.py", ["prediction"]),
         ("evaluate.py", ["perception"]),
+        ("evaluate.py", ["figures"]),
         ("train.py", []),
         ("generate_data.py", []),
         ("correlation.py", []),

@@ -8,6 +8,7 @@ headed by its command, commit, date, machine and seeds).
     nfd-evaluate sweep --samples 32,128,256 --trials 4 --split dev --out out/sweep
     nfd-evaluate prediction --data data/train.h5 --out docs/results/prediction
     nfd-evaluate perception --split test --scenes 200 --out docs/results/perception
+    nfd-evaluate figures --results docs/results       # redraw the figures from the JSON
 
 Rollouts and sweeps resume: a rerun skips the trials already in OUT.
 """
@@ -34,6 +35,7 @@ from .common import (
     workspace_sides,
 )
 from .evaluate_args import (
+    add_figures_parser,
     add_perception_parser,
     add_prediction_parser,
     add_rollout_parser,
@@ -54,12 +56,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_sweep_parser(sub)
     add_prediction_parser(sub)
     add_perception_parser(sub)
+    add_figures_parser(sub)
     return parser
 
 
 def _dispatch(args, command: str) -> int:
     handlers = {"rollout": _rollout, "summarize": _summarize, "sweep": _sweep,
-                "prediction": _prediction, "perception": _perception}  # fmt: skip
+                "prediction": _prediction, "perception": _perception,
+                "figures": _figures}  # fmt: skip
     return handlers[args.mode](args, command)
 
 
@@ -299,6 +303,14 @@ def _perception(args, command: str) -> int:
     result = evaluate_perception(args.split, args.scenes, on_scene=show)
     write_perception_report(args.out, result, args.split, command)
     print(Path(args.out).with_suffix(".md").read_text())
+    return 0
+
+
+def _figures(args, command: str) -> int:
+    from ..evaluation.figures import redraw_figures
+
+    written = redraw_figures(args.results, on_figure=lambda p: print(p, flush=True))
+    print(f"{len(written)} figures redrawn in {args.results}")
     return 0
 
 

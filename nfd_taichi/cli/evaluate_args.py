@@ -230,3 +230,16 @@ def add_perception_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--scenes", type=positive_int, default=200,
                    help="scenes 0..SCENES-1 of the split (odd ones with an obstacle)")  # fmt: skip
     c.add_argument("--out", required=True, help="report stem: writes STEM.md and STEM.json")
+
+
+def add_figures_parser(sub: argparse._SubParsersAction) -> None:
+    """The options of ``figures``: the results folder whose figures are redrawn."""
+    f = sub.add_parser(
+        "figures",
+        help="redraw a results folder's figures from its reports' JSON",
+        description="Redraw every figure the reports of a results folder link (success after "
+        "each push, learning curves, correlation) from the reports' JSON, in the shared "
+        "figure style; each report's .md and .json stay as they are.",
+        formatter_class=HelpFormatter,
+    )
+    f.add_argument("--results", default="docs/results", help="folder of STEM.{md,json} reports")
