@@ -9,6 +9,7 @@ headed by its command, commit, date, machine and seeds).
     nfd-evaluate prediction --data data/train.h5 --out docs/results/prediction
     nfd-evaluate perception --split test --scenes 200 --out docs/results/perception
     nfd-evaluate figures --results docs/results       # redraw the figures from the JSON
+    nfd-evaluate figures --prediction data/test.h5    # push-end predictions (paper Fig. 4b)
 
 Rollouts and sweeps resume: a rerun skips the trials already in OUT.
 """
@@ -309,6 +310,12 @@ def _perception(args, command: str) -> int:
 def _figures(args, command: str) -> int:
     from ..evaluation.figures import redraw_figures
 
+    if args.prediction:
+        from ..evaluation.prediction_figure import save_prediction_fields
+
+        save_prediction_fields(args.prediction, args.figure_out, seed=args.seed)
+        print(args.figure_out)
+        return 0
     written = redraw_figures(args.results, on_figure=lambda p: print(p, flush=True))
     print(f"{len(written)} figures redrawn in {args.results}")
     return 0

@@ -243,3 +243,9 @@ def add_figures_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
     )
     f.add_argument("--results", default="docs/results", help="folder of STEM.{md,json} reports")
+    f.add_argument("--prediction", metavar="DATA",
+                   help="instead, draw push-end predictions of the default model, the gated "
+                   "U-Net and OC on pushes of this recording (paper Fig. 4b)")  # fmt: skip
+    f.add_argument("--figure-out", default="docs/figures/prediction_fields.png",
+                   help="with --prediction: the figure's path")  # fmt: skip
+    f.add_argument("--seed", type=int, default=0, help="with --prediction: the pushes' choice")

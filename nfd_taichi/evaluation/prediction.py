@@ -197,21 +197,30 @@ def push_end_mse(model, dataset, rows: np.ndarray, max_batch: int = 128) -> dict
     pushes = dataset.pushes(rows)
     if not pushes:
         raise ValueError("no pushes among the given rows")
-    k = model_stride(model)
     by_len: dict[int, list[np.ndarray]] = {}
     for p in pushes:
         by_len.setdefault(len(p), []).append(p)
     per_push: list[float] = []
-    for n, group in sorted(by_len.items()):
-        steps = [n - 1] if whole_push_model(model) else sorted({*range(k - 1, n, k), n - 1})
+    for _, group in sorted(by_len.items()):
         for a in range(0, len(group), max_batch):
             rows_ = np.stack(group[a : a + max_batch])  # [B, n] rows in step order
-            poses = np.concatenate([dataset.x_t[rows_[:, :1]], dataset.x_t1[rows_[:, steps]]], 1)
-            pred = predict_fields(model, dataset, rows_[:, 0], poses)[:, -1]
+            pred = predict_push_end(model, dataset, rows_)
             target = torch.from_numpy(dataset.s_t1[rows_[:, -1]].astype(np.float32))
             per_push += ((pred - target) ** 2).mean((-1, -2)).tolist()
     se = float(np.std(per_push, ddof=1) / np.sqrt(len(per_push))) if len(per_push) > 1 else math.nan
     return {"end_mse": float(np.mean(per_push)), "end_mse_se": se, "pushes": len(per_push)}
+
+
+@torch.no_grad()
+def predict_push_end(model, dataset, rows: np.ndarray) -> torch.Tensor:
+    """The last field ``[B, H, W]`` of pushes of equal length (``rows [B, n]``, in step
+    order) predicted from their first: one prediction for a whole-push model, else steps of
+    the model's stride along the recorded poses, the last shorter where ``n`` is not a
+    multiple of it."""
+    n, k = rows.shape[1], model_stride(model)
+    steps = [n - 1] if whole_push_model(model) else sorted({*range(k - 1, n, k), n - 1})
+    poses = np.concatenate([dataset.x_t[rows[:, :1]], dataset.x_t1[rows[:, steps]]], 1)
+    return predict_fields(model, dataset, rows[:, 0], poses)[:, -1]
 
 
 def evaluate_model(
@@ -283,6 +292,17 @@ def check_model_fits_data(model, dataset) -> None:
         )
 
 
+def ready_for_data(model, dataset) -> None:
+    """Check ``model`` fits the recording (``check_model_fits_data``) and give a particle
+    model the footprint of the recording's objects."""
+    check_model_fits_data(model, dataset)
+    if particle_model(model):
+        from ..sim.bodies import footprint_radius
+
+        objects = dataset.meta["objects"]
+        model.use_footprint(footprint_radius(objects["kind"], objects["size"]), objects["kind"])
+
+
 def evaluate_checkpoint(
     model,
     dataset,
@@ -299,12 +319,7 @@ def evaluate_checkpoint(
     fields of every ``every``-th step (``sequential_mse``; only for a step-by-step model
     with cropped rollouts, ``rollout_windows``); a
     model made for another grid or pusher than the data's raises ``ValueError``."""
-    check_model_fits_data(model, dataset)
-    if particle_model(model):
-        from ..sim.bodies import footprint_radius
-
-        objects = dataset.meta["objects"]
-        model.use_footprint(footprint_radius(objects["kind"], objects["size"]), objects["kind"])
+    ready_for_data(model, dataset)
     if all_rows:
         rows = np.arange(len(dataset))
     else:
