@@ -34,7 +34,6 @@ RECORDS = {
     "prediction_sizes": "results",
     "compute": "results.models.rows",
     "planner_speed": "results.planner.rows",
-    "benchmark_sim": "results.sim.backends",
     "benchmark_kernels": "results.kernels",
     "correlation": "curves",
 }
@@ -179,6 +178,38 @@ def plus_minus(path: str, se: str, digits: int, scale: float = 1.0, optional: bo
     return cell
 
 
+def success_after(pushes: int) -> Cell:
+    """The success ± s.e. after the first ``pushes`` pushes of a longer trial (a trial stopped
+    at success keeps its last value), or a dash where the trial had no more pushes."""
+
+    def cell(r: Record) -> str:
+        means, errs = r["mean_success_by_push"], r["se_success_by_push"]
+        if len(means) <= pushes:
+            return DASH
+        return f"{means[pushes - 1]:.3f} ± {errs[pushes - 1]:.3f}"
+
+    return cell
+
+
+def pushes(r: Record) -> str:
+    """A trial's push budget."""
+    return str(len(r["mean_success_by_push"]))
+
+
+def realised_share(r: Record) -> str:
+    """The realised over the predicted gain, summed over a row's pushes (a dash for a planner
+    that predicts none)."""
+    return DASH if r.get("gain") is None else f"{r['gain']['realised_share']:.2f}"
+
+
+def under_half(r: Record) -> str:
+    """The pushes that realised under half of their predicted gain, of all pushes."""
+    g = r.get("gain")
+    if g is None:
+        return DASH
+    return f"{g['share_under_half'] * 100:.1f} % of {g['pushes']}"
+
+
 def seconds(path: str) -> Cell:
     """A duration to the digits a reader compares: ``1 ms``, ``0.6 s``, ``7.0 s``, ``172 s``."""
 
@@ -282,6 +313,14 @@ def prediction_caption(reports: Reports, records: Sequence[Record]) -> str:
     )
 
 
+def default_caption(reports: Reports, records: Sequence[Record]) -> str:
+    budget = budget_in_words(_first(records, "a gradient search", planner="opt")["budget"])
+    return (
+        f"NFD-Opt, {_split_and_trials(records)}, {budget}, stop at success"
+        f"; [paired]({LINK}/rollout_transport_paired.md)"
+    )
+
+
 def compute_caption(reports: Reports, records: Sequence[Record]) -> str:
     models = reports["compute"]["results"]["models"]
     b = models["budget"]
@@ -305,16 +344,12 @@ PUSH_TIME = seconds("median_s")
 FASTER = value_of("speedup", "{:.1f}× faster")
 FASTER_THAN_REFERENCE = value_of("speedup_vs_reference", "{:.1f}× faster")
 TIME_OF_NFD = value_of("time_vs_shipped_nfd", "{:.1f}× the time")
-TRIALS = value_of("trials_per_h", "{:,.0f} / h")
-TRIALS_OF_ONE = value_of("trials_per_h_vs_local_1", "{:.2f}×")
 
 CLOSED_LOOP_ROWS = (
     row("NFD-RS", "rollout_baselines", setting="gather", model=NFD, planner="rs"),
     row("NFD-Opt", "rollout_baselines", setting="gather", model=NFD, planner="opt"),
     row("NFD-Curve", "rollout_baselines", setting="gather", model=NFD, planner="curve"),
-    row("NFD, single prediction, Opt", "rollout_baselines", setting="gather", model="NFD * single", planner="opt"),
     row("DVF, step by step, Opt", "rollout_baselines", setting="gather", model="DVF 8/256 stride2 *", planner="opt"),
-    row("DVF-improved, step by step, Opt", "rollout_baselines", setting="gather", model="DVF-improved 8/256 stride2 *", planner="opt"),
     row("DPI-Opt, true positions", "rollout_baselines", setting="gather", model="DPI *", planner="opt"),
     row("OC-RS, true positions", "rollout_baselines", setting="gather", planner="oc-rs"),
     row("scripted expert, true positions", "rollout_baselines", setting="gather", planner="expert"),
@@ -339,13 +374,20 @@ PREDICTION_ROWS = (
     row("DVF-improved, step by step", "prediction_test", label="DVF-improved 8/256 stride2"),
     row("DPI (particle GNN), true positions", "prediction_test", label="DPI 64x5 r3cm stride2"),
     row("NFD on 2k / 6k / 20k transitions", "prediction_sizes", key=("nfd@2000", "nfd@6000", "nfd@20000")),
-    row("DVF-improved on 2k / 6k / 20k", "prediction_sizes", key=("dvf_improved@2000", "dvf_improved@6000", "dvf_improved@20000")),
+)  # fmt: skip
+
+DEFAULT_ROWS = (
+    row("gather", "rollout_transport", setting="gather", scene="", planner="opt"),
+    row("gather+obstacle", "rollout_transport", setting="gather+obstacle", scene="", planner="opt"),
+    row("far (≥ 0.3 m)", "rollout_transport", setting="far", scene="", planner="opt"),
+    row("0.6 × 0.6 m table", "rollout_transport", setting="gather", scene="workspace=0.6x0.6", planner="opt"),
+    row("0.5 × 1 m table", "rollout_transport", setting="gather", scene="workspace=0.5x1", planner="opt"),
+    row("0.5 × 1 m, expert", "rollout_transport", setting="gather", scene="workspace=0.5x1", planner="expert"),
 )  # fmt: skip
 
 COMPUTE_ROWS = (
     row("NFD-Opt, a push", "planner_speed", PUSH_TIME, "the classic U-Net, whole field", FASTER_THAN_REFERENCE, implementation="default", budget="paper", planner="opt"),
     row("DPI-Opt, a push", "compute", PUSH_TIME, "the shipped NFD-Opt, same run", TIME_OF_NFD, model="DPI", planner="opt"),
-    row("rollout trials, 2 Ray workers", "benchmark_sim", TRIALS, "1 local process", TRIALS_OF_ONE, backend="ray", workers=2),
     row("render_pusher fwd + bwd, 2,560 poses", "benchmark_kernels", seconds("taichi_s"), "dense torch", FASTER, key="rasterizer", poses=2560),
     row("ξ: pybullet data / trained NFD / untrained MLP", "correlation", xi, DASH, DASH, name=("dataset", "NFD (trained)", "MLP (untrained)")),
 )  # fmt: skip
@@ -387,6 +429,20 @@ TABLES = (
             ("push-end mass / start", mass_range),
         ),
         PREDICTION_ROWS,
+    ),
+    Table(
+        "Default model (mass-conserving; beyond the paper)",
+        default_caption,
+        (
+            ("setting", LABEL),
+            ("pushes", pushes),
+            ("success ± s.e.", SUCCESS),
+            ("after 10 pushes", success_after(10)),
+            ("realised / predicted gain", realised_share),
+            ("pushes realising < ½", under_half),
+            ("median plan time", seconds("median_planning_time")),
+        ),
+        DEFAULT_ROWS,
     ),
     Table(
         "Compute and locality (paper Table 3, Fig. 3)",
