@@ -106,6 +106,8 @@ def test_end_to_end_small_run_writes_complete_json(tmp_path, checkpoint, capsys)
         (["--checkpoint", "/nonexistent/model.pt"], "does not exist"),
         (["--samples", "0"], "--samples"),
         (["--task", "split", "--goal", "0.5", "0.1"], "at least 2"),
+        (["--pile", "0.45", "0.0"], "give the gather goal zone(s)"),
+        (["--pile", "0.95", "0.0", "--goal", "0.6", "0.1"], "pile centre"),
         (["--device", "nonsense"], "not a torch device"),
         (["--device", "mps"], "the planner runs on cpu or cuda"),
     ]
@@ -363,3 +365,13 @@ def test_the_transporter_planner_runs_the_shipped_policy_without_a_checkpoint(tm
     assert load_script().main(argv) == 2
     assert f"--policy-checkpoint {missing} does not exist" in capsys.readouterr().err
     assert not bad.exists()
+
+
+def test_a_given_pile_is_posed_where_asked(tmp_path, checkpoint):
+    out = tmp_path / "out"
+    argv = [*SMALL, "--pushes", "1", "--checkpoint", checkpoint, "--out", str(out),
+            "--pile", "0.42", "-0.05", "--goal", "0.6", "0.1"]  # fmt: skip
+    assert load_script().main(argv) == 0
+    (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
+    assert ep["scene"]["pile_center"] == pytest.approx([0.42, -0.05])
+    assert ep["scene"]["obstacles"] == [] and len(ep["pushes"]) == 1

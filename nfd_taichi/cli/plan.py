@@ -95,6 +95,14 @@ def build_parser():
         help="goal zone centre in metres (repeat for split; None: random)",
     )
     p.add_argument("--goal-size", type=float, default=2 * GOAL_HALF_SIZE, help="goal zone side, m")
+    p.add_argument(
+        "--pile",
+        type=float,
+        nargs=2,
+        metavar=("X", "Y"),
+        help="pile centre in metres, the scene posed as given (needs --goal but for spread; "
+        "None: random)",
+    )
     add_workspace_argument(p)
     p.add_argument("--checkpoint", help="model checkpoint (None: the shipped one)")
     p.add_argument("--out", default="plan_out", help="output folder")
@@ -154,6 +162,14 @@ def _check_observation_options(args) -> None:
         raise ValueError(
             f"--planner {args.planner} needs the true object positions: a photo has none"
         )
+    if args.pile is not None and image:
+        raise ValueError("--pile poses a simulated pile; a photo has its own")
+    if args.pile is not None and args.obstacles:
+        raise ValueError("--pile poses the scene as given, without an obstacle: drop --obstacles")
+    if args.pile is not None and args.task != "spread" and not args.goal:
+        raise ValueError(
+            f"--pile poses the scene as given: give the {args.task} goal zone(s) with --goal X Y"
+        )
     if image and args.task != "spread" and not args.goal:
         raise ValueError(f"--observation image: give the {args.task} goal zone(s) with --goal X Y")
 
@@ -196,13 +212,18 @@ def _main(args, command: str) -> int:
     if args.observation == "image":
         return _plan_from_image(args, command, model, cfg, goals or [], weights, policy)
 
-    from ..evaluation.episode import env_for_model, run_episode
+    from ..evaluation.episode import check_scene, env_for_model, run_episode
     from ..evaluation.media import save_episode_figure, save_episode_gif
 
     env = env_for_model(
         model, objects=args.objects, num_objects=num_objects, observation=args.observation
     )
 
+    # a given pile poses the whole scene (check_scene); else goals, if given, join a sampled one
+    posed = {"goals": goals}
+    if args.pile is not None:
+        posed = {"scene": {"pile_center": tuple(args.pile), "goals": goals or [], "obstacles": []}}
+        check_scene(posed["scene"], args.task, env.config.grid)
     out = Path(args.out)
     config = {"command": command, "args": vars(args), "planner": asdict(cfg),
               "policy": policy, "env": env.config.to_dict()}  # fmt: skip
@@ -217,8 +238,8 @@ def _main(args, command: str) -> int:
                 )
             rec = run_episode(
                 env, model, args.task, plan_cfg, seed, args.pushes, args.obstacles,
-                keep_frames=True, goals=goals, weights=weights,
-                stop_at_success=not args.keep_going,
+                keep_frames=True, weights=weights, stop_at_success=not args.keep_going,
+                **posed,
             )  # fmt: skip
             print(f"episode {e} (seed {seed}, {args.task}, {args.planner}):", flush=True)
             for p in rec["pushes"]:
