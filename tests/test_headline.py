@@ -9,15 +9,8 @@ from pathlib import Path
 import pytest
 
 from nfd_taichi.cli.readme_results import END, START, build_parser, main, splice
-from nfd_taichi.evaluation.headline import (
-    LINK,
-    MAX_LINE,
-    NFD,
-    POLICY_TAGS,
-    RESULTS,
-    TABLES,
-    build,
-)
+from nfd_taichi.evaluation.headline import LINK, MAX_LINE, RESULTS, build
+from nfd_taichi.evaluation.headline_tables import NFD, POLICY_TAGS, TABLES
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
