@@ -89,8 +89,8 @@ def prediction_caption(reports: Reports, records: Sequence[Record]) -> str:
     held, nothing = shipped["held_out"], shipped["identity"]
     data = reports["prediction_test"]["provenance"]["seeds"]["description"]
     return (
-        f"{data} ({held['transitions']:,} transitions, {held['pushes']} pushes), MSE a pixel"
-        f" ×10⁻³ at 1 in {shipped['every']} recorded steps and at a push's end; nothing moves:"
+        f"{data} ({held['transitions']:,} transitions), MSE ×10⁻³ a pixel, 1 in"
+        f" {shipped['every']} steps and push end; nothing moves:"
         f" {nothing['seq_mse'] * 1e3:.2f} / {nothing['end_mse'] * 1e3:.2f}"
     )
 
@@ -200,7 +200,7 @@ TABLES = (
         ZERO_SHOT_ROWS,
     ),
     Table(
-        "Prediction (paper Fig. 4a and appendix)",
+        "Prediction (paper Fig. 4a, [4b](docs/figures/prediction_fields.png))",
         prediction_caption,
         (
             ("model", LABEL),
