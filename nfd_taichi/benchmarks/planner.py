@@ -2,13 +2,13 @@
 in one run, the work each does, and this CPU's peak.
 
 - implementations: ``reference`` is the classic 6/12/24 U-Net (``nfd_6_12_24.pt``) rolled
-  out over the whole field with drift correction; ``default`` is the shipped model (8/16 at
-  half resolution, one prediction every two recorded steps) with ``PlannerConfig``'s
-  defaults (cropped rollouts); the levers are timed at the paper's budget on their own
+  out over the whole field with drift correction; ``default`` is the default model (the
+  mass-conserving 8/16 at half resolution, one prediction every two recorded steps) with
+  ``PlannerConfig``'s defaults (cropped rollouts); ``gated``: the U-Net of the gated head
+  (``nfd_8_16_gated.pt``) with the same planner; the levers are timed at the paper's budget on their own
   (``crop only``: the classic net on windows; ``net only``: the small net of stride 1 over
   the whole field) and together but for the stride (``stride 1``: the small net of stride 1
-  on windows, twice the sequential steps); ``transport``: the mass-conserving model
-  (``nfd_transport.pt``) with the shipped planner;
+  on windows, twice the sequential steps);
 - time a push: ``plan_push`` on the first field of dev-split gather scenes (an obstacle in
   every other one), after a warm-up push that compiles the kernels; median and 90th
   percentile over the scenes, for each budget and planner;
@@ -37,7 +37,7 @@ from ..scene import sample_scene
 
 REFERENCE_CHECKPOINT = CHECKPOINT_DIR / "nfd_6_12_24.pt"
 STRIDE1_CHECKPOINT = CHECKPOINT_DIR / "nfd_8_16_stride1.pt"
-TRANSPORT_CHECKPOINT = CHECKPOINT_DIR / "nfd_transport.pt"  # the mass-conserving model
+GATED_CHECKPOINT = CHECKPOINT_DIR / "nfd_8_16_gated.pt"  # the U-Net of the paper's tables
 # name -> (checkpoint (None: the shipped one), PlannerConfig overrides): the classic U-Net
 # over the whole field with drift correction, the shipped planner, and each lever alone
 IMPLEMENTATIONS = {
@@ -46,7 +46,7 @@ IMPLEMENTATIONS = {
     "stride 1": (STRIDE1_CHECKPOINT, {}),
     "crop only": (REFERENCE_CHECKPOINT, {}),
     "net only": (STRIDE1_CHECKPOINT, {"crop": None}),
-    "transport": (TRANSPORT_CHECKPOINT, {}),
+    "gated": (GATED_CHECKPOINT, {}),
 }
 # the paper's budget (256 samples, every one refined for 10 Adam steps) and the reduced one
 # the planner ran before it ran the paper's; both with the short-push group
@@ -61,8 +61,8 @@ ROWS = [
     ("reference", "paper", "opt"),
     ("default", "paper", "opt"),
     ("default", "paper", "curve"),
-    ("transport", "paper", "opt"),
-    ("transport", "paper", "curve"),
+    ("gated", "paper", "opt"),
+    ("gated", "paper", "curve"),
     ("stride 1", "paper", "opt"),
     ("crop only", "paper", "opt"),
     ("net only", "paper", "opt"),
@@ -228,8 +228,8 @@ def report_body(results: dict) -> str:
             f"{results['threads']} torch threads; matmul peak {results['matmul_peak_gflops']:.1f} "
             "GFLOP/s. Budgets: " + "; ".join(f"{k} {v}" for k, v in BUDGETS.items())
             + ", each plus the short-push group at half the samples. reference: the classic "
-            "U-Net over the whole field with drift correction; default: the shipped model and "
-            "planner; transport: the mass-conserving model with it; crop only / net only: each "
+            "U-Net over the whole field with drift correction; default: the default (mass-conserving) "
+            "model and planner; gated: the gated U-Net with it; crop only / net only: each "
             "lever on its own. CUDA rows: "
             + (f"on {results['cuda']} (speed-up against the CPU reference)"
                if results.get("cuda") else "skipped, torch sees no CUDA device") + ".\n")  # fmt: skip
