@@ -168,8 +168,8 @@ DEFAULT_ROWS = (
 )  # fmt: skip
 
 COMPUTE_ROWS = (
-    row("NFD-Opt, a push", "planner_speed", PUSH_TIME, "the classic U-Net, whole field", FASTER_THAN_REFERENCE, implementation="default", budget="paper", planner="opt"),
-    row("DPI-Opt, a push", "compute", PUSH_TIME, "the shipped NFD-Opt, same run", TIME_OF_NFD, model="DPI", planner="opt"),
+    row("NFD-Opt a push: default / U-Net", "planner_speed", PUSH_TIME, "the classic U-Net, whole field", FASTER_THAN_REFERENCE, implementation=("default", "gated"), budget="paper", planner="opt"),
+    row("DPI-Opt, a push", "compute", PUSH_TIME, "the U-Net NFD-Opt, same run", TIME_OF_NFD, model="DPI", planner="opt"),
     row("render_pusher fwd + bwd, 2,560 poses", "benchmark_kernels", seconds("taichi_s"), "dense torch", FASTER, key="rasterizer", poses=2560),
     row("ξ: pybullet data / trained NFD / untrained MLP", "correlation", xi, DASH, DASH, name=("dataset", "NFD (trained)", "MLP (untrained)")),
 )  # fmt: skip
