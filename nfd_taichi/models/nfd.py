@@ -271,7 +271,7 @@ class NFDModel(nn.Module):
         if poses.shape[1] < 2:
             raise ValueError(f"poses needs at least 2 waypoints (T >= 1), got {poses.shape[1]}")
         if crop is not None:
-            self._check_crop(crop, crop_margin)
+            check_crop(self.alignment, crop, crop_margin)
             if crop < min(self.grid.shape):
                 return self.rollout_windows(s0, poses, crop, crop_margin, blocked).frames(s0)
         r = self.render(poses.to(s0.dtype)) if pusher is None else pusher  # [B, T+1, H, W]
@@ -284,9 +284,6 @@ class NFDModel(nn.Module):
             s = self(s, frames[t], frames[t + 1], blocked)
             out.append(s)
         return torch.stack(out, 1)
-
-    def _check_crop(self, crop: int, margin: int) -> None:
-        check_crop(self.alignment, crop, margin)
 
     def crop_windows(self, poses: torch.Tensor, crop: int) -> torch.Tensor:
         """Window origins ``[B, T, 2]`` (pixel ``(i, j)``, long) of a cropped rollout."""
