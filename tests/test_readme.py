@@ -19,7 +19,8 @@ def test_tour_runs_and_its_push_lowers_the_cost(python_blocks):
 
 def test_gymnasium_lines_run(python_blocks):
     _, code = python_blocks(README)
-    assert len(code.strip().splitlines()) == 3
+    lines = [line for line in code.strip().splitlines() if not line.startswith("#")]
+    assert len(lines) == 3  # three lines of code, and a comment on what they return
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["obs"].shape == (3, 64, 64) and scope["env"].spec.id == "nfd_taichi/PileGather-v0"

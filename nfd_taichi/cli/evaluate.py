@@ -10,6 +10,7 @@ headed by its command, commit, date, machine and seeds).
     nfd-evaluate perception --split test --scenes 200 --out docs/results/perception
     nfd-evaluate figures --results docs/results       # redraw the figures from the JSON
     nfd-evaluate figures --prediction data/test.h5    # push-end predictions (paper Fig. 4b)
+    nfd-evaluate figures --paper                      # Fig. 4b, Fig. 6 and the appendix's two
 
 Rollouts and sweeps resume: a rerun skips the trials already in OUT.
 """
@@ -307,17 +308,61 @@ def _perception(args, command: str) -> int:
     return 0
 
 
+# where ``figures`` draws each of the paper's figures unless told
+PAPER_FIGURES = {"prediction": "docs/figures/prediction_fields.png",
+                 "optimisation": "docs/figures/trajectory_optimisation.png",
+                 "toy": "docs/figures/toy_example.png",
+                 "rollouts": "docs/figures/rollout_strips.png"}  # fmt: skip
+
+
 def _figures(args, command: str) -> int:
     from ..evaluation.figures import redraw_figures
 
-    if args.prediction:
-        from ..evaluation.prediction_figure import save_prediction_fields
-
-        save_prediction_fields(args.prediction, args.figure_out, seed=args.seed)
-        print(args.figure_out)
+    if args.paper and args.prediction is None:
+        args.prediction = "data/test.h5"
+    chosen = [name for name in PAPER_FIGURES
+              if args.paper or (getattr(args, name) if name != "prediction" else args.prediction)]  # fmt: skip
+    if not chosen:
+        written = redraw_figures(args.results, on_figure=lambda p: print(p, flush=True))
+        print(f"{len(written)} figures redrawn in {args.results}")
         return 0
-    written = redraw_figures(args.results, on_figure=lambda p: print(p, flush=True))
-    print(f"{len(written)} figures redrawn in {args.results}")
+    if args.figure_out and len(chosen) > 1:
+        raise ValueError(f"--figure-out names one figure; {len(chosen)} are asked for")
+    if args.prediction is not None and not Path(args.prediction).is_file():
+        raise ValueError(f"--prediction {args.prediction}: no such file")
+    set_threads(args.threads)
+    model = None
+    if {"optimisation", "rollouts"} & set(chosen):
+        from ..models import load_model
+
+        if args.checkpoint is not None:
+            check_checkpoint_file(args.checkpoint)
+        model = load_model(args.checkpoint)
+    for name in chosen:
+        out = args.figure_out or PAPER_FIGURES[name]
+        if name == "prediction":
+            from ..evaluation.prediction_figure import save_prediction_fields
+
+            save_prediction_fields(args.prediction, out, seed=args.seed)
+        elif name == "optimisation":
+            from ..evaluation.optimisation_figure import (
+                optimisation_traces,
+                save_optimisation_figure,
+            )
+
+            save_optimisation_figure(optimisation_traces(model, trial=args.trial), model.grid, out)
+        elif name == "toy":
+            from ..analysis.toy import save_toy_figure, train_toy_fcn
+
+            result = train_toy_fcn()
+            print(f"toy example: held-out one-step MSE {result.one_step_mse:.2e} (nothing "
+                  f"moves {result.unchanged_mse:.2e}), rollout {result.rollout_mse:.2e}")  # fmt: skip
+            save_toy_figure(result, out)
+        else:
+            from ..evaluation.rollout_strips import save_rollout_strips, strip_episodes
+
+            save_rollout_strips(strip_episodes(model, trial=args.trial), model.grid, out)
+        print(out, flush=True)
     return 0
 
 

@@ -233,19 +233,46 @@ def add_perception_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def add_figures_parser(sub: argparse._SubParsersAction) -> None:
-    """The options of ``figures``: the results folder whose figures are redrawn."""
+    """The options of ``figures``: the results folder whose figures are redrawn, or the
+    paper's figures drawn from the shipped models."""
     f = sub.add_parser(
         "figures",
-        help="redraw a results folder's figures from its reports' JSON",
+        help="redraw a results folder's figures from its reports' JSON, or draw the paper's",
         description="Redraw every figure the reports of a results folder link (success after "
         "each push, learning curves, correlation) from the reports' JSON, in the shared "
-        "figure style; each report's .md and .json stay as they are.",
+        "figure style; each report's .md and .json stay as they are. With --prediction, "
+        "--optimisation, --toy, --rollouts or --paper, draw the paper's figures instead, "
+        "from the shipped models and test-split scenes, into docs/figures/.",
         formatter_class=HelpFormatter,
     )
     f.add_argument("--results", default="docs/results", help="folder of STEM.{md,json} reports")
     f.add_argument("--prediction", metavar="DATA",
-                   help="instead, draw push-end predictions of the default model, the gated "
-                   "U-Net and OC on pushes of this recording (paper Fig. 4b)")  # fmt: skip
-    f.add_argument("--figure-out", default="docs/figures/prediction_fields.png",
-                   help="with --prediction: the figure's path")  # fmt: skip
+                   help="draw push-end predictions of the default model, the gated U-Net and "
+                   "OC on pushes of this recording (paper Fig. 4b)")  # fmt: skip
+    f.add_argument("--optimisation", action="store_true",
+                   help="draw the planner's draws refined over its Adam steps on test scenes "
+                   "(the paper's appendix figure of trajectory optimisation)")  # fmt: skip
+    f.add_argument("--toy", action="store_true",
+                   help="train a shallow FCN on the one-pixel-a-step pusher scene and draw its "
+                   "rollout (the paper's appendix toy example)")  # fmt: skip
+    f.add_argument("--rollouts", action="store_true",
+                   help="run closed-loop test episodes with straight and curved pushes and draw "
+                   "a strip of frames each (paper Fig. 6)")  # fmt: skip
+    f.add_argument("--paper", action="store_true",
+                   help="all four of the paper's figures (Fig. 4b from --prediction, default "
+                   "data/test.h5)")  # fmt: skip
+    f.add_argument(
+        "--figure-out",
+        help="the figure's path, with one figure drawn (None: docs/figures/NAME.png)",
+    )
     f.add_argument("--seed", type=int, default=0, help="with --prediction: the pushes' choice")
+    f.add_argument(
+        "--trial",
+        type=int,
+        default=0,
+        help="with --optimisation and --rollouts: the test-split trial (scene)",
+    )
+    f.add_argument(
+        "--checkpoint", help="with --optimisation and --rollouts: the model (None: the shipped one)"
+    )
+    add_threads_argument(f, None)

@@ -105,7 +105,13 @@ def _extend(model, scene, task, cfg, basis, margin, ctrl, g: torch.Generator):
 
 
 def _search(
-    model, scene: _Scene, task: Task, cfg: PlannerConfig, g: torch.Generator, proposals=None
+    model,
+    scene: _Scene,
+    task: Task,
+    cfg: PlannerConfig,
+    g: torch.Generator,
+    proposals=None,
+    trace: list | None = None,
 ):
     """Draw, score and refine one group of push sequences (``cfg.horizon`` pushes of
     ``cfg.num_points`` waypoints each); ``proposals [k, 2, 2]`` (start/end points, or None)
@@ -115,9 +121,12 @@ def _search(
     the ``refine // K`` best of them (the same number of push rollouts an Adam step as one
     push) are extended push by push, each by draws behind the mass its predicted field still
     has to move, and Adam refines the K pushes of every sequence together through the
-    chained rollouts. Draws are made on the CPU with ``g`` (the same plan on every device);
-    scoring and refinement run on the model's device. Returns ``(key, control points
-    [k, M, 2] of the pushes that count (k ≤ K), cost, best cost among the draws, history)``."""
+    chained rollouts. ``trace`` (a list) gets, for every Adam step and the last scoring,
+    ``{"step", "controls" [N, K, M, 2], "costs" [N], "keys" [N]}`` of the refined draws
+    (CPU copies; the key is the cost an infeasible draw is ranked by). Draws are made on the
+    CPU with ``g`` (the same plan on every device); scoring and refinement run on the
+    model's device. Returns ``(key, control points [k, M, 2] of the pushes that count
+    (k ≤ K), cost, best cost among the draws, history)``."""
     margin = planning_margin(model, cfg)
     device = scene.s0.device
     basis = curve_basis(cfg).to(device=device)
@@ -154,6 +163,9 @@ def _search(
                 k.append(part_k)
                 u.append(part_u)
             c, k, u = torch.cat(c), torch.cat(k), torch.cat(u)
+            if trace is not None:
+                trace.append({"step": it, "controls": x.detach().cpu().clone(),
+                              "costs": c.cpu().clone(), "keys": k.cpu().clone()})  # fmt: skip
             i = torch.argmin(k)
             if k[i] < best_key:
                 best_key, best_ctrl, best_cost = k[i], x[i].detach().clone(), float(c[i])
@@ -179,6 +191,7 @@ def plan_push(
     seed: int | None = None,
     proposals: torch.Tensor | None = None,
     avoid: np.ndarray | None = None,
+    trace: list | None = None,
 ) -> Plan:
     """Plan one push for the observed field ``[H, W]`` on the task's grid (the model runs on
     it: ``model_on_grid``); deterministic for ``(cfg.seed, seed, proposals)``.
@@ -191,7 +204,8 @@ def plan_push(
 
     With ``cfg.min_gain`` set, a plan whose predicted cost lowers the observed field's own
     plan cost (``Plan.still_cost``) by no more than it comes back with ``stay``: the loop
-    then pushes nothing.
+    then pushes nothing. ``trace`` (a list) records the refinement of the main group's draws,
+    step by step (``_search``), for pictures of the optimisation.
 
     With ``cfg.short_points`` a group of short pushes is searched too and the better push of
     the two groups (by the same selection key) is returned. With ``cfg.horizon`` K > 1 the
@@ -207,7 +221,8 @@ def plan_push(
     groups = [cfg] + ([cfg.short_group()] if cfg.short_points else [])
     parts = proposal_groups(proposals, groups)
     results = [
-        (_search(model, scene, task, c, g, p), c) for c, p in zip(groups, parts, strict=True)
+        (_search(model, scene, task, c, g, p, trace if i == 0 else None), c)
+        for i, (c, p) in enumerate(zip(groups, parts, strict=True))
     ]
     (key, ctrl, cost, initial_cost, history), won = min(results, key=lambda r: r[0][0])
     pushes = curve_basis(won).poses(ctrl).detach()  # [K, T+1, 3]
