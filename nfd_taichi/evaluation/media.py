@@ -23,12 +23,13 @@ def panel_inches(grid: Grid, longer: float = 4.2) -> tuple[float, float]:
 
 
 def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> None:
-    """Initial and final field with the goal zones, obstacles and every executed push."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Initial and final field with the goal zones, obstacles and every executed push (in
+    the shared figure style; the pushes' colour runs from the first to the last)."""
     from matplotlib.patches import Circle, Rectangle
+
+    from .figure_style import pyplot, save_figure
+
+    plt = pyplot()
 
     frames = record.get("frames")
     w, h = panel_inches(grid)
@@ -63,6 +64,7 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
         ax.set_xlim(grid.x_min, grid.x_max)
         ax.set_ylim(grid.y_min, grid.y_max)
         ax.set_aspect("equal")
+        ax.grid(False)
         ax.set_title(title)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -73,8 +75,7 @@ def save_episode_figure(record: dict, grid: Grid, path: str | os.PathLike) -> No
             f"{last['normalized_cost']:.3f}, success {last['success']:.2f}"
         )
     fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"), ".png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def save_plan_figure(
