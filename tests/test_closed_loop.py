@@ -29,6 +29,7 @@ def test_each_push_records_its_predicted_and_realised_gain(env, model):
         assert np.isfinite(p["realised_gain"]) and p["realised_gain"] != p["predicted_gain"]
     # the first push of a 12-cube pile moves mass toward the goal in reality too
     assert rec["pushes"][0]["realised_gain"] > 0
+    assert rec["pushes"][0]["moved_mass"] > 0  # it moved mass in the true field
 
 
 def test_a_planner_that_predicts_no_gain_stays_and_the_loop_stops(env, model):
@@ -170,6 +171,17 @@ def test_optimism_statistics_on_hand_made_records():
     assert not lost_after_full(a) and lost_after_full(b)  # 1.0 → 0.9: lost 0.1 > 0.05
     # b's push 1 moved the cost by 0.05 (< 0.2 % of 100) and push 2 repeats it
     assert repeats_null_push(b) and not repeats_null_push(a)
+
+    # where a push records the mass it moved, that decides: mass moved inside the goal
+    # changes no evaluation cost but is not "nothing"
+    def with_moved(*mass):
+        return {
+            **b,
+            "pushes": [dict(p, moved_mass=m) for p, m in zip(b["pushes"], mass, strict=True)],
+        }
+
+    assert not repeats_null_push(with_moved(90, 6, 0, 3))
+    assert repeats_null_push(with_moved(90, 0.4, 0, 3))
     by_push = padded_success([a, b])  # a stopped at success: its 1.0 carried on
     np.testing.assert_allclose(by_push, [[0.5, 1.0, 1.0, 1.0], [1.0, 0.9, 0.94, 0.96]])
     assert gain_stats([{"pushes": [_push(0, 0.1, 1.0)]}]) is None  # a planner without predictions

@@ -114,7 +114,8 @@ def run_episode(
     observed field (seeded by the learned policy's proposals where ``cfg.init`` says so).
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
-    executed and reached waypoints, the metrics after the push, and the final object poses.
+    executed and reached waypoints, the mass it moved (``moved_mass``: pixels, half the L1
+    change of the true field), the metrics after the push, and the final object poses.
     Each push of a planner that predicts (``Plan.predicted_cost``) records its
     ``predicted_gain`` and ``realised_gain``: the decrease of the planner's task cost
     (``Task.still_cost``) from the observed field before the push to the predicted plan
@@ -193,7 +194,7 @@ def run_episode(
             )  # fmt: skip
             record["stopped"] = {"push": k, "why": "stay"}
             break
-        before = torch.as_tensor(obs)
+        before, true_before = torch.as_tensor(obs), info["true_field"]
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
         if not np.isfinite(info["object_poses"]).all():  # its field and success mean nothing
             raise ValueError(f"scene seed {seed}, push {k}: the physics blew up (NaN poses)")
@@ -231,6 +232,8 @@ def run_episode(
                 "later": [w.tolist() for w in plan.later],
                 "reached": np.asarray(info["reached"]).tolist(),
                 "blocked": bool(info["blocked"]),
+                # pixels of mass the push moved in the true field (half its L1 change)
+                "moved_mass": 0.5 * float(np.abs(info["true_field"] - true_before).sum()),
                 **metrics,
             }
         )

@@ -23,6 +23,9 @@ DPI = 90
 # named colours for what is not a series: goal zones, obstacles, objects, a planned push
 GOAL, OBSTACLE, OBJECTS, PUSH = PALETTE[2], PALETTE[1], PALETTE[4], PALETTE[0]
 
+# the search planners in words, as figures title them
+PLANNER_LABELS = {"rs": "NFD-RS", "opt": "NFD-Opt", "curve": "NFD-Curve"}
+
 _HASH = re.compile(r"\s*\[[0-9a-f]{8}\]")  # the weights tag ``record_model`` appends
 
 T = TypeVar("T")
@@ -35,6 +38,13 @@ def series_style(i: int) -> dict[str, Any]:
         raise ValueError(f"a panel draws at most {MAX_LINES} lines, not line {i + 1}")
     return {"color": PALETTE[i], "linestyle": LINESTYLES[i % len(LINESTYLES)],
             "marker": MARKERS[i]}  # fmt: skip
+
+
+def planner_label(planner: str) -> str:
+    """``PLANNER_LABELS[planner]``; ``ValueError`` for a planner without a search."""
+    if planner not in PLANNER_LABELS:
+        raise ValueError(f"planner {planner!r}: expected one of {list(PLANNER_LABELS)}")
+    return PLANNER_LABELS[planner]
 
 
 def strip_hash(text: str) -> str:
@@ -85,3 +95,28 @@ def save_figure(fig, path: str | Path, dpi: int = DPI) -> None:
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi,
                                                bbox_inches="tight"), ".png")  # fmt: skip
     plt.close(fig)
+
+
+def draw_scene(ax, field, grid, goals: Sequence[dict], obstacle=None, goal_width: float = 1.2
+               ) -> None:  # fmt: skip
+    """A field panel: ``field [H, W]`` in grey (x across, y up), the ``obstacle`` mask
+    ``[H, W]`` (or None) in red, each goal zone's outline, the workspace's limits, no ticks."""
+    import numpy as np
+    from matplotlib.patches import Rectangle
+
+    ax.imshow(np.asarray(field).T, origin="lower", extent=grid.extent, cmap="Greys", vmin=0,
+              vmax=1)  # fmt: skip
+    if obstacle is not None and np.asarray(obstacle).any():
+        solid = np.ma.masked_where(np.asarray(obstacle).T < 0.5, np.ones(grid.shape).T)
+        ax.imshow(solid, origin="lower", extent=grid.extent, cmap="Reds", vmin=0, vmax=1.5,
+                  alpha=0.8)  # fmt: skip
+    for g in goals:
+        (cx, cy), (hx, hy) = g["center"], g["half_size"]
+        ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec=GOAL,
+                               lw=goal_width))  # fmt: skip
+    ax.set_xlim(grid.x_min, grid.x_max)
+    ax.set_ylim(grid.y_min, grid.y_max)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.grid(False)

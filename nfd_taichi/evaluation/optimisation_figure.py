@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from . import seeds
-from .rollout_config import SETTINGS
+from .figure_style import planner_label
+from .rollout_config import setting_task
 
 # (setting, planner) of each panel: straight pushes (NFD-Opt) and Bezier curves (NFD-Curve)
 CASES = (("gather", "opt"), ("gather+obstacle", "curve"), ("split", "opt"), ("gather", "curve"))
-PLANNER_NAMES = {"opt": "NFD-Opt", "curve": "NFD-Curve"}
 
 
 def optimisation_traces(model, cases=CASES, trial: int = 0, split: str = "test", **config
@@ -29,11 +29,8 @@ def optimisation_traces(model, cases=CASES, trial: int = 0, split: str = "test",
     env = env_for_model(model)
     out = []
     for setting, planner in cases:
-        if setting not in SETTINGS:
-            raise ValueError(f"unknown setting {setting!r}: expected one of {list(SETTINGS)}")
-        if planner not in PLANNER_NAMES:
-            raise ValueError(f"planner {planner!r}: the figure shows {list(PLANNER_NAMES)}")
-        kind, obstacle, far = SETTINGS[setting]
+        kind, obstacle, far = setting_task(setting)
+        planner_label(planner)  # a search planner
         seed = seeds.scene_seed(split, trial)
         scene = sample_scene(kind, np.random.default_rng(seed), env.grid, obstacle, None,
                              far_distance(env.grid, far))  # fmt: skip
@@ -53,10 +50,8 @@ def save_optimisation_figure(traces: list[dict], grid, path: str | Path, show: i
     """Draw ``traces`` (``optimisation_traces``) into ``path``: a panel a case, the ``show``
     refined draws the search ranks best after its last step, each path coloured by Adam step
     from light to dark, and the chosen push in black."""
-    from matplotlib.patches import Rectangle
-
     from ..planning.config import curve_basis
-    from .figure_style import GOAL, pyplot, save_figure
+    from .figure_style import draw_scene, pyplot, save_figure
 
     plt = pyplot()
     cmap = plt.get_cmap("Blues")
@@ -67,16 +62,7 @@ def save_optimisation_figure(traces: list[dict], grid, path: str | Path, show: i
     for ax in axes.flat[len(traces) :]:
         ax.axis("off")
     for ax, t in zip(axes.flat, traces, strict=False):
-        ax.imshow(np.asarray(t["field"]).T, origin="lower", extent=grid.extent, cmap="Greys",
-                  vmin=0, vmax=1)  # fmt: skip
-        if t["obstacle"] is not None and np.asarray(t["obstacle"]).any():
-            mask = np.ma.masked_where(np.asarray(t["obstacle"]).T < 0.5, np.ones(grid.shape).T)
-            ax.imshow(mask, origin="lower", extent=grid.extent, cmap="Reds", vmin=0, vmax=1.5,
-                      alpha=0.8)  # fmt: skip
-        for g in t["goals"]:
-            (cx, cy), (hx, hy) = g["center"], g["half_size"]
-            ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec=GOAL,
-                                   lw=1.5))  # fmt: skip
+        draw_scene(ax, t["field"], grid, t["goals"], t["obstacle"], goal_width=1.5)
         trace, basis = t["trace"], curve_basis(t["cfg"])
         if trace:
             # the draws the search ranks best at the last step (feasible before infeasible)
@@ -91,14 +77,8 @@ def save_optimisation_figure(traces: list[dict], grid, path: str | Path, show: i
         ax.plot(w[:, 0], w[:, 1], "-", color="black", lw=1.6, marker="none")
         ax.plot(w[0, 0], w[0, 1], "o", color="black", ms=3)
         plan = t["plan"]
-        ax.set_title(f"{t['setting']}, {PLANNER_NAMES[t['planner']]}: best draw "
+        ax.set_title(f"{t['setting']}, {planner_label(t['planner'])}: best draw "
                      f"{plan.initial_cost:.0f} → {plan.predicted_cost:.0f}", fontsize=7.5)  # fmt: skip
-        ax.set_xlim(grid.x_min, grid.x_max)
-        ax.set_ylim(grid.y_min, grid.y_max)
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.grid(False)
     cfg = traces[0]["cfg"]
     fig.suptitle(f"Refinement of the {show} best draws of {cfg.samples} over {cfg.iters} Adam "
                  "steps (light: the draw, dark: the last step; black: the chosen push); "

@@ -8,9 +8,12 @@ import numpy as np
 
 from ..planning.search import AVOID_RADIUS
 
-# a push "changed nothing" when the evaluation cost moved by less than this share of the
-# trial's start cost; a later push repeats it when its start and end lie as close as the
-# search's avoided pushes (m)
+# a push "changed nothing" when it moved less than NULL_MOVED pixels of mass (under half a
+# 1 cm cube at 6.25 mm pixels), or, in records without ``moved_mass``, when the evaluation
+# cost moved by less than NULL_CHANGE of the trial's start cost (blind to mass moved inside
+# a goal); a later push repeats it when its start and end lie as close as the search's
+# avoided pushes (m)
+NULL_MOVED = 1.0
 NULL_CHANGE = 0.002
 REPEAT_RADIUS = AVOID_RADIUS
 # success lost after first reaching 1.0 that counts as undoing a finished pile
@@ -61,7 +64,8 @@ def lost_after_full(record: dict) -> bool:
 
 def repeats_null_push(record: dict) -> bool:
     """Whether a push of the trial repeats (``REPEAT_RADIUS``) an earlier push that changed
-    nothing (``NULL_CHANGE``); False for records without costs or waypoints."""
+    nothing (``NULL_MOVED``, or ``NULL_CHANGE`` where a push has no ``moved_mass``); False for
+    records without costs or waypoints."""
     cost0 = record.get("initial", {}).get("cost")
     if cost0 is None:
         return False
@@ -72,7 +76,11 @@ def repeats_null_push(record: dict) -> bool:
         w = np.asarray(p["waypoints"], dtype=np.float64)[[0, -1], :2]
         if any(np.hypot(*(w - n).T).max() < REPEAT_RADIUS for n in null):
             return True
-        if abs(p["cost"] - before) < NULL_CHANGE * max(cost0, 1e-9):
+        if p.get("moved_mass") is not None:
+            still = p["moved_mass"] < NULL_MOVED
+        else:
+            still = abs(p["cost"] - before) < NULL_CHANGE * max(cost0, 1e-9)
+        if still:
             null.append(w)
         before = p["cost"]
     return False

@@ -59,6 +59,14 @@ SETTINGS = {
 DEFAULT_SETTINGS = ("gather", "gather+obstacle", "split", "spread")
 
 
+def setting_task(setting: str) -> tuple[str, bool, float]:
+    """``SETTINGS[setting]``: the task, whether an obstacle is placed, and the least pile-goal
+    distance (a fraction of the shorter side); ``ValueError`` naming the settings otherwise."""
+    if setting not in SETTINGS:
+        raise ValueError(f"unknown setting {setting!r}: expected one of {list(SETTINGS)}")
+    return SETTINGS[setting]
+
+
 @dataclass(frozen=True)
 class RolloutConfig:
     """What a rollout evaluation runs; ``planner`` overrides ``PlannerConfig`` fields."""

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from . import seeds
-from .rollout_config import SETTINGS
+from .figure_style import planner_label
+from .rollout_config import setting_task
 
 # (setting, planner) of each strip
 CASES = (("gather", "opt"), ("gather+obstacle", "curve"))
-PLANNER_NAMES = {"rs": "NFD-RS", "opt": "NFD-Opt", "curve": "NFD-Curve"}
 
 
 def strip_episodes(model, cases=CASES, trial: int = 0, split: str = "test", pushes: int = 10,
@@ -28,11 +28,8 @@ def strip_episodes(model, cases=CASES, trial: int = 0, split: str = "test", push
     env = env_for_model(model)
     out = []
     for setting, planner in cases:
-        if setting not in SETTINGS:
-            raise ValueError(f"unknown setting {setting!r}: expected one of {list(SETTINGS)}")
-        if planner not in PLANNER_NAMES:
-            raise ValueError(f"planner {planner!r}: the strips show {list(PLANNER_NAMES)}")
-        kind, obstacle, far = SETTINGS[setting]
+        kind, obstacle, far = setting_task(setting)
+        planner_label(planner)  # a search planner
         cfg = config_for_model(model, planner=planner, seed=trial, **config)
         rec = run_episode(env, model, kind, cfg, seeds.scene_seed(split, trial), pushes,
                           obstacle, keep_frames=True,
@@ -54,10 +51,8 @@ def after_push_frames(record: dict) -> list[np.ndarray]:
 def save_rollout_strips(records: list[dict], grid, path: str | Path, columns: int = 6) -> None:
     """A row an episode of ``records`` (``strip_episodes``): up to ``columns`` frames (the
     start, the last push, evenly between), each with the pushes since the frame before it."""
-    from matplotlib.patches import Rectangle
-
     from ..scene import obstacle_mask
-    from .figure_style import GOAL, PUSH, pyplot, save_figure
+    from .figure_style import PUSH, draw_scene, pyplot, save_figure
 
     plt = pyplot()
     fig, axes = plt.subplots(len(records), columns, squeeze=False, layout="constrained",
@@ -71,17 +66,8 @@ def save_rollout_strips(records: list[dict], grid, path: str | Path, columns: in
             ax.axis("off")
         prev = 0
         for ax, k in zip(row, shown, strict=False):
-            ax.imshow(fields[k].T, origin="lower", extent=grid.extent, cmap="Greys", vmin=0,
-                      vmax=1)  # fmt: skip
-            for g in rec["goals"]:
-                (cx, cy), (hx, hy) = g["center"], g["half_size"]
-                ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fill=False, ec=GOAL,
-                                       lw=1.2))  # fmt: skip
-            for o in rec["scene"].get("obstacles", []):
-                mask = np.asarray(obstacle_mask([o], grid))
-                ax.imshow(np.ma.masked_where(mask.T < 0.5, np.ones(grid.shape).T),
-                          origin="lower", extent=grid.extent, cmap="Reds", vmin=0, vmax=1.5,
-                          alpha=0.8)  # fmt: skip
+            mask = obstacle_mask(rec["scene"].get("obstacles", []), grid)
+            draw_scene(ax, fields[k], grid, rec["goals"], mask)
             for p in executed[prev:k]:
                 w = np.asarray(p["waypoints"])
                 ax.plot(w[:, 0], w[:, 1], "-", color=PUSH, lw=1.1, marker="none")
@@ -89,14 +75,8 @@ def save_rollout_strips(records: list[dict], grid, path: str | Path, columns: in
             success = rec["initial"]["success"] if k == 0 else executed[k - 1]["success"]
             name = "start" if k == 0 else f"after push {k}"
             ax.set_title(f"{name}: success {success:.2f}", fontsize=6.5)
-            ax.set_xlim(grid.x_min, grid.x_max)
-            ax.set_ylim(grid.y_min, grid.y_max)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.grid(False)
             prev = k
-        row[0].set_ylabel(f"{rec['setting']}, {PLANNER_NAMES[rec['planner_name']]}", fontsize=7)
+        row[0].set_ylabel(f"{rec['setting']}, {planner_label(rec['planner_name'])}", fontsize=7)
     budget = records[0]["planner"]
     fig.suptitle(f"Closed loop in pybullet, scene seed {records[0]['seed']}: the field after "
                  f"each push and the pushes since the frame before (blue); "
