@@ -98,7 +98,7 @@ def prediction_caption(reports: Reports, records: Sequence[Record]) -> str:
 def default_caption(reports: Reports, records: Sequence[Record]) -> str:
     budget = budget_in_words(_first(records, "a gradient search", planner="opt")["budget"])
     return (
-        f"NFD-Opt, {_split_and_trials(records)}, {budget}, stop at success"
+        f"NFD-Opt unless named, {_split_and_trials(records)}, {budget}, stop at success"
         f"; [paired]({LINK}/rollout_transport_paired.md)"
     )
 
@@ -165,6 +165,9 @@ DEFAULT_ROWS = (
     row("0.6 × 0.6 m table", "rollout_transport", setting="gather", scene="workspace=0.6x0.6", planner="opt"),
     row("0.5 × 1 m table", "rollout_transport", setting="gather", scene="workspace=0.5x1", planner="opt"),
     row("0.5 × 1 m, expert", "rollout_transport", setting="gather", scene="workspace=0.5x1", planner="expert"),
+    row("gather+obstacle, NFD-Curve", "rollout_transport_paper", setting="gather+obstacle", planner="curve"),
+    row("split", "rollout_transport_paper", setting="split", planner="opt"),
+    row("spread", "rollout_transport_paper", setting="spread", planner="opt"),
 )  # fmt: skip
 
 COMPUTE_ROWS = (
@@ -213,7 +216,7 @@ TABLES = (
         PREDICTION_ROWS,
     ),
     Table(
-        "Default model (mass-conserving; beyond the paper)",
+        "Default model (mass-conserving)",
         default_caption,
         (
             ("setting", LABEL),
