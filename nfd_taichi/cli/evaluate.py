@@ -320,8 +320,9 @@ def _figures(args, command: str) -> int:
 
     if args.paper and args.prediction is None:
         args.prediction = "data/test.h5"
-    chosen = [name for name in PAPER_FIGURES
-              if args.paper or (getattr(args, name) if name != "prediction" else args.prediction)]  # fmt: skip
+    asked = {"prediction": args.prediction is not None, "optimisation": args.optimisation,
+             "toy": args.toy, "rollouts": args.rollouts}  # fmt: skip
+    chosen = [name for name in PAPER_FIGURES if args.paper or asked[name]]
     if not chosen:
         written = redraw_figures(args.results, on_figure=lambda p: print(p, flush=True))
         print(f"{len(written)} figures redrawn in {args.results}")
