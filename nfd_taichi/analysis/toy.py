@@ -67,6 +67,7 @@ class ToyResult:
     unchanged_mse: float  # the same transitions predicted as "nothing moves"
     rollout_mse: float  # held-out episodes rolled out from their first field
     test_episode: tuple[np.ndarray, np.ndarray]  # fields, bars of the first held-out episode
+    test_rollout: np.ndarray  # the FCN's rollout of that episode from its first field
     losses: list[float]
 
 
@@ -126,6 +127,7 @@ def train_toy_fcn(seed: int = 0, train_episodes: int = 300, test_episodes: int =
         unchanged_mse=float(torch.mean((held[0] - held[3]) ** 2)),
         rollout_mse=float(torch.mean((roll[:, 1:] - fields[:, 1:]) ** 2)),
         test_episode=test[0],
+        test_rollout=roll[0].numpy(),
         losses=losses,
     )
 
@@ -143,13 +145,7 @@ def save_toy_figure(result: ToyResult, path: str | Path, frames: int = 7) -> Non
     first field below (the bar given at every step), ``frames`` evenly spaced steps."""
     from ..evaluation.figure_style import pyplot, save_figure
 
-    fields, bars = result.test_episode
-    with torch.no_grad():
-        roll = [torch.from_numpy(fields[:1])]
-        b = torch.from_numpy(bars)
-        for t in range(len(fields) - 1):
-            roll.append(result.model(roll[-1], b[t : t + 1], b[t + 1 : t + 2]))
-    roll = torch.cat(roll).numpy()
+    (fields, bars), roll = result.test_episode, result.test_rollout
     steps = np.unique(np.linspace(0, len(fields) - 1, frames).round().astype(int))
     plt = pyplot()
     fig, axes = plt.subplots(2, len(steps), squeeze=False, layout="constrained",

@@ -249,18 +249,18 @@ def add_figures_parser(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--prediction", metavar="DATA",
                    help="draw push-end predictions of the default model, the gated U-Net and "
                    "OC on pushes of this recording (paper Fig. 4b)")  # fmt: skip
-    f.add_argument("--optimisation", action="store_true",
-                   help="draw the planner's draws refined over its Adam steps on test scenes "
-                   "(the paper's appendix figure of trajectory optimisation)")  # fmt: skip
-    f.add_argument("--toy", action="store_true",
-                   help="train a shallow FCN on the one-pixel-a-step pusher scene and draw its "
-                   "rollout (the paper's appendix toy example)")  # fmt: skip
-    f.add_argument("--rollouts", action="store_true",
-                   help="run closed-loop test episodes with straight and curved pushes and draw "
-                   "a strip of frames each (paper Fig. 6)")  # fmt: skip
-    f.add_argument("--paper", action="store_true",
-                   help="all four of the paper's figures (Fig. 4b from --prediction, default "
-                   "data/test.h5)")  # fmt: skip
+    # the figures drawn instead of redrawing the reports' (each a flag of its own)
+    for flag, text in (
+        ("--optimisation", "draw the planner's draws refined over its Adam steps on test scenes "
+         "(the paper's appendix figure of trajectory optimisation)"),
+        ("--toy", "train a shallow FCN on the one-pixel-a-step pusher scene and draw its "
+         "rollout (the paper's appendix toy example)"),
+        ("--rollouts", "run closed-loop test episodes with straight and curved pushes and draw "
+         "a strip of frames each (paper Fig. 6)"),
+        ("--paper", "all four of the paper's figures (Fig. 4b from --prediction, default "
+         "data/test.h5)"),
+    ):  # fmt: skip
+        f.add_argument(flag, action="store_true", help=text)
     f.add_argument(
         "--figure-out",
         help="the figure's path, with one figure drawn (None: docs/figures/NAME.png)",

@@ -64,9 +64,9 @@ def save_rollout_strips(records: list[dict], grid, path: str | Path, columns: in
                           .round().astype(int))  # fmt: skip
         for ax in row[len(shown) :]:
             ax.axis("off")
+        mask = obstacle_mask(rec["scene"].get("obstacles", []), grid)
         prev = 0
         for ax, k in zip(row, shown, strict=False):
-            mask = obstacle_mask(rec["scene"].get("obstacles", []), grid)
             draw_scene(ax, fields[k], grid, rec["goals"], mask)
             for p in executed[prev:k]:
                 w = np.asarray(p["waypoints"])
