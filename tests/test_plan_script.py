@@ -355,7 +355,9 @@ def test_the_transporter_planner_runs_the_shipped_policy_without_a_checkpoint(tm
     shipped = shipped_policy_path()
     assert f"learned policy: {shipped} ({checkpoint_tag(shipped)})" in capsys.readouterr().out
     config = json.loads((out / "config.json").read_text())
-    assert config["policy"] == {"checkpoint": str(shipped), "tag": checkpoint_tag(shipped)}
+    assert config["policy"] == {
+        "policy": "transporter", "checkpoint": str(shipped), "tag": checkpoint_tag(shipped)
+    }
     (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
     assert ep["planner"]["planner"] == "transporter" and len(ep["pushes"]) == 1
     # a named checkpoint that is not there fails loudly, with nothing written

@@ -7,6 +7,7 @@
     nfd-benchmark --only soak --out docs/results/soak   # RSS over a long evaluation, datagen
     nfd-benchmark --only models --policy-checkpoint nfd_taichi/checkpoints/transporter_1k.pt --out OUT
     nfd-benchmark --only models --baseline runs/dpi/best.pt --baseline runs/dvf/best.pt --out OUT
+    nfd-benchmark --only policies --out docs/results/compute_policies   # the shipped policies
 
 Each section lives in ``nfd_taichi.benchmarks.<name>`` and exposes ``run(quick) -> dict``;
 with --out the results are written as a report (STEM.md and STEM.json).
@@ -20,7 +21,7 @@ import sys
 
 from .common import check_checkpoint_file, entry_point, make_parser
 
-SECTIONS = ("kernels", "sim", "correlation", "planner", "models", "soak")
+SECTIONS = ("kernels", "sim", "correlation", "planner", "models", "policies", "soak")
 
 
 def build_parser():
@@ -35,6 +36,10 @@ def build_parser():
     p.add_argument(
         "--baseline", action="append", default=[], metavar="CHECKPOINT",
         help="models: time this trained DVF, DVF-improved or DPI in place of the built one of its kind",
+    )  # fmt: skip
+    p.add_argument(
+        "--policy", action="append", default=[], metavar="CHECKPOINT",
+        help="policies: time this learned policy (default: the shipped ones)",
     )  # fmt: skip
     return p
 
@@ -69,6 +74,14 @@ def _main(args, command: str) -> int:
         for path in args.baseline:  # a missing, damaged or non-baseline checkpoint fails first
             check_checkpoint_file(path, "--baseline")
             baseline_name(load_model(path))
+    if args.policy:
+        from ..policies.learned import policy_kind
+
+        if "policies" not in sections:
+            raise ValueError("--policy is timed in the policies section: add --only policies")
+        for path in args.policy:  # a missing or foreign checkpoint fails first
+            check_checkpoint_file(path, "--policy")
+            policy_kind(path)
     results, bodies = {}, {}
     for name in sections:
         module = importlib.import_module(f"nfd_taichi.benchmarks.{name}")
@@ -76,6 +89,8 @@ def _main(args, command: str) -> int:
         extra = {}
         if name == "models":
             extra = {"policy_checkpoint": args.policy_checkpoint, "baselines": args.baseline}
+        if name == "policies":
+            extra = {"policies": args.policy or None}
         results[name] = module.run(quick=args.quick, **extra)
         # a section may render its own table; else one row a measure
         render = getattr(module, "report_body", None)

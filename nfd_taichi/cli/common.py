@@ -194,8 +194,9 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         "--init",
         choices=INITS,
         default=d.init,
-        help="transporter: the learned policy's best pushes replace as many random draws "
-        "(gather; the policy of --policy-checkpoint)",
+        help="transporter | diffusion: that learned policy's pushes (the Transporter's best, "
+        "the diffusion policy's draws) replace as many random draws (gather, split; the "
+        "policy of --policy-checkpoint)",
     )
     g.add_argument(
         "--init-proposals",
@@ -213,9 +214,9 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--policy-checkpoint",
         default=d.policy_checkpoint,
-        help="the learned policy's checkpoint (train.py transporter), for --planner "
-        "transporter and --init transporter (None: the shipped "
-        "nfd_taichi/checkpoints/transporter_1k.pt)",
+        help="the learned policy's checkpoint (train.py transporter | diffusion), for "
+        "--planner and --init transporter | diffusion (None: that policy's shipped "
+        "nfd_taichi/checkpoints/transporter_1k.pt or diffusion_1k.pt)",
     )
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from ..evaluation.rollout_config import PRESETS, SCENE_OPTIONS, WORKSPACE, RolloutConfig
 from ..evaluation.seeds import describe
+from ..planning.config import LEARNED_POLICIES
 from ..sim.env import EnvConfig
 from .common import (
     backend_from_args,
@@ -80,7 +81,7 @@ def _rollout(args, command: str) -> int:
     scenes = list(PRESETS[args.preset].values()) if args.preset else [scene]
     if args.preset and scene:
         raise ValueError(f"--preset {args.preset} sets the scene; drop {sorted(scene)}")
-    if "transporter" in (*args.planners, *args.other_planners) or args.init != "none":
+    if set(LEARNED_POLICIES) & {*args.planners, *args.other_planners} or args.init != "none":
         check_checkpoint_file(args.policy_checkpoint, "--policy-checkpoint")
     configs = [
         RolloutConfig(
@@ -156,7 +157,7 @@ def _summarize(args, command: str) -> int:
         )[0]
     policies = None
     if args.policies:
-        from ..policies.transporter import policy_costs
+        from ..policies.learned import policy_costs
 
         for path in args.policies:
             check_checkpoint_file(path, "--policies")

@@ -29,6 +29,7 @@ from pathlib import Path
 from ..evaluation.seeds import SPLITS, scene_seed
 from ..perception import MIN_HEIGHT, OBJECT_HSV
 from ..planning import PLANNERS, PlannerConfig
+from ..planning.config import LEARNED_POLICIES
 from ..scene import GOAL_HALF_SIZE, TASKS
 from .common import (
     ALL_PLANNERS,
@@ -58,7 +59,8 @@ def build_parser():
         "--planner", choices=ALL_PLANNERS, default=PlannerConfig.planner,
         help="rs | opt | curve through the model; expert: scripted, from the true object "
         "positions (gather, split); transporter: the policy learned from the expert's pushes "
-        "(gather, split; --policy-checkpoint, the shipped one by default); oc-rs: rs through "
+        "(gather, split; --policy-checkpoint, the shipped one by default); diffusion: the "
+        "diffusion policy learned from the same pushes (likewise); oc-rs: rs through "
         "the object-centric analytic model (OC) on those positions; oc-opt: opt through the "
         "soft OC",
     )  # fmt: skip
@@ -158,7 +160,7 @@ def _check_observation_options(args) -> None:
         raise ValueError("--observation image needs --image and --calibration")
     if image and args.obstacles:
         raise ValueError("--obstacles places a simulated cylinder; a photo has its own scene")
-    if image and args.planner not in (*PLANNERS, "transporter"):  # the field alone
+    if image and args.planner not in (*PLANNERS, *LEARNED_POLICIES):  # the field alone
         raise ValueError(
             f"--planner {args.planner} needs the true object positions: a photo has none"
         )
@@ -299,13 +301,15 @@ def _policy(cfg: PlannerConfig) -> dict | None:
     missing or damaged one fails here, before anything is written."""
     if not cfg.uses_policy:
         return None
-    from ..policies.transporter import checkpoint_tag, load_policy, policy_path
+    from ..policies.learned import load_learned, policy_file, policy_tag
 
+    name = cfg.learned_policy
     check_checkpoint_file(cfg.policy_checkpoint, "--policy-checkpoint")
-    load_policy(cfg.policy_checkpoint)
+    load_learned(name, cfg.policy_checkpoint)
     policy = {
-        "checkpoint": str(policy_path(cfg.policy_checkpoint)),
-        "tag": checkpoint_tag(cfg.policy_checkpoint),
+        "policy": name,
+        "checkpoint": str(policy_file(name, cfg.policy_checkpoint)),
+        "tag": policy_tag(name, cfg.policy_checkpoint),
     }
     print(f"learned policy: {policy['checkpoint']} ({policy['tag']})", flush=True)
     return policy

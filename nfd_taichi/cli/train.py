@@ -12,6 +12,7 @@ OUT/best.pt on the best validation MSE and OUT/history.json; --export copies bes
 at the end (atomically).
 
     nfd-train transporter --data data/expert_1k.h5 --out runs/transporter_1k.pt
+    nfd-train diffusion --data data/expert_10k.h5 --first-pushes 1000 --out runs/diffusion_1k.pt
 
 With ``curves`` first, the learning curves of finished or running runs as a report:
 
@@ -194,6 +195,87 @@ def _transporter(args, command: str) -> int:
     return 0
 
 
+DIFFUSION_DOC = """Train the diffusion push policy by imitation of an expert dataset
+(generate_data.py expert): DDPM noise prediction over each expert route's Bezier control
+points, random rotations, EMA weights, early stopping on the held-out scenes' loss at fixed
+noise; deterministic for a seed.
+
+    nfd-train diffusion --data data/expert_10k.h5 --first-pushes 1000 --out runs/diffusion_1k.pt
+
+Writes OUT (config, best EMA weights, learning curve, data settings) whenever the validation
+loss improves, and OUT with .json for its suffix at the end. Plan with it: plan.py --planner
+diffusion --policy-checkpoint OUT, or seed NFD with it: --init diffusion (without
+--policy-checkpoint both run the shipped nfd_taichi/checkpoints/diffusion_1k.pt).
+"""
+
+
+def build_diffusion_parser():
+    from ..policies.diffusion import DiffusionConfig, DiffusionTrainConfig
+
+    t, n = DiffusionTrainConfig(), DiffusionConfig()
+    p = make_parser(DIFFUSION_DOC)
+    p.prog = f"{p.prog} diffusion"
+    p.add_argument("--data", required=True, help="HDF5 expert dataset")
+    p.add_argument("--first-pushes", type=positive_int,
+                   help="train on the first whole episodes holding this many pushes")  # fmt: skip
+    p.add_argument("--out", required=True, help="the policy checkpoint to write (.pt)")
+    p.add_argument("--epochs", type=positive_int, default=t.epochs,
+                   help="epochs at most (the learning rate decays to 0 over them)")  # fmt: skip
+    p.add_argument("--patience", type=positive_int, default=t.patience,
+                   help="stop after this many epochs without a better validation loss")  # fmt: skip
+    p.add_argument("--batch-size", type=positive_int, default=t.batch_size, help="batch size")
+    p.add_argument("--noise-draws", type=positive_int, default=t.noise_draws,
+                   help="noisings of each push a step (the scene encoded once)")  # fmt: skip
+    p.add_argument("--lr", type=float, default=t.lr, help="AdamW learning rate")
+    p.add_argument("--val-fraction", type=float, default=t.val_fraction,
+                   help="held-out scenes (episodes)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=t.seed, help="split, order, noise, init")
+    p.add_argument("--no-augment", action="store_true", help="no random rotations")
+    p.add_argument("--max-steps", type=positive_int, help="stop after this many gradient steps")
+    p.add_argument("--width", type=positive_int, default=n.width,
+                   help="encoder channels at full resolution")  # fmt: skip
+    p.add_argument("--hidden", type=positive_int, default=n.hidden, help="denoiser width")
+    p.add_argument("--sample-steps", type=positive_int, default=n.sample_steps,
+                   help="DDIM steps a sample takes")  # fmt: skip
+    p.add_argument("--samples", type=positive_int, default=n.samples,
+                   help="pushes drawn a plan")  # fmt: skip
+    p.add_argument("--resume", action="store_true",
+                   help="continue the stopped run of OUT from OUT.last (same settings)")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(p, None)
+    return p
+
+
+def _diffusion(args, command: str) -> int:
+    from pathlib import Path
+
+    from ..atomic_io import atomic_write_json
+    from ..data.expert import ExpertDataset
+    from ..policies.diffusion import DiffusionConfig, DiffusionTrainConfig, train_diffusion
+
+    set_threads(args.threads)
+    train = DiffusionTrainConfig(
+        epochs=args.epochs, batch_size=args.batch_size, noise_draws=args.noise_draws,
+        lr=args.lr, val_fraction=args.val_fraction, patience=args.patience,
+        augment=not args.no_augment, seed=args.seed, max_steps=args.max_steps,
+    )  # fmt: skip
+    net = DiffusionConfig(width=args.width, hidden=args.hidden, sample_steps=args.sample_steps,
+                          samples=args.samples)  # fmt: skip
+    ds = ExpertDataset(args.data, args.first_pushes)
+
+    def show(e: dict) -> None:
+        print(f"epoch {e['epoch']}: train {e['train_loss']:.4f}  val {e['val_loss']:.4f}  "
+              f"{e['seconds']:.0f} s", flush=True)  # fmt: skip
+
+    _, record = train_diffusion(ds, train, net, args.out, not args.no_progress, log=show,
+                                extra={"command": command}, resume=args.resume)  # fmt: skip
+    atomic_write_json(Path(args.out).with_suffix(".json"), record)
+    print(json.dumps({k: record[k] for k in ("best_epoch", "best_val_loss", "parameters",
+                                             "sample_errors")}))  # fmt: skip
+    print(f"wrote {args.out} and {Path(args.out).with_suffix('.json')}")
+    return 0
+
+
 CURVES_DOC = """The learning curves of training runs (run folders, or policy checkpoints) as a
 report: best epoch and score, the change over the last epochs, whether early stopping ended
 the run, and a figure.
@@ -307,15 +389,18 @@ def _check_run(args, config: TrainConfig, model_config) -> None:
 
 _nfd_main = entry_point(build_parser, _main, "train.py")
 _transporter_main = entry_point(build_transporter_parser, _transporter, "train.py transporter")
+_diffusion_main = entry_point(build_diffusion_parser, _diffusion, "train.py diffusion")
 _curves_main = entry_point(build_curves_parser, _curves, "train.py curves")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The NFD model; with ``transporter`` first the learned push policy; with ``curves``
+    """The NFD model; with ``transporter`` or ``diffusion`` first a learned push policy; with ``curves``
     first the learning-curve report."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["transporter"]:
         return _transporter_main(argv[1:])
+    if argv[:1] == ["diffusion"]:
+        return _diffusion_main(argv[1:])
     if argv[:1] == ["curves"]:
         return _curves_main(argv[1:])
     return _nfd_main(argv)

@@ -192,9 +192,11 @@ def generate_expert_dataset(
 class ExpertDataset:
     """Reads an expert file whole and checks it (``ValueError`` if missing, truncated, not
     an expert file or holding NaN): arrays as attributes (``ds.field``, ``ds.start``), masks
-    as bool."""
+    as bool. ``first_pushes``: only the first whole episodes holding at least that many
+    pushes (the file a run asking for that many would have written: episodes come in seed
+    order and the same settings give the same bytes)."""
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, first_pushes: int | None = None) -> None:
         if not os.path.exists(path):
             raise ValueError(f"no expert dataset at {path}")
         self.path = path
@@ -212,6 +214,12 @@ class ExpertDataset:
                 raise ValueError(f"{path} is corrupt: {name} has NaN or inf")
         for name in ("goal_mask", "obstacle_mask"):
             arrays[name] = arrays[name].astype(bool)
+        if first_pushes is not None:
+            if first_pushes < 1 or first_pushes > self.n:
+                raise ValueError(f"first_pushes {first_pushes}: {path} holds {self.n} pushes")
+            episode = arrays["episode"]
+            self.n = int(np.searchsorted(episode, episode[first_pushes - 1], side="right"))
+            arrays = {name: a[: self.n] for name, a in arrays.items()}
         self.arrays = arrays
 
     def __len__(self) -> int:

@@ -5,7 +5,7 @@ trial in the store and a row in the report."""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig, Weights, search_of
 from ..policies import check_task
@@ -112,9 +112,9 @@ class RolloutConfig:
         for planner in sorted({*self.planners, *self.other_planners}):  # for every planner
             cfg = PlannerConfig(**{**self.planner, "planner": planner})
             if cfg.uses_policy:  # a missing or damaged policy fails before anything runs
-                from ..policies.transporter import load_policy
+                from ..policies.learned import load_learned
 
-                load_policy(cfg.policy_checkpoint)
+                load_learned(cfg.learned_policy, cfg.policy_checkpoint)
         unknown = sorted(set(self.scene) - {*SCENE_OPTIONS, WORKSPACE})
         if unknown:
             choices = [*SCENE_OPTIONS, WORKSPACE]
@@ -214,14 +214,16 @@ def run_key(
 
 def policy_tag(planner: str, cfg: PlannerConfig) -> str:
     """The learned policy's part of a run key: ``+tp<8 hex digits of its checkpoint's
-    SHA-256>`` for planner "transporter", ``+init<name><k>tp<digits>`` for a search seeded
-    by its ``k`` proposals; '' otherwise (so runs without it keep their keys)."""
-    if not (planner == "transporter" or (planner in PLANNERS and cfg.init != "none")):
+    SHA-256>`` for planner "transporter" (``+dp`` for "diffusion"), ``+init<name><k>tp<digits>``
+    for a search seeded by its ``k`` proposals; '' otherwise (so runs without it keep their
+    keys)."""
+    name = replace(cfg, planner=planner).learned_policy
+    if name is None:
         return ""
-    from ..policies.transporter import checkpoint_tag
+    from ..policies.learned import policy_tag as file_tag
 
-    tag = f"tp{checkpoint_tag(cfg.policy_checkpoint)}"
-    return f"+{tag}" if planner == "transporter" else f"+init{cfg.init}{cfg.init_proposals}{tag}"
+    tag = f"{'dp' if name == 'diffusion' else 'tp'}{file_tag(name, cfg.policy_checkpoint)}"
+    return f"+{tag}" if planner == name else f"+init{cfg.init}{cfg.init_proposals}{tag}"
 
 
 def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
@@ -240,11 +242,11 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
         label = f"no search, lengths of {cfg.num_points - 1} steps"
         if cfg.short_points:
             label += f" or {cfg.short_points - 1}"
-    if planner == "transporter" or (planner in PLANNERS and cfg.init != "none"):
-        from ..policies.transporter import checkpoint_tag
+    if (name := replace(cfg, planner=planner).learned_policy) is not None:
+        from ..policies.learned import policy_tag as file_tag
 
-        tag = checkpoint_tag(cfg.policy_checkpoint)
-        if planner == "transporter":
+        tag = file_tag(name, cfg.policy_checkpoint)
+        if planner == name:
             label += f", policy {tag}"
         else:
             label += f", {cfg.init_proposals} draws from {cfg.init} {tag}"

@@ -16,12 +16,13 @@ SAMPLERS = ("mass", "uniform")
 # its soft form): name -> the search of ``PLANNERS`` they run
 MODEL_SEARCHES = {"oc-rs": "rs", "oc-opt": "opt"}
 # planners other than the learned model's search (``nfd_taichi.policies``): the same loop,
-# push shape and seeds; "transporter" is the policy learned from the expert's pushes
-# (``policy_checkpoint``)
-POLICIES = ("expert", "transporter", *MODEL_SEARCHES)
+# push shape and seeds; the learned policies imitate the expert's pushes
+# (``policy_checkpoint``): a Transporter net, and a diffusion policy over the push's curve
+LEARNED_POLICIES = ("transporter", "diffusion")
+POLICIES = ("expert", *LEARNED_POLICIES, *MODEL_SEARCHES)
 ALL_PLANNERS = PLANNERS + POLICIES
-# what replaces some of the search's random draws: nothing, or the learned policy's proposals
-INITS = ("none", "transporter")
+# what replaces some of the search's random draws: nothing, or a learned policy's proposals
+INITS = ("none", *LEARNED_POLICIES)
 
 
 def search_of(planner: str) -> str | None:
@@ -88,13 +89,13 @@ class PlannerConfig:
     # (``sampling.initial_controls``); "uniform" anywhere in the workspace, any direction
     # and length in range (the paper's random shooting)
     sampler: str = "mass"
-    # "transporter": the learned policy's ``init_proposals`` best pushes replace as many of
-    # the search's random draws (each group's own count unchanged; ``sampling.seeded``);
-    # "none": draws only. Policies ignore it.
+    # a learned policy: its ``init_proposals`` pushes (the Transporter's best, the diffusion
+    # policy's draws) replace as many of the search's random draws (each group's own count
+    # unchanged; ``sampling.seeded``); "none": draws only. Policies ignore it.
     init: str = "none"
     init_proposals: int = 16
-    # the learned policy's checkpoint (``policies.transporter``) for planner "transporter"
-    # and init "transporter"; None: the shipped one (``transporter.shipped_policy_path``)
+    # the learned policy's checkpoint for a learned planner or init (``policies.learned``);
+    # None: the shipped one of that policy
     policy_checkpoint: str | None = None
     # stay (push nothing, ``Plan.stay``) when the best push found is predicted to lower the
     # plan cost by no more than this (plan-cost units; None: always push)
@@ -167,8 +168,16 @@ class PlannerConfig:
 
     @property
     def uses_policy(self) -> bool:
-        """Whether this config runs the learned policy (as the planner or as the seeds)."""
-        return self.planner == "transporter" or self.seeded
+        """Whether this config runs a learned policy (as the planner or as the seeds)."""
+        return self.learned_policy is not None
+
+    @property
+    def learned_policy(self) -> str | None:
+        """The learned policy this config runs (``LEARNED_POLICIES``: the planner, or the
+        search's seeds), None where it runs none."""
+        if self.planner in LEARNED_POLICIES:
+            return self.planner
+        return self.init if self.seeded else None
 
     def short_group(self) -> PlannerConfig | None:
         """The config of the short-push group (same spacing range, half the budget)."""

@@ -133,29 +133,32 @@ def seeded(
     cfg: PlannerConfig,
     margin: float,
 ) -> torch.Tensor:
-    """Draws ``ctrl [N, M, 2]`` with the last ``k`` replaced by the straight pushes of
-    ``proposals [k, 2, 2]`` (start and end points, at most N used; ``PlannerConfig.init``):
-    ``M`` control points evenly along the chord (a straight push for every basis), projected
-    as the draws are. The count, and so the budget, is unchanged."""
+    """Draws ``ctrl [N, M, 2]`` with the last ``k`` replaced by ``proposals [k, P, 2]`` (at
+    most N used; ``PlannerConfig.init``), projected as the draws are: control points of the
+    search's own curve where ``P == M`` (a diffusion policy's curves for NFD-Curve), else
+    ``M`` control points evenly along the chord from the first to the last (a straight push
+    for every basis: the Transporter's start and end). The count, and so the budget, is
+    unchanged."""
     if proposals is None or len(proposals) == 0:
         return ctrl
     n, m = ctrl.shape[:2]
     k = min(len(proposals), n)
     p = proposals[:k].to(torch.float64)
-    u = torch.linspace(0, 1, m, dtype=torch.float64)[None, :, None]
-    seeds = project(
-        (p[:, :1] + u * (p[:, 1:] - p[:, :1])).float(), task, cfg, curve_basis(cfg), margin
-    )
+    if p.shape[1] != m:
+        u = torch.linspace(0, 1, m, dtype=torch.float64)[None, :, None]
+        p = p[:, :1] + u * (p[:, -1:] - p[:, :1])
+    seeds = project(p.float(), task, cfg, curve_basis(cfg), margin)
     return torch.cat([ctrl[: n - k], seeds.to(ctrl.dtype)])
 
 
 def proposal_groups(proposals: torch.Tensor | None, groups: list[PlannerConfig]) -> list:
-    """``proposals [k, 2, 2]`` shared out among the search's groups (``[cfg]`` or ``[cfg,
-    cfg.short_group()]``): a push no longer than the short group's longest to it, the others
-    to the long one, as the expert's lengths fall; None for a group without any."""
+    """``proposals [k, P, 2]`` shared out among the search's groups (``[cfg]`` or ``[cfg,
+    cfg.short_group()]``): a push whose chord (first to last point) is no longer than the
+    short group's longest to it, the others to the long one, as the expert's lengths fall;
+    None for a group without any."""
     if proposals is None or len(proposals) == 0:
         return [None] * len(groups)
-    length = (proposals[:, 1] - proposals[:, 0]).norm(dim=-1)
+    length = (proposals[:, -1] - proposals[:, 0]).norm(dim=-1)
     if len(groups) == 1:
         return [proposals]
     short = length <= groups[1].max_length + 1e-9

@@ -114,8 +114,8 @@ def _search(
     trace: list | None = None,
 ):
     """Draw, score and refine one group of push sequences (``cfg.horizon`` pushes of
-    ``cfg.num_points`` waypoints each); ``proposals [k, 2, 2]`` (start/end points, or None)
-    replace the last ``k`` draws (``sampling.seeded``).
+    ``cfg.num_points`` waypoints each); ``proposals [k, P, 2]`` (or None) replace the last
+    ``k`` draws (``sampling.seeded``).
 
     The first pushes are drawn behind mass in the observed field; with a horizon of K > 1
     the ``refine // K`` best of them (the same number of push rollouts an Adam step as one
@@ -196,8 +196,8 @@ def plan_push(
     """Plan one push for the observed field ``[H, W]`` on the task's grid (the model runs on
     it: ``model_on_grid``); deterministic for ``(cfg.seed, seed, proposals)``.
 
-    ``proposals [k, 2, 2]``: start and end points of pushes (a learned policy's,
-    ``PlannerConfig.init``) that replace as many random draws, each in the group its length
+    ``proposals [k, P, 2]``: pushes (a learned policy's, ``PlannerConfig.init``: start and
+    end points, or the search's own control points) that replace as many random draws, each in the group its length
     falls in (``sampling.proposal_groups``), so the budget is unchanged. ``avoid [n, 2, 2]``:
     start and end points of pushes that failed on a field like this one; draws near them
     (``AVOID_RADIUS``) are chosen only where no other feasible draw is left.

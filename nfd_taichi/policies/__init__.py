@@ -2,7 +2,8 @@
 the NFD search through the learned model (``ModelPlanner``: rs, opt, curve) and planners
 without it (``planning.POLICIES``): the scripted ``expert`` with the true object positions,
 the ``transporter`` policy learned from its pushes (a Transporter-style net on the field and
-the goal and obstacle masks, ``policies.transporter``), and ``oc-rs``, the same
+the goal and obstacle masks, ``policies.transporter``), the ``diffusion`` policy learned
+from the same pushes (``policies.diffusion``), and ``oc-rs``, the same
 random-shooting search through the object-centric analytic model (``OCPlanner``,
 ``models.oc``) on those positions (``oc-opt``: the Adam search through its soft form,
 ``SoftOCPlanner``).
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
 from .base import ModelPlanner, Observation, Planner
+from .diffusion import DiffusionPlanner
 from .expert import ExpertPlanner
 from .oc import OCPlanner, SoftOCPlanner
 from .transporter import TransporterPlanner
@@ -27,6 +29,7 @@ from .transporter import TransporterPlanner
 POLICY_CLASSES = {
     "expert": ExpertPlanner,
     "transporter": TransporterPlanner,
+    "diffusion": DiffusionPlanner,
     "oc-rs": OCPlanner,
     "oc-opt": SoftOCPlanner,
 }
@@ -77,6 +80,7 @@ def planner_model_label(name: str, model) -> str:
 
 __all__ = [
     "POLICY_CLASSES",
+    "DiffusionPlanner",
     "ExpertPlanner",
     "ModelPlanner",
     "OCPlanner",

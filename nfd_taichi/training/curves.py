@@ -109,9 +109,9 @@ def read_curve(path: str | Path) -> Curve:
     if record_path.is_file():
         record = json.loads(record_path.read_text())
     elif path.is_file():  # a shipped policy: its checkpoint holds the same record
-        from ..policies.transporter import load_policy
+        from ..policies.learned import load_learned, policy_kind
 
-        record = load_policy(path)[1]
+        record = load_learned(policy_kind(path), path)[1]
     else:
         raise ValueError(f"{path}: neither a run folder nor a policy record ({record_path})")
     history, train = record.get("history", []), record.get("train", {})

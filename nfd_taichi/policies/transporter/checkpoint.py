@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Iterable
 from dataclasses import asdict, fields
@@ -36,23 +35,10 @@ def policy_path(path: str | os.PathLike | None) -> Path:
 
 
 def policy_costs(paths: Iterable[str | os.PathLike]) -> list[dict]:
-    """What each policy checkpoint cost to make: its tag (``checkpoint_tag``), the expert
-    pushes it trained and validated on, parameters, epochs, best epoch (counted from 1, as
-    the dynamics runs count theirs) and loss, seconds."""
-    out = []
-    for path in paths:
-        _, rec = load_policy(path)
-        history = rec.get("history", [])
-        best = rec.get("best_epoch")
-        out.append({
-            "path": str(path), "tag": checkpoint_tag(path),
-            "train_pushes": rec["train_pushes"], "val_pushes": rec["val_pushes"],
-            "parameters": rec["parameters"], "epochs": len(history),
-            "best_epoch": None if best is None else best + 1,
-            "best_val_loss": rec.get("best_val_loss"),
-            "seconds": history[-1]["seconds"] if history else 0.0,
-        })  # fmt: skip
-    return out
+    """What each policy checkpoint cost to make (``learned.policy_costs``)."""
+    from ..learned import policy_costs as costs
+
+    return costs(paths)
 
 
 def save_policy(
@@ -103,17 +89,9 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[TransporterNet, 
     return net.eval(), dict(ckpt.get("training", {}))
 
 
-_TAGS: dict[tuple, str] = {}
-
-
 def checkpoint_tag(path: str | os.PathLike | None) -> str:
     """The first 8 hex digits of the checkpoint file's SHA-256 (None: the shipped one's;
     ``ValueError`` if it is missing): run keys name the policy by its bytes, not its path."""
-    p = policy_path(path)
-    if not p.is_file():
-        raise ValueError(f"policy checkpoint {p} does not exist")
-    st = p.stat()
-    key = (str(p.resolve()), st.st_mtime_ns, st.st_size)
-    if key not in _TAGS:
-        _TAGS[key] = hashlib.sha256(p.read_bytes()).hexdigest()[:8]
-    return _TAGS[key]
+    from ..learned import file_tag
+
+    return file_tag(policy_path(path))

@@ -65,7 +65,15 @@ def rotate_batch(
     image centre: the field bilinear, the masks nearest, start/end ``[B, 2]`` (continuous
     pixel coordinates) and headings with them. A right angle turns the image exactly as
     ``torch.rot90`` (``(i, j)`` to ``(-j, i)`` about the centre for +90°)."""
-    b, _, h, w = x.shape
+    shape = x.shape[-2:]
+    return (rotate_inputs(x, angle), rotate_points(start, angle, shape),
+            rotate_points(end, angle, shape), heading + angle.to(heading.dtype))  # fmt: skip
+
+
+def rotate_inputs(x: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Inputs ``[B, C, H, W]`` (field first, masks after) rotated by ``angle [B]`` about the
+    image centre: the field bilinear, the masks nearest (``rotate_batch``)."""
+    b = x.shape[0]
     cos, sin = angle.cos(), angle.sin()
     # output (x=j, y=i) in normalised coordinates samples the input at R(-angle) of it
     theta = torch.zeros(b, 2, 3, dtype=x.dtype)
@@ -74,14 +82,19 @@ def rotate_batch(
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
     field_ = F.grid_sample(x[:, :1], grid, mode="bilinear", align_corners=False)
     masks = F.grid_sample(x[:, 1:], grid, mode="nearest", align_corners=False)
-    centre = torch.tensor([h / 2, w / 2], dtype=start.dtype)
+    return torch.cat([field_, masks], 1)
 
-    def turn(p):
-        d = p - centre
-        c, s = cos[:, None].to(p.dtype), sin[:, None].to(p.dtype)
-        return centre + torch.cat([c * d[:, :1] - s * d[:, 1:], s * d[:, :1] + c * d[:, 1:]], 1)
 
-    return torch.cat([field_, masks], 1), turn(start), turn(end), heading + angle.to(heading.dtype)
+def rotate_points(p: torch.Tensor, angle: torch.Tensor, shape) -> torch.Tensor:
+    """Continuous pixel coordinates ``p [B, ..., 2]`` turned by ``angle [B]`` about the
+    centre of an image of ``shape``, as ``rotate_inputs`` turns the image."""
+    h, w = shape
+    centre = torch.tensor([h / 2, w / 2], dtype=p.dtype)
+    d = p - centre
+    extra = (1,) * (p.dim() - 2)
+    c = angle.cos().to(p.dtype).view(-1, *extra, 1)
+    s = angle.sin().to(p.dtype).view(-1, *extra, 1)
+    return centre + torch.cat([c * d[..., :1] - s * d[..., 1:], s * d[..., :1] + c * d[..., 1:]], -1)
 
 
 def augment_angles(
