@@ -247,3 +247,29 @@ def test_policies_benchmark_counts_a_call_against_nfd_opt(checkpoint, tmp_path):
     assert "÷ NFD-Opt's" in policies.report_body(result)
     assert main(["--only", "kernels", "--policy", checkpoint]) == 2
     assert main(["--only", "policies", "--policy", str(tmp_path / "none.pt")]) == 2
+
+
+def test_the_keypoint_encoder_centres_uniform_maps_and_trains_its_maps():
+    from dataclasses import replace
+
+    from nfd_taichi.policies.diffusion.network import HALF, SceneEncoder, coordinate_channels
+
+    enc = SceneEncoder(replace(TINY, encoder="keypoints", keypoints=2), (16, 16))
+    with pytest.raises(ValueError, match="encoder"):
+        replace(TINY, encoder="resnet")
+    with torch.no_grad():  # uniform keypoint maps
+        head = enc.keypoints[-1]
+        head.weight.zero_()
+        head.bias.zero_()
+    x = torch.zeros(1, 3, 16, 16)
+    x[0, 0, 12, 3] = 1.0
+    half = enc.trunk[:HALF](torch.cat([x, enc.coords[None]], 1))
+    assert half.shape[-2:] == (8, 8)
+    out = enc(x)
+    assert out.shape == (1, TINY.embed)
+    # uniform maps: every keypoint at the centre of the grid (the mean pixel coordinate)
+    attention = torch.softmax(enc.keypoints(half).flatten(2), -1)
+    kp = attention @ coordinate_channels(8, 8).flatten(1).T
+    torch.testing.assert_close(kp, torch.zeros_like(kp), atol=1e-6, rtol=0)
+    out.sum().backward()
+    assert enc.keypoints[-1].weight.grad.abs().sum() > 0

@@ -369,6 +369,20 @@ def test_the_transporter_planner_runs_the_shipped_policy_without_a_checkpoint(tm
     assert not bad.exists()
 
 
+def test_the_diffusion_planner_runs_the_shipped_policy_without_a_checkpoint(tmp_path, capsys):
+    from nfd_taichi.policies.diffusion import SHIPPED_POLICY
+    from nfd_taichi.policies.learned import file_tag
+
+    out = tmp_path / "out"
+    argv = ["--planner", "diffusion", "--pushes", "2", "--num-objects", "6", "--out", str(out)]
+    assert load_script().main(argv) == 0
+    assert f"learned policy: {SHIPPED_POLICY} ({file_tag(SHIPPED_POLICY)})" in capsys.readouterr().out
+    (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
+    assert ep["planner"]["planner"] == "diffusion" and len(ep["pushes"]) == 2
+    # the search's push shapes: the long group's 17 waypoints or the short group's 6
+    assert all(len(p["waypoints"]) in (6, 17) and p["feasible"] for p in ep["pushes"])
+
+
 def test_a_given_pile_is_posed_where_asked(tmp_path, checkpoint):
     out = tmp_path / "out"
     argv = [*SMALL, "--pushes", "1", "--checkpoint", checkpoint, "--out", str(out),

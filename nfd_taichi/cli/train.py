@@ -211,6 +211,7 @@ diffusion --policy-checkpoint OUT, or seed NFD with it: --init diffusion (withou
 
 def build_diffusion_parser():
     from ..policies.diffusion import DiffusionConfig, DiffusionTrainConfig
+    from ..policies.diffusion.network import ENCODERS
 
     t, n = DiffusionTrainConfig(), DiffusionConfig()
     p = make_parser(DIFFUSION_DOC)
@@ -235,6 +236,8 @@ def build_diffusion_parser():
     p.add_argument("--width", type=positive_int, default=n.width,
                    help="encoder channels at full resolution")  # fmt: skip
     p.add_argument("--hidden", type=positive_int, default=n.hidden, help="denoiser width")
+    p.add_argument("--encoder", choices=ENCODERS, default=n.encoder,
+                   help="keypoints: spatial-softmax keypoints beside the 1/8-resolution map")  # fmt: skip
     p.add_argument("--sample-steps", type=positive_int, default=n.sample_steps,
                    help="DDIM steps a sample takes")  # fmt: skip
     p.add_argument("--samples", type=positive_int, default=n.samples,
@@ -259,8 +262,8 @@ def _diffusion(args, command: str) -> int:
         lr=args.lr, val_fraction=args.val_fraction, patience=args.patience,
         augment=not args.no_augment, seed=args.seed, max_steps=args.max_steps,
     )  # fmt: skip
-    net = DiffusionConfig(width=args.width, hidden=args.hidden, sample_steps=args.sample_steps,
-                          samples=args.samples)  # fmt: skip
+    net = DiffusionConfig(width=args.width, hidden=args.hidden, encoder=args.encoder,
+                          sample_steps=args.sample_steps, samples=args.samples)  # fmt: skip
     ds = ExpertDataset(args.data, args.first_pushes)
 
     def show(e: dict) -> None:

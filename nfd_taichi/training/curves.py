@@ -105,19 +105,21 @@ def read_curve(path: str | Path) -> Curve:
             train.get("epochs"),
             train.get("patience"),
         )
+    from ..policies.learned import load_learned, policy_kind
+
     record_path = path.with_suffix(".json")
+    # the checkpoint names its policy; a record read alone, only that it is one
+    kind = policy_kind(path) if path.is_file() else "policy"
     if record_path.is_file():
         record = json.loads(record_path.read_text())
     elif path.is_file():  # a shipped policy: its checkpoint holds the same record
-        from ..policies.learned import load_learned, policy_kind
-
-        record = load_learned(policy_kind(path), path)[1]
+        record = load_learned(kind, path)[1]
     else:
         raise ValueError(f"{path}: neither a run folder nor a policy record ({record_path})")
     history, train = record.get("history", []), record.get("train", {})
     return _curve(
         path.stem,
-        "transporter",
+        kind,
         "val_loss",
         history,
         "val_loss",
@@ -219,7 +221,8 @@ def write_curves_report(paths: list[str | Path], stem: str | Path, command: str)
     body = (
         markdown_table(headers, rows)
         + f"\n- validation score: what the run keeps its best weights by (MSE on held-out "
-        f"episodes; the policy's cross-entropy on held-out scenes).\n"
+        f"episodes; a policy's loss on held-out scenes: the Transporter's cross-entropy, the "
+        f"diffusion policy's noise-prediction MSE at fixed noise).\n"
         f"- change over the last {TAIL} epochs: the best score of the whole run against the "
         f"best before those epochs (negative: still improving).\n"
         f"- stopped: `early-stopped` where `patience` epochs brought no better score (the "

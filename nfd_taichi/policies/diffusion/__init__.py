@@ -8,7 +8,7 @@ field, goal mask and obstacle mask, trained by DDPM and sampled by DDIM (``diffu
   ``train.py diffusion``);
 - ``checkpoint``: the policy's files (``save_policy``, ``load_policy``: None is the shipped
   ``diffusion_1k.pt``);
-- ``planner``: ``DiffusionPlanner``, the medoid of its sampled pushes that pass the checks,
+- ``planner``: ``DiffusionPlanner``, the first of its sampled pushes that passes the checks,
   and the draws that seed the NFD search.
 """
 

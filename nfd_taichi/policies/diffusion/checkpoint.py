@@ -56,7 +56,9 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[DiffusionNet, di
         raise ValueError(f"{path}: {e}") from e
     try:
         names = {f.name for f in fields(DiffusionConfig)}
-        config = DiffusionConfig(**{k: ckpt["config"][k] for k in names})
+        given = dict(ckpt["config"])
+        given.setdefault("encoder", "flatten")  # version-1 files before the encoder choice
+        config = DiffusionConfig(**{k: given[k] for k in names if k in given})
         net = DiffusionNet(config, tuple(ckpt["shape"]))
         state = ckpt["state_dict"]
     except (KeyError, TypeError) as e:

@@ -18,6 +18,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+ENCODERS = ("keypoints", "flatten")
+HALF = 6  # the encoder's layers before its 1/2-resolution features (two conv blocks)
+
 
 @dataclass(frozen=True)
 class DiffusionConfig:
@@ -28,6 +31,11 @@ class DiffusionConfig:
 
     width: int = 16
     embed: int = 256
+    # "keypoints": a flattened 1/8-resolution map plus spatial-softmax keypoints at 1/2
+    # resolution (Diffusion Policy's image encoder ends in a spatial softmax: where a thing
+    # lies, to a fraction of a pixel); "flatten": the 1/8-resolution map alone
+    encoder: str = "flatten"
+    keypoints: int = 32
     hidden: int = 256
     blocks: int = 3
     ctrl: int = 4
@@ -41,6 +49,8 @@ class DiffusionConfig:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"DiffusionConfig.{name} must be a positive integer, got {v}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"DiffusionConfig.encoder {self.encoder!r}: choose from {ENCODERS}")
         if self.ctrl < 2:
             raise ValueError(f"a push has at least 2 control points, got ctrl={self.ctrl}")
         if self.sample_steps > self.train_steps:
@@ -61,7 +71,7 @@ def coordinate_channels(h: int, w: int, dtype: torch.dtype = torch.float32) -> t
 
 
 class SceneEncoder(nn.Module):
-    """``[B, 3, H, W]`` (sides divisible by 8) to ``[B, embed]``."""
+    """``[B, 3, H, W]`` (sides divisible by 8) to ``[B, embed]`` (``DiffusionConfig.encoder``)."""
 
     def __init__(self, config: DiffusionConfig, shape: tuple[int, int]) -> None:
         super().__init__()
@@ -69,17 +79,32 @@ class SceneEncoder(nn.Module):
         if h % 8 or w % 8:
             raise ValueError(f"the encoder runs on grids of sides divisible by 8, not {shape}")
         c = config.width
-        layers, cin = [], 5
-        for cout, stride in ((c, 1), (2 * c, 2), (4 * c, 2), (4 * c, 2)):
-            layers += [nn.Conv2d(cin, cout, 3, stride, 1), nn.GroupNorm(4, cout), nn.Mish()]
-            cin = cout
-        self.trunk = nn.Sequential(*layers)
-        self.head = nn.Sequential(nn.Linear(cin * (h // 8) * (w // 8), config.embed), nn.Mish())
+
+        def conv(cin, cout, stride):
+            return [nn.Conv2d(cin, cout, 3, stride, 1), nn.GroupNorm(4, cout), nn.Mish()]
+
+        # layers [0, HALF): to 1/2 resolution; the rest to 1/8
+        self.trunk = nn.Sequential(*conv(5, c, 1), *conv(c, 2 * c, 2), *conv(2 * c, 4 * c, 2),
+                                   *conv(4 * c, 4 * c, 2))  # fmt: skip
+        size = 4 * c * (h // 8) * (w // 8)
+        self.keypoints = None
+        if config.encoder == "keypoints":
+            self.keypoints = nn.Sequential(
+                *conv(2 * c, 2 * c, 1), nn.Conv2d(2 * c, config.keypoints, 1)
+            )
+            size += 2 * config.keypoints
+            self.register_buffer("grid_h", coordinate_channels(h // 2, w // 2), persistent=False)
+        self.head = nn.Sequential(nn.Linear(size, config.embed), nn.Mish())
         self.register_buffer("coords", coordinate_channels(h, w), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         coords = self.coords.to(x).expand(x.shape[0], -1, -1, -1)
-        return self.head(self.trunk(torch.cat([x, coords], 1)).flatten(1))
+        half = self.trunk[:HALF](torch.cat([x, coords], 1))
+        parts = [self.trunk[HALF:](half).flatten(1)]
+        if self.keypoints is not None:  # the expected position of each learned feature map
+            attention = torch.softmax(self.keypoints(half).flatten(2), -1)  # [B, K, h·w]
+            parts.append((attention @ self.grid_h.to(x).flatten(1).T).flatten(1))  # [B, 2K]
+        return self.head(torch.cat(parts, 1))
 
 
 def step_embedding(t: torch.Tensor, size: int) -> torch.Tensor:

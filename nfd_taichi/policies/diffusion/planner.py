@@ -5,10 +5,11 @@ Transporter does). Each plan draws ``DiffusionConfig.samples`` pushes (Bezier co
 points) from noise seeded by ``(cfg.seed, seed)``, projects each into the workspace less
 the edge margin and into the length range of its group (short or long, the search's
 ``sampling.project``), and keeps those whose blade (grown by the expert's clearance) never
-covers an obstacle pixel. It executes the kept push nearest all the others (the medoid: the
-centre of the largest mode, where a single draw could land on a rare one). ``proposals``
-gives the kept pushes in draw order: the seeds of NFD-Opt / NFD-Curve (``PlannerConfig.init
-= "diffusion"``), distinct draws rather than the policy's single best.
+covers an obstacle pixel. It executes the first kept draw: a sample of the policy, as
+Diffusion Policy executes one (the medoid of the kept draws, the most typical push, repeats
+the same push while stragglers lie elsewhere; ``docs/design.md``). ``proposals`` gives the
+kept pushes in draw order: the seeds of NFD-Opt / NFD-Curve (``PlannerConfig.init =
+"diffusion"``), distinct draws rather than the policy's single best.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ..transporter.labels import net_input
 from .checkpoint import load_policy
 from .labels import from_action
 from .network import DiffusionNet
-from .training import sample_actions
+from .training import ddim_scheduler, sample_actions
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class DiffusionPlanner:
         """The policy of ``cfg.policy_checkpoint`` (None, or no ``cfg``: the shipped one)
         pushing the blade ``model`` renders (``ValueError`` for a missing or damaged one)."""
         net, record = load_policy(None if cfg is None else cfg.policy_checkpoint)
+        ddim_scheduler(net.config, net.config.sample_steps)  # imported here, not in a plan
         return cls(net, float(model.pusher_length), float(model.pusher_thickness), record=record)
 
     @property
@@ -112,16 +114,14 @@ class DiffusionPlanner:
     def plan(
         self, obs: Observation, task: Task, cfg: PlannerConfig, seed: int | None = None
     ) -> Plan:
-        """The medoid of the draws that pass the checks (deterministic for ``(cfg.seed,
+        """The first of the draws that pass the checks (deterministic for ``(cfg.seed,
         seed)``); where none does, the expert's shortest push at the centre (``feasible``
         False)."""
         t0 = time.perf_counter()
         found = self.pushes(obs, task, cfg, self.net.config.samples, seed)
         feasible = bool(found)
         if found:
-            pts = np.stack([c for c, _ in found])  # [K, ctrl, 2]
-            spread = np.linalg.norm(pts[:, None] - pts[None], axis=-1).sum((1, 2))
-            ctrl, wp = found[int(np.argmin(spread))]
+            ctrl, wp = found[0]
         else:
             scene = _Scene.of(task, np.zeros((0, 2)), 0.0, planning_margin(self, cfg))
             ctrl, wp = self.geometry._fallback(scene, cfg)

@@ -15,6 +15,7 @@ expert's at several DDIM step counts (``sample_errors``).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -78,16 +79,24 @@ def train_scheduler(config: DiffusionConfig):
     )  # fmt: skip
 
 
+@functools.lru_cache(maxsize=16)
+def ddim_scheduler(config: DiffusionConfig, steps: int):
+    """The DDIM sampler of ``config``'s noise schedule in ``steps`` steps (kept: it holds no
+    state between samples, and building it imports ``diffusers``, seconds on a first call)."""
+    from diffusers import DDIMScheduler
+
+    sched = DDIMScheduler.from_config(train_scheduler(config).config)
+    sched.set_timesteps(int(steps))
+    return sched
+
+
 def sample_actions(
     net: DiffusionNet, x: torch.Tensor, n: int, g: torch.Generator, steps: int | None = None
 ) -> torch.Tensor:
     """``n`` pushes ``[B, n, ctrl, 2]`` (policy coordinates) for each scene of ``x [B, 3, H,
     W]``: DDIM from noise drawn from ``g`` in ``steps`` steps (None: the config's)."""
-    from diffusers import DDIMScheduler
-
     cfg = net.config
-    sched = DDIMScheduler.from_config(train_scheduler(cfg).config)
-    sched.set_timesteps(cfg.sample_steps if steps is None else int(steps))
+    sched = ddim_scheduler(cfg, cfg.sample_steps if steps is None else int(steps))
     b = x.shape[0]
     with torch.no_grad():
         code = net.encode(x).repeat_interleave(n, 0)
