@@ -69,3 +69,18 @@ def test_the_curves_command_rejects_what_is_not_a_run(tmp_path, capsys):
     assert "no history.json" in capsys.readouterr().err
     assert main(["curves", str(tmp_path / "nothing.pt"), "--report", str(tmp_path / "r")]) == 2
     assert not (tmp_path / "r.md").exists()
+
+
+def test_a_policy_curve_keeps_the_epoch_its_record_kept(tmp_path):
+    # the run counts an improvement only beyond its threshold: a later epoch lower by 1e-9
+    # is not a new best, so patience ran out from the epoch it kept
+    vals = [4.0, 3.0, 3.0 - 1e-9, 3.5]
+    history = [{"epoch": e, "train_loss": 5.0, "val_loss": v, "seconds": 60.0 * (e + 1)}
+               for e, v in enumerate(vals)]  # fmt: skip
+    record = {"train": {"epochs": 60, "patience": 2}, "history": history, "best_epoch": 1}
+    (tmp_path / "policy.json").write_text(json.dumps(record))
+    c = read_curve(tmp_path / "policy.pt")
+    assert c.best_epoch == 2 and c.best == 3.0 and c.status == "early-stopped"
+    del record["best_epoch"]  # without it, the least score
+    (tmp_path / "policy.json").write_text(json.dumps(record))
+    assert read_curve(tmp_path / "policy.pt").status == "unfinished"

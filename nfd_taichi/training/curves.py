@@ -35,6 +35,9 @@ class Curve:
     epoch_seconds: list[float]  # training time of each epoch
     max_epochs: int | None
     patience: int | None
+    # the index of the epoch whose weights the run kept, where its record says (a policy
+    # counts an improvement only beyond a threshold); None: the least validation score
+    kept: int | None = None
 
     @property
     def seconds(self) -> float:
@@ -42,18 +45,22 @@ class Curve:
         return float(sum(self.epoch_seconds))
 
     @property
+    def _best_index(self) -> int:
+        return self.val.index(min(self.val)) if self.kept is None else self.kept
+
+    @property
     def best_epoch(self) -> int:
-        return self.epochs[self.val.index(min(self.val))]
+        return self.epochs[self._best_index]
 
     @property
     def best(self) -> float:
-        return min(self.val)
+        return self.val[self._best_index]
 
     @property
     def status(self) -> str:
         """``early-stopped`` (patience ran out), ``all epochs``, or ``unfinished`` (still running,
         or stopped before either)."""
-        since = len(self.val) - 1 - self.val.index(min(self.val))
+        since = len(self.val) - 1 - self._best_index
         if self.patience is not None and since >= self.patience:
             return "early-stopped"
         if self.max_epochs is not None and len(self.epochs) >= self.max_epochs:
@@ -74,7 +81,7 @@ class Curve:
             "name": self.name, "model": self.model, "score": self.score,
             "epochs": self.epochs, "val": self.val, "train": self.train,
             "epoch_seconds": self.epoch_seconds, "seconds": self.seconds,
-            "max_epochs": self.max_epochs, "patience": self.patience,
+            "max_epochs": self.max_epochs, "patience": self.patience, "kept": self.kept,
             "best_epoch": self.best_epoch, "best": self.best, "status": self.status,
             "tail_change": self.tail_change(),
         }  # fmt: skip
@@ -128,10 +135,14 @@ def read_curve(path: str | Path) -> Curve:
         np.diff([0.0] + [float(r["seconds"]) for r in history]).tolist(),
         train.get("epochs"),
         train.get("patience"),
+        record.get("best_epoch"),
     )
 
 
-def _curve(name, model, score, history, val_key, train_key, epoch_seconds, max_epochs, patience):
+def _curve(
+    name, model, score, history, val_key, train_key, epoch_seconds, max_epochs, patience,
+    kept_epoch=None,
+):  # fmt: skip
     if not history:
         raise ValueError(f"{name}: the learning curve is empty (no epoch finished)")
     try:
@@ -144,7 +155,11 @@ def _curve(name, model, score, history, val_key, train_key, epoch_seconds, max_e
         raise ValueError(f"{name}: an epoch record lacks {e}") from e
     if not all(math.isfinite(v) for v in val):
         raise ValueError(f"{name}: the validation score is not finite at every epoch")
-    return Curve(name, model, score, epochs, val, train, epoch_seconds, max_epochs, patience)
+    kept = None
+    if kept_epoch is not None:  # the record's epoch number, as its history counts them
+        numbers = [int(r["epoch"]) for r in history]
+        kept = numbers.index(int(kept_epoch)) if int(kept_epoch) in numbers else None
+    return Curve(name, model, score, epochs, val, train, epoch_seconds, max_epochs, patience, kept)
 
 
 def curves_table(curves: list[Curve]) -> tuple[list[str], list[list]]:
@@ -170,7 +185,7 @@ def curve_from_dict(d: dict[str, Any]) -> Curve:
     """A curve back from its report record (``Curve.to_dict``)."""
     return Curve(d["name"], d["model"], d["score"], list(d["epochs"]), list(d["val"]),
                  list(d["train"]), list(d["epoch_seconds"]), d["max_epochs"],
-                 d["patience"])  # fmt: skip
+                 d["patience"], d.get("kept"))  # fmt: skip
 
 
 def save_curves_figure(curves: list[Curve], path: str | Path) -> None:
