@@ -10,7 +10,7 @@ import pytest
 
 from nfd_taichi.cli.readme_results import END, START, build_parser, main, splice
 from nfd_taichi.evaluation.headline import LINK, MAX_LINE, RESULTS, build
-from nfd_taichi.evaluation.headline_tables import NFD, POLICY_TAGS, TABLES
+from nfd_taichi.evaluation.headline_tables import DIFFUSION_TAGS, NFD, POLICY_TAGS, TABLES
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -68,6 +68,16 @@ def test_every_results_line_is_short_and_every_row_ends_in_its_report_link():
 def test_the_policy_tags_the_rows_select_are_the_shipped_policies():
     policies = json.loads((RESULTS / "transporter.json").read_text())["policies"]
     assert {Path(p["path"]).name: p["tag"] for p in policies} == POLICY_TAGS
+
+
+def test_the_diffusion_tags_the_rows_select_are_the_shipped_policies():
+    from nfd_taichi.models.checkpoint import CHECKPOINT_DIR
+    from nfd_taichi.policies.learned import file_tag
+
+    policies = json.loads((RESULTS / "diffusion_policy.json").read_text())["policies"]
+    named = {Path(p["path"]).name: p["tag"] for p in policies if p["policy"] == "diffusion"}
+    assert named == DIFFUSION_TAGS
+    assert {name: file_tag(CHECKPOINT_DIR / name) for name in named} == DIFFUSION_TAGS
 
 
 def test_a_missing_record_names_the_report_and_the_selector(results):
