@@ -349,14 +349,15 @@ def test_every_shipped_checkpoint_loads_and_says_what_a_prediction_spans():
     from nfd_taichi.models import load_model
     from nfd_taichi.models.checkpoint import CHECKPOINT_DIR
     from nfd_taichi.planning import config_for_model
-    from nfd_taichi.policies.transporter import load_policy
+    from nfd_taichi.policies.learned import load_learned, policy_kind
 
     shipped = sorted(CHECKPOINT_DIR.glob("*.pt"))
-    policies = [p for p in shipped if p.name.startswith("transporter_")]
+    policies = [p for p in shipped if p.name.startswith(("transporter_", "diffusion_"))]
     for p in policies:  # a learned policy ships with the curve that chose its weights
-        _, record = load_policy(p)
+        _, record = load_learned(policy_kind(p), p)
         val = [h["val_loss"] for h in record["history"]]
-        assert record["best_val_loss"] == min(val) and val[record["best_epoch"]] == min(val)
+        # the kept epoch: the least score, but for improvements under the run's threshold
+        assert record["best_val_loss"] == val[record["best_epoch"]] <= min(val) + 1e-6
     labels = {p.name: load_model(p).label for p in shipped if p not in policies}
     assert labels["nfd_8_16_gated.pt"].endswith("stride2")
     assert labels["nfd_8_16_single.pt"].endswith(" single")

@@ -379,8 +379,13 @@ def test_the_diffusion_planner_runs_the_shipped_policy_without_a_checkpoint(tmp_
     assert f"learned policy: {SHIPPED_POLICY} ({file_tag(SHIPPED_POLICY)})" in capsys.readouterr().out
     (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
     assert ep["planner"]["planner"] == "diffusion" and len(ep["pushes"]) == 2
-    # the search's push shapes: the long group's 17 waypoints or the short group's 6
-    assert all(len(p["waypoints"]) in (6, 17) and p["feasible"] for p in ep["pushes"])
+    # the search's push shapes: the long group's waypoints or the short group's
+    from nfd_taichi.models import load_model
+    from nfd_taichi.planning import config_for_model
+
+    cfg = config_for_model(load_model(), planner="diffusion")
+    counts = (cfg.num_points, cfg.short_points)
+    assert all(len(p["waypoints"]) in counts and p["feasible"] for p in ep["pushes"])
 
 
 def test_a_given_pile_is_posed_where_asked(tmp_path, checkpoint):

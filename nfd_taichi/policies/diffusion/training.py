@@ -181,13 +181,21 @@ def train_diffusion(
     ``extra`` merged in). ``out``: the checkpoint, rewritten (atomically) whenever the
     validation loss improves, and ``OUT.last`` after every epoch, from which ``resume``
     continues a stopped run exactly; ``log(entry)`` after each epoch. Denormals are
-    flushed to zero, as for the Transporter (``transporter.train_transporter``)."""
+    flushed to zero while it trains, as for the Transporter (``transporter.train_transporter``),
+    and kept again when it returns."""
+    torch.set_flush_denormal(True)
+    try:
+        return _train(ds, train, net_config, out, progress, log, extra, resume)
+    finally:  # the process's floats as they were (the flush is process-wide state)
+        torch.set_flush_denormal(False)
+
+
+def _train(ds, train, net_config, out, progress, log, extra, resume):
     from diffusers.training_utils import EMAModel
     from tqdm import tqdm
 
     from .checkpoint import save_policy
 
-    torch.set_flush_denormal(True)
     train = train or DiffusionTrainConfig()
     net_config = net_config or DiffusionConfig()
     if not ds.grid.is_square or ds.grid.shape[0] % 8:
