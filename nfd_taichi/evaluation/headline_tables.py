@@ -121,7 +121,7 @@ TRANSPORT = "NFD 8/16 stem2 add transport stay-gate stride2"  # the default mode
 POLICY_TAGS = {"transporter_1k.pt": "c04b8139", "transporter_10k.pt": "28191f01"}
 POLICY_1K, POLICY_10K = POLICY_TAGS["transporter_1k.pt"], POLICY_TAGS["transporter_10k.pt"]
 # the shipped diffusion policies' tags, as diffusion_policy.json's "policies" names them
-DIFFUSION_TAGS = {"diffusion_1k.pt": "833722b2", "diffusion_10k.pt": "4c4d90c5"}
+DIFFUSION_TAGS = {"diffusion_1k.pt": "833722b2", "diffusion_10k.pt": "028cc7dd"}
 DIFFUSION_10K = DIFFUSION_TAGS["diffusion_10k.pt"]
 SUCCESS = plus_minus("mean_success", "se_success", 3)
 COST = plus_minus("mean_normalized_cost", "se_normalized_cost", 4)
@@ -140,7 +140,7 @@ CLOSED_LOOP_ROWS = (
     row("scripted expert, true positions", "rollout_baselines", setting="gather", planner="expert"),
     row("Transporter, 10k expert pushes", "transporter", setting="gather", budget=f"*policy {POLICY_10K}*"),
     row("NFD-Curve, seeded by the 1k policy", "transporter", setting="gather", planner="curve", budget=f"*transporter {POLICY_1K}*"),
-    row("Diffusion Policy, 10k pushes", "diffusion_policy", setting=("gather", "gather+obstacle"), budget=f"*policy {DIFFUSION_10K}*"),
+    row("Diffusion Policy, 10k", "diffusion_policy", setting=("gather", "gather+obstacle"), budget=f"*policy {DIFFUSION_10K}*"),
     row("NFD-Curve", "rollout_baselines", setting="gather+obstacle", model=NFD, planner="curve"),
     row("NFD-Opt", "rollout_table", split="test", setting="split", planner="opt"),
     row("NFD-Opt", "rollout_table", split="test", setting="spread", planner="opt"),

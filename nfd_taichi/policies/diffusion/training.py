@@ -117,7 +117,7 @@ def loss(net: DiffusionNet, sched, x, action, noise, t) -> torch.Tensor:
     return F.mse_loss(net.noise(noisy, t, code), noise)
 
 
-def _validation_draws(data: dict, rows, config: DiffusionConfig, k: int, seed: int):
+def _validation_draws(rows, config: DiffusionConfig, k: int, seed: int):
     """Noise and levels fixed for the validation rows (the same every epoch)."""
     g = torch.Generator().manual_seed(seed + 1)
     n = len(rows) * k
@@ -212,7 +212,7 @@ def _train(ds, train, net_config, out, progress, log, extra, resume):
     if len(val_rows) == 0:  # one scene: validate on the training pushes
         val_rows = tr_rows
     k = train.noise_draws
-    val_draws = _validation_draws(data, val_rows, net_config, k, train.seed)
+    val_draws = _validation_draws(val_rows, net_config, k, train.seed)
     opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
     steps_per_epoch = math.ceil(len(tr_rows) / train.batch_size)
     total = train.epochs * steps_per_epoch
