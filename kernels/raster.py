@@ -8,7 +8,9 @@ The formula (documented in ``nfd_taichi.rasterize``): for a pixel centre ``p`` a
 Each pose only visits a ``box × box`` window of pixels centred on it (``box`` covers the
 disc of radius ``reach = hypot(hl + m, ht + m)``, see ``footprint_box``), and in each window
 row only the columns of the footprint's scanline (plus a pixel each side). Arithmetic is in
-f64 whatever the storage dtype ``fp`` (ti.f32 or ti.f64, the dtype of the arrays).
+f64 whatever the storage dtype ``fp`` (ti.f32 or ti.f64, the dtype of the arrays). The
+images are passed flat (``[B·H·W]``) with their sides as arguments: Taichi's CPU code
+indexes a 1-d array several times faster than a 3-d one.
 """
 
 import math
@@ -77,7 +79,9 @@ def _row_columns(dx, cs, sn, half_u, half_v, py, y_min, res, reach, j0, box, W):
 @ti.kernel
 def pusher_forward(
     poses: ti.types.ndarray(ndim=2),
-    out: ti.types.ndarray(ndim=3),
+    out: ti.types.ndarray(ndim=1),
+    H: ti.i32,
+    W: ti.i32,
     x_min: ti.f64,
     y_min: ti.f64,
     res: ti.f64,
@@ -89,9 +93,8 @@ def pusher_forward(
     box: ti.i32,
     fp: ti.template(),
 ):
-    """Write the occupancy of pose ``b`` into ``out[b]`` (pre-zeroed) inside its window."""
-    H = out.shape[1]
-    W = out.shape[2]
+    """Write the occupancy of pose ``b`` into image ``b`` of ``out`` (pre-zeroed) inside its
+    window."""
     # one thread per pose, serial over its window: the trig and window origin are computed
     # once a pose (a thread per pixel spent more time on those than on the sigmoids); each
     # window row visits only the columns its footprint scanline can reach
@@ -118,14 +121,16 @@ def pusher_forward(
                     if ti.abs(u) <= hl + margin and ti.abs(v) <= ht + margin:
                         s1, s2 = _edge_pair(u, el, tau)
                         s3, s4 = _edge_pair(v, et, tau)
-                        out[b, i, j] = ti.cast(s1 * s2 * s3 * s4, fp)
+                        out[(b * H + i) * W + j] = ti.cast(s1 * s2 * s3 * s4, fp)
 
 
 @ti.kernel
 def pusher_backward(
     poses: ti.types.ndarray(ndim=2),
-    grad_out: ti.types.ndarray(ndim=3),
+    grad_out: ti.types.ndarray(ndim=1),
     grad_poses: ti.types.ndarray(ndim=2),
+    H: ti.i32,
+    W: ti.i32,
     x_min: ti.f64,
     y_min: ti.f64,
     res: ti.f64,
@@ -142,8 +147,6 @@ def pusher_backward(
     One thread per pose with a serial loop over its window: no atomics, and a fixed
     summation order, so the result is deterministic.
     """
-    H = grad_out.shape[1]
-    W = grad_out.shape[2]
     for b in range(poses.shape[0]):
         px = ti.cast(poses[b, 0], ti.f64)
         py = ti.cast(poses[b, 1], ti.f64)
@@ -164,7 +167,7 @@ def pusher_backward(
                     dx, cs, sn, hl + margin, ht + margin, py, y_min, res, reach, j0, box, W
                 )
                 for j in range(start, stop):
-                    g = ti.cast(grad_out[b, i, j], ti.f64)
+                    g = ti.cast(grad_out[(b * H + i) * W + j], ti.f64)
                     dy = y_min + (j + 0.5) * res - py
                     u = -sn * dx + cs * dy
                     v = cs * dx + sn * dy

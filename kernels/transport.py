@@ -11,7 +11,10 @@ staying at the source; a corner off the image takes nothing. Every unit of mass 
 ends on some pixel: the total is conserved to float rounding, and no pixel goes below 0.
 
 The forward runs one thread per field and serial over its pixels, so the sums are in a
-fixed order (the same bytes on any thread count); the backward gathers per source pixel.
+fixed order (the same bytes on any thread count); the backward gathers per source pixel,
+one thread per image row. Arrays are passed flat (``[B·H·W]``, ``shift`` as ``[B·2·H·W]``)
+with their sides as arguments: Taichi's CPU code indexes a 1-d array several times faster
+than a 3-d one, whose strides it reloads on every access.
 Arithmetic is in the storage dtype ``fp`` (f32 planning, f64 for the gradient checks):
 positions are pixel indices plus shifts, exact enough in f32 on any field this size.
 """
@@ -20,10 +23,11 @@ import taichi as ti
 
 
 @ti.func
-def _target(shift: ti.template(), b, i, j, fp: ti.template()):
-    """Where pixel ``(i, j)``'s mass lands: the stencil's first corner and the fractions."""
-    pi = ti.cast(i, fp) + shift[b, 0, i, j]
-    pj = ti.cast(j, fp) + shift[b, 1, i, j]
+def _target(shift: ti.template(), p0, i, j, hw, fp: ti.template()):
+    """Where the pixel ``(i, j)`` (its shifts at ``p0`` and ``p0 + hw``) sends its mass: the
+    stencil's first corner and the fractions."""
+    pi = ti.cast(i, fp) + shift[p0]
+    pj = ti.cast(j, fp) + shift[p0 + hw]
     fi0 = ti.floor(pi)
     fj0 = ti.floor(pj)
     return ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32), pi - fi0, pj - fj0
@@ -41,77 +45,106 @@ def _corner(i0, j0, a: ti.template(), c: ti.template(), fi, fj, fp: ti.template(
 
 
 @ti.func
-def _open(blocked: ti.template(), bb, ti_, tj_, H, W, fp: ti.template()):
-    """The fraction of offered mass the pixel ``(ti_, tj_)`` takes: 0 off the image."""
+def _open(blocked: ti.template(), q0, ti_, tj_, H, W, fp: ti.template()):
+    """The fraction of offered mass the pixel ``(ti_, tj_)`` of the blocked map starting at
+    ``q0`` takes: 0 off the image."""
     o = ti.cast(0.0, fp)
     if 0 <= ti_ < H and 0 <= tj_ < W:
-        o = ti.cast(1.0, fp) - blocked[bb, ti_, tj_]
+        o = ti.cast(1.0, fp) - blocked[q0 + ti_ * W + tj_]
     return o
 
 
 @ti.kernel
 def transport_forward(
-    s: ti.types.ndarray(ndim=3),
-    shift: ti.types.ndarray(ndim=4),
-    blocked: ti.types.ndarray(ndim=3),
-    out: ti.types.ndarray(ndim=3),
+    s: ti.types.ndarray(ndim=1),
+    shift: ti.types.ndarray(ndim=1),
+    blocked: ti.types.ndarray(ndim=1),
+    out: ti.types.ndarray(ndim=1),
+    B: ti.i32,
+    H: ti.i32,
+    W: ti.i32,
+    spread: ti.i32,
     fp: ti.template(),
 ):
-    """``out[b]`` (pre-zeroed) ``=`` the mass of ``s[b]`` moved by ``shift[b] [2, H, W]``;
-    ``blocked`` has one map a field or one for all (leading size 1)."""
-    H = s.shape[1]
-    W = s.shape[2]
-    for b in range(s.shape[0]):  # parallel over fields only: a fixed order of the sums
-        bb = b if blocked.shape[0] > 1 else 0
-        for i in range(H):
-            for j in range(W):
-                m = s[b, i, j]
-                if m != 0.0:
-                    stay = m * blocked[bb, i, j]
-                    move = m - stay
-                    i0, j0, fi, fj = _target(shift, b, i, j, fp)
-                    for a, c in ti.static(ti.ndrange(2, 2)):
-                        ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
-                        o = _open(blocked, bb, ti_, tj_, H, W, fp)
-                        if o > 0.0:
-                            out[b, ti_, tj_] += move * w * o
-                        stay += move * w * (ti.cast(1.0, fp) - o)
-                    out[b, i, j] += stay
+    """``out[b]`` (pre-zeroed) ``=`` the mass of field ``b`` of ``s`` moved by its shifts;
+    ``blocked`` holds one map a field or one for all (``H·W`` long).
+
+    One thread a field, serial over its pixels: a fixed order of the sums. Field ``b`` is
+    iteration ``b·spread`` of the parallel loop (the others are empty): Taichi's CPU
+    backend hands a loop to its threads in blocks of 512 iterations, so a loop over a few
+    hundred fields would run on one thread (``forward_spread``)."""
+    hw = H * W
+    per_field = blocked.shape[0] > hw
+    for it in range(B * spread):
+        if it % spread == 0:
+            b = it // spread
+            q0 = b * hw if per_field else 0
+            for i in range(H):
+                for j in range(W):
+                    p = b * hw + i * W + j
+                    m = s[p]
+                    if m != 0.0:
+                        stay = m * blocked[q0 + i * W + j]
+                        move = m - stay
+                        i0, j0, fi, fj = _target(shift, 2 * b * hw + i * W + j, i, j, hw, fp)
+                        for a, c in ti.static(ti.ndrange(2, 2)):
+                            ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
+                            o = _open(blocked, q0, ti_, tj_, H, W, fp)
+                            if o > 0.0:
+                                t = b * hw + ti_ * W + tj_
+                                out[t] = out[t] + move * w * o  # this thread's field only
+                            stay += move * w * (ti.cast(1.0, fp) - o)
+                        out[p] = out[p] + stay
+
+
+def forward_spread(fields: int, threads: int) -> int:
+    """Empty iterations a field in ``transport_forward``'s loop so that ``fields`` fields
+    fill two 512-iteration blocks a thread."""
+    return max(1, -(-1024 * threads // max(fields, 1)))
 
 
 @ti.kernel
 def transport_backward(
-    s: ti.types.ndarray(ndim=3),
-    shift: ti.types.ndarray(ndim=4),
-    blocked: ti.types.ndarray(ndim=3),
-    grad_out: ti.types.ndarray(ndim=3),
-    grad_s: ti.types.ndarray(ndim=3),
-    grad_shift: ti.types.ndarray(ndim=4),
+    s: ti.types.ndarray(ndim=1),
+    shift: ti.types.ndarray(ndim=1),
+    blocked: ti.types.ndarray(ndim=1),
+    grad_out: ti.types.ndarray(ndim=1),
+    grad_s: ti.types.ndarray(ndim=1),
+    grad_shift: ti.types.ndarray(ndim=1),
+    B: ti.i32,
+    H: ti.i32,
+    W: ti.i32,
     fp: ti.template(),
 ):
     """Gradients of ``⟨grad_out, out⟩`` w.r.t. ``s`` and ``shift`` (``blocked`` is a
-    constant), one source pixel a thread, written (not accumulated) into the outputs."""
-    H = s.shape[1]
-    W = s.shape[2]
-    for b, i, j in ti.ndrange(s.shape[0], H, W):
-        bb = b if blocked.shape[0] > 1 else 0
-        m = s[b, i, j]
-        k = blocked[bb, i, j]
-        g_src = grad_out[b, i, j]
-        i0, j0, fi, fj = _target(shift, b, i, j, fp)
-        moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
-        gi = ti.cast(0.0, fp)
-        gj = ti.cast(0.0, fp)
-        for a, c in ti.static(ti.ndrange(2, 2)):
-            ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, fi, fj, fp)
-            o = _open(blocked, bb, ti_, tj_, H, W, fp)
-            g_t = g_src
-            if o > 0.0:
-                g_t = o * grad_out[b, ti_, tj_] + (ti.cast(1.0, fp) - o) * g_src
-            moved += w * g_t
-            gi += dwi * g_t
-            gj += dwj * g_t
-        free = ti.cast(1.0, fp) - k
-        grad_s[b, i, j] = k * g_src + free * moved
-        grad_shift[b, 0, i, j] = m * free * gi
-        grad_shift[b, 1, i, j] = m * free * gj
+    constant), written (not accumulated) into the outputs: one image row a thread, each
+    source pixel gathering from its four corners."""
+    hw = H * W
+    per_field = blocked.shape[0] > hw
+    for row in range(B * H):
+        b = row // H
+        i = row - b * H
+        q0 = b * hw if per_field else 0
+        for j in range(W):
+            p = b * hw + i * W + j
+            d0 = 2 * b * hw + i * W + j
+            m = s[p]
+            k = blocked[q0 + i * W + j]
+            g_src = grad_out[p]
+            i0, j0, fi, fj = _target(shift, d0, i, j, hw, fp)
+            moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
+            gi = ti.cast(0.0, fp)
+            gj = ti.cast(0.0, fp)
+            for a, c in ti.static(ti.ndrange(2, 2)):
+                ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, fi, fj, fp)
+                o = _open(blocked, q0, ti_, tj_, H, W, fp)
+                g_t = g_src
+                if o > 0.0:
+                    g_t = o * grad_out[b * hw + ti_ * W + tj_] + (ti.cast(1.0, fp) - o) * g_src
+                moved += w * g_t
+                gi += dwi * g_t
+                gj += dwj * g_t
+            free = ti.cast(1.0, fp) - k
+            grad_s[p] = k * g_src + free * moved
+            grad_shift[d0] = m * free * gi
+            grad_shift[d0 + hw] = m * free * gj

@@ -11,11 +11,12 @@ from __future__ import annotations
 import os
 
 _initialised = False
+_cpu_threads = 1
 
 
 def ensure_taichi() -> None:
     """Initialise Taichi on first use; later calls are free."""
-    global _initialised
+    global _initialised, _cpu_threads
     if _initialised:
         return
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network check at init
@@ -33,4 +34,13 @@ def ensure_taichi() -> None:
         log_level=ti.WARN,
         offline_cache=True,
     )
+    _cpu_threads = threads if archs[arch_name] == ti.cpu else 1
     _initialised = True
+
+
+
+def cpu_threads() -> int:
+    """The threads Taichi's CPU backend runs kernels on (1 on a GPU backend, where a
+    kernel's loop is not split into CPU blocks)."""
+    ensure_taichi()
+    return _cpu_threads

@@ -97,7 +97,8 @@ class _RenderPusher(torch.autograd.Function):
         flat = poses.detach().contiguous()  # a leaf with requires_grad must not reach Taichi
         out = torch.zeros((flat.shape[0], *grid.shape), dtype=flat.dtype, device=flat.device)
         if flat.shape[0] > 0:
-            raster.pusher_forward(flat, out, *params, taichi_float(flat.dtype))
+            h, w = grid.shape
+            raster.pusher_forward(flat, out.view(-1), h, w, *params, taichi_float(flat.dtype))
         ctx.save_for_backward(flat)
         ctx.params = params
         return out
@@ -111,7 +112,10 @@ class _RenderPusher(torch.autograd.Function):
         grad = torch.zeros_like(flat)  # fresh each call: repeated backwards never accumulate here
         if flat.shape[0] > 0:
             g = grad_out.detach().to(flat.dtype).contiguous()
-            raster.pusher_backward(flat, g, grad, *ctx.params, taichi_float(flat.dtype))
+            h, w = g.shape[-2:]
+            raster.pusher_backward(
+                flat, g.view(-1), grad, h, w, *ctx.params, taichi_float(flat.dtype)
+            )
         return grad, None, None
 
 

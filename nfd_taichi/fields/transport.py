@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-from ..ti_runtime import ensure_taichi
+from ..ti_runtime import cpu_threads, ensure_taichi
 from .rasterize import taichi_float
 
 
@@ -59,7 +59,12 @@ class _Transport(torch.autograd.Function):
         s_, d_ = s.detach().contiguous(), shift.detach().contiguous()
         out = torch.zeros_like(s_)
         if s_.numel():
-            kernel.transport_forward(s_, d_, blocked, out, taichi_float(s_.dtype))
+            b, h, w = s_.shape
+            spread = kernel.forward_spread(b, cpu_threads())
+            kernel.transport_forward(
+                s_.view(-1), d_.view(-1), blocked.view(-1), out.view(-1), b, h, w, spread,
+                taichi_float(s_.dtype),
+            )  # fmt: skip
         ctx.save_for_backward(s_, d_, blocked)
         return out
 
@@ -72,7 +77,11 @@ class _Transport(torch.autograd.Function):
         grad_s, grad_d = torch.empty_like(s_), torch.empty_like(d_)
         if s_.numel():
             g = grad_out.detach().to(s_.dtype).contiguous()
-            kernel.transport_backward(s_, d_, blocked, g, grad_s, grad_d, taichi_float(s_.dtype))
+            b, h, w = s_.shape
+            kernel.transport_backward(
+                s_.view(-1), d_.view(-1), blocked.view(-1), g.view(-1), grad_s.view(-1),
+                grad_d.view(-1), b, h, w, taichi_float(s_.dtype),
+            )  # fmt: skip
         return grad_s, grad_d, None
 
 
