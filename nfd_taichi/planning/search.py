@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
+from torch.optim.adam import adam
 
 from .config import PlannerConfig, curve_basis, planning_margin
 from .sampling import initial_controls, project, proposal_groups, seeded
@@ -72,6 +73,23 @@ class Plan:
     stay: bool = False
     # the plan cost of the observed field as it stands (None: a planner without a model)
     still_cost: float | None = None
+
+
+class _Adam:
+    """torch's Adam update (``torch.optim.adam.adam``, one tensor, the defaults of
+    ``torch.optim.Adam``) without an ``Optimizer``: constructing the first ``Optimizer`` of
+    a process imports ``torch._dynamo``, which cost a fresh planner's first push seconds."""
+
+    def __init__(self, x: torch.Tensor, lr: float) -> None:
+        self.x, self.lr = x, lr
+        self.exp_avg, self.exp_avg_sq = torch.zeros_like(x), torch.zeros_like(x)
+        self.steps = torch.tensor(0.0)
+
+    def step(self, grad: torch.Tensor) -> None:
+        with torch.no_grad():
+            adam([self.x], [grad], [self.exp_avg], [self.exp_avg_sq], [], [self.steps],
+                 foreach=False, amsgrad=False, beta1=0.9, beta2=0.999, lr=self.lr,
+                 weight_decay=0.0, eps=1e-8, maximize=False)  # fmt: skip
 
 
 def _extend(model, scene, task, cfg, basis, margin, ctrl, g: torch.Generator):
@@ -147,7 +165,7 @@ def _search(
     if cfg.planner != "rs" and cfg.iters > 0:
         keep = torch.argsort(key)[: min(cfg.refine, cfg.samples)]
         x = ctrl[keep].clone().requires_grad_(True)
-        opt = torch.optim.Adam([x], lr=cfg.lr)
+        opt = _Adam(x, cfg.lr)
         for it in range(cfg.iters + 1):
             last = it == cfg.iters  # the last evaluation only scores the final step
             c, k, u, grad = [], [], [], []
@@ -174,8 +192,7 @@ def _search(
                 history.append(best_cost)
             if last:
                 break
-            x.grad = torch.cat(grad)
-            opt.step()
+            opt.step(torch.cat(grad))
             with torch.no_grad():
                 flat = project(x.flatten(0, 1), scene.task, cfg, basis, margin)
                 x.copy_(flat.view_as(x))
