@@ -131,13 +131,11 @@ class NFDModel(nn.Module):
             s, r_t, r_t1 = (F.pad(f, (0, pw, 0, ph)) for f in (s, r_t, r_t1))
         b, hp, wp = s.shape
 
-        def blocks(f):  # [B, H, W] viewed as [B, H/k, W/k, k, k]: each pixel's k × k block
-            return f.view(b, hp // k, k, wp // k, k).transpose(2, 3)
-
-        # space-to-depth in one copy, into channels-last memory: channel (i·k + j)·3 + c
-        # for sub-pixel (i, j) of input c
-        x = torch.stack([blocks(s), blocks(r_t), blocks(r_t1)], -1)
-        x = x.view(b, hp // k, wp // k, 3 * k * k).permute(0, 3, 1, 2)
+        # space-to-depth into channels-last memory: channel (i·k + j)·3 + c for sub-pixel
+        # (i, j) of input c. The inputs are interleaved first, then each k × k block moved
+        # (two contiguous copies: faster, forward and backward, than one strided stack)
+        x = torch.stack([s, r_t, r_t1], -1).view(b, hp // k, k, wp // k, k, 3)
+        x = x.transpose(2, 3).reshape(b, hp // k, wp // k, 3 * k * k).permute(0, 3, 1, 2)
         skips = []
         for level in range(self.levels):
             x = getattr(self, f"enc{level}")(x if level == 0 else F.max_pool2d(x, 2))
