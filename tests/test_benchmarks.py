@@ -6,7 +6,7 @@ from nfd_taichi.benchmarks import planner
 
 
 def test_planner_benchmark_quick_run():
-    result = planner.run(quick=True)
+    result = planner.run(quick=True, baseline_rev="HEAD")
     assert result["scenes"] == 2 and result["matmul_peak_gflops"] > 0
     ref, new = result["rows"]
     assert (ref["implementation"], new["implementation"]) == ("reference", "default")
@@ -27,6 +27,24 @@ def test_planner_benchmark_quick_run():
     assert new["speedup_vs_reference"] == pytest.approx(ref["median_s"] / new["median_s"])
     assert ref["speedup_vs_reference"] == pytest.approx(1.0)
     assert "| reference |" in planner.report_body(result)
+    # the closed loop: recorded pushes replayed in fresh processes by this code and by a
+    # git revision (HEAD: the same code on a clean checkout) plan the same pushes
+    loop = result["loop"]
+    assert loop["cost_gap_current"] == 0.0  # deterministic: the same plan again
+    assert loop["cost_gap_baseline"] < 1e-3
+    for times in [loop["loop"], *loop["current"], *loop["baseline_runs"]]:
+        assert times["first_s"] > 0
+        assert 0 < times["opt"]["median_s"] <= times["opt"]["p90_s"] + 1e-12
+    assert set(loop["speedup"]) == {"opt", "curve"} and loop["gflop_per_push"] > 0
+    body = planner.report_body(result)
+    assert "### closed loop" in body and "`HEAD`" in body
+
+
+def test_benchmark_refuses_an_unknown_revision(tmp_path):
+    from nfd_taichi.cli.benchmark import main
+
+    assert main(["--only", "planner", "--baseline-rev", "no-such-rev", "--quick"]) == 2
+    assert main(["--only", "kernels", "--baseline-rev", "HEAD", "--quick"]) == 2
 
 
 def test_compute_benchmark_quick_run_covers_every_model():

@@ -30,9 +30,10 @@ import torch
 
 from ..evaluation import seeds
 from ..evaluation.episode import env_for_model, run_episode
+from ..grid import Grid
 from ..models import load_model
 from ..models.checkpoint import DEFAULT_CHECKPOINT
-from ..planning import config_for_model
+from ..planning import Task, config_for_model
 from ..policies import ModelPlanner
 
 # the paper's budget (the planner section's "paper"), each planner in the loop
@@ -109,6 +110,19 @@ def checkout(rev: str, into: str) -> str:
     return into
 
 
+def check_revision(rev: str) -> None:
+    """``ValueError`` unless ``rev`` names a commit of this package's git repository."""
+    repo = Path(__file__).resolve().parents[2]
+    try:
+        subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", "--quiet",
+                        f"{rev}^{{commit}}"], check=True, capture_output=True)  # fmt: skip
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise ValueError(
+            f"--baseline-rev {rev!r} is not a commit of the repository at {repo} (a git "
+            "checkout of nfd_taichi is needed to time another revision)"
+        ) from e
+
+
 def remove_checkout(path: str) -> None:
     repo = Path(__file__).resolve().parents[2]
     subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", path],
@@ -134,22 +148,34 @@ def _cost_gap(a: list[dict], b: list[dict]) -> float:
     return max(gaps) if gaps else 0.0
 
 
-def run(quick: bool = False, baseline: str | None = None, rounds: int = 1) -> dict:
+def run(quick: bool = False, baseline: str | None = None, rounds: int = 1,
+        peak: float | None = None) -> dict:  # fmt: skip
     """The loop's pushes timed in the loop and in ``rounds`` alternating replays by this
-    code and by git revision ``baseline`` (None: this code only)."""
+    code and by git revision ``baseline`` (None: this code only); ``peak``: the matmul
+    GFLOP/s of the run, for the share the loop's NFD-Opt pushes achieve."""
     model = load_model(None)
     for p in model.parameters():
         p.requires_grad_(False)
     budget = QUICK_BUDGET if quick else BUDGET
-    cases = record(model, 1 if quick else 4, 2 if quick else 5, budget)
+    episodes, pushes = (1, 2) if quick else (4, 5)
+    cases = record(model, episodes, pushes, budget)
     loop = [{"seconds": c["seconds"], "predicted_cost": c["predicted_cost"]} for c in cases]
     public = [{k: v for k, v in c.items() if k not in ("seconds", "predicted_cost")} for c in cases]
     checkpoint = str(DEFAULT_CHECKPOINT)
     result: dict = {"budget": budget, "threads": torch.get_num_threads(), "baseline": baseline,
-                    "rounds": rounds, "loop": _by_planner(cases, loop),
+                    "rounds": rounds, "loop": _by_planner(cases, loop), "episodes": episodes,
+                    "pushes": pushes, "matmul_peak_gflops": peak,
                     "scenes": sorted({c["task"] + (" + obstacle" if c["obstacle_mask"] is not None
                                                    else "") for c in cases})}  # fmt: skip
     print(f"loop: {len(cases)} pushes recorded; {result['loop']}", flush=True)
+    if peak:  # the work of one loop push of NFD-Opt (forward and backward through the model)
+        from .planner import push_flops
+
+        c = next(c for c in cases if c["planner"] == "opt")
+        task = Task.from_info(c["task"], {"goals": c["goals"], "obstacle_mask": c["obstacle_mask"]},
+                              Grid.from_dict(c["grid"]))  # fmt: skip
+        cfg = config_for_model(model, planner="opt", **budget)
+        result["gflop_per_push"] = push_flops(model, c["field"], task, cfg) / 1e9
     current, base = [], []
     with tempfile.TemporaryDirectory() as tmp:
         root = checkout(baseline, str(Path(tmp) / "baseline")) if baseline else None

@@ -15,7 +15,9 @@ in one run, the work each does, and this CPU's peak.
 - work: FLOPs of one prediction (whole field and crop) and of one planned push
   (``FlopCounterMode``: 2 per multiply-add, forward and backward);
 - peak: the GFLOP/s of a large float32 matmul measured in the same run, so each row's
-  achieved GFLOP/s is also a fraction of what this machine can do.
+  achieved GFLOP/s is also a fraction of what this machine can do;
+- the closed loop (``loop``): every push of a few dev episodes, in the loop and replayed
+  in fresh processes by this code and, with ``baseline_rev``, by a git revision's.
 """
 
 from __future__ import annotations
@@ -160,7 +162,11 @@ def prediction_mflop(model, cfg: PlannerConfig) -> dict:
     return out
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, baseline_rev: str | None = None, rounds: int = 1) -> dict:
+    from . import loop
+
+    if baseline_rev is not None:  # an unknown revision fails before anything is timed
+        loop.check_revision(baseline_rev)
     rows = QUICK_ROWS if quick else ROWS
     budgets = {"quick": QUICK_BUDGET} if quick else BUDGETS
     models = {name: _frozen(IMPLEMENTATIONS[name][0]) for name in dict.fromkeys(r[0] for r in rows)}
@@ -201,6 +207,7 @@ def run(quick: bool = False) -> dict:
     for r in results["rows"]:
         base = reference.get((r["budget"], r["planner"]))
         r["speedup_vs_reference"] = None if base is None else base / r["median_s"]
+    results["loop"] = loop.run(quick, baseline_rev, rounds, peak)
     return results
 
 
@@ -233,4 +240,41 @@ def report_body(results: dict) -> str:
             "lever on its own. CUDA rows: "
             + (f"on {results['cuda']} (speed-up against the CPU reference)"
                if results.get("cuda") else "skipped, torch sees no CUDA device") + ".\n")  # fmt: skip
-    return markdown_table(headers, body) + note
+    text = markdown_table(headers, body) + note
+    return text + ("\n" + loop_body(results["loop"]) if "loop" in results else "")
+
+
+def loop_body(r: dict) -> str:
+    """The closed-loop table: seconds a push in the loop and in each replay."""
+    from ..reports import markdown_table
+
+    rows = []
+    runs = [("in the loop", "this commit", r["loop"])]
+    runs += [(f"replay {k + 1}", "this commit", c) for k, c in enumerate(r["current"])]
+    runs += [(f"replay {k + 1}", f"`{r['baseline']}`", b)
+             for k, b in enumerate(r.get("baseline_runs", []))]  # fmt: skip
+    for where, code, times in runs:
+        for planner in ("opt", "curve"):
+            t = times.get(planner)
+            if t is None:
+                continue
+            share = "–"
+            if planner == "opt" and r.get("gflop_per_push") and where == "in the loop":
+                share = f"{r['gflop_per_push'] / t['median_s'] / r['matmul_peak_gflops']:.1%}"
+            first = "–" if where == "in the loop" else f"{times['first_s']:.2f}"
+            rows.append([where, code, planner, first, f"{t['median_s']:.2f}", f"{t['p90_s']:.2f}",
+                         str(t["pushes"]), share])  # fmt: skip
+    headers = ["run", "code", "planner", "first push of a fresh process, s", "median s / push",
+               "p90 s / push", "pushes", "of matmul peak"]  # fmt: skip
+    speed = r.get("speedup")
+    note = (f"\nClosed loop: {r['episodes']} dev episodes ({', '.join(r['scenes'])}) of up to "
+            f"{r['pushes']} pushes, stopping at success, default model at {r['budget']}, "
+            f"{r['threads']} threads. Medians and p90 leave out each process's first push. "
+            "Replays plan the loop's recorded fields again in fresh processes, alternating "
+            "with the baseline. Largest relative difference of a push's predicted cost: "
+            f"{r['cost_gap_current']:.1e} (replays of this commit against the loop)")
+    if speed:
+        note += (f", {r['cost_gap_baseline']:.1e} (`{r['baseline']}` against the loop). "
+                 "Speed-up of this commit over the baseline (median of the replays' medians): "
+                 + ", ".join(f"{p} {v:.2f}×" for p, v in speed.items()))
+    return "### closed loop\n\n" + markdown_table(headers, rows) + note + ".\n"

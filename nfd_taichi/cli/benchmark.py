@@ -3,6 +3,7 @@
     nfd-benchmark                                   # all sections
     nfd-benchmark --only kernels --out docs/results/benchmark_kernels
     nfd-benchmark --only planner --out docs/results/benchmark_planner
+    nfd-benchmark --only planner --baseline-rev HEAD~3 --out OUT  # the closed loop against a revision
     nfd-benchmark --only models --out docs/results/compute
     nfd-benchmark --only soak --out docs/results/soak   # RSS over a long evaluation, datagen
     nfd-benchmark --only models --policy-checkpoint nfd_taichi/checkpoints/transporter_1k.pt --out OUT
@@ -36,6 +37,14 @@ def build_parser():
     p.add_argument(
         "--baseline", action="append", default=[], metavar="CHECKPOINT",
         help="models: time this trained DVF, DVF-improved or DPI in place of the built one of its kind",
+    )  # fmt: skip
+    p.add_argument(
+        "--baseline-rev", metavar="REV",
+        help="planner: replay the closed loop's pushes through git revision REV of this checkout too",
+    )  # fmt: skip
+    p.add_argument(
+        "--rounds", type=int, default=1,
+        help="planner: alternating replays of the closed loop by this code (and --baseline-rev)",
     )  # fmt: skip
     p.add_argument(
         "--policy", action="append", default=[], metavar="CHECKPOINT",
@@ -82,6 +91,15 @@ def _main(args, command: str) -> int:
         for path in args.policy:  # a missing or foreign checkpoint fails first
             check_checkpoint_file(path, "--policy")
             policy_kind(path)
+    if args.baseline_rev is not None or args.rounds != 1:
+        from ..benchmarks.loop import check_revision
+
+        if "planner" not in sections:
+            raise ValueError("--baseline-rev and --rounds time the closed loop: add --only planner")
+        if args.rounds < 1:
+            raise ValueError(f"--rounds must be a positive integer, got {args.rounds}")
+        if args.baseline_rev is not None:
+            check_revision(args.baseline_rev)
     results, bodies = {}, {}
     for name in sections:
         module = importlib.import_module(f"nfd_taichi.benchmarks.{name}")
@@ -91,6 +109,8 @@ def _main(args, command: str) -> int:
             extra = {"policy_checkpoint": args.policy_checkpoint, "baselines": args.baseline}
         if name == "policies":
             extra = {"policies": args.policy or None}
+        if name == "planner":
+            extra = {"baseline_rev": args.baseline_rev, "rounds": args.rounds}
         results[name] = module.run(quick=args.quick, **extra)
         # a section may render its own table; else one row a measure
         render = getattr(module, "report_body", None)
