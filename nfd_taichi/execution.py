@@ -38,6 +38,22 @@ def waypoint_times(waypoints, push_speed: float, pusher_length: float) -> np.nda
     return np.concatenate([[0.0], np.cumsum(travel / push_speed)])
 
 
+def push_duration(
+    waypoints,
+    pusher_length: float,
+    push_speed: float = PUSH_SPEED,
+    lower_height: float = LOWER_HEIGHT,
+    lower_speed: float = LOWER_SPEED,
+) -> float:
+    """Seconds a robot takes to execute a push ``[T, 3]``: lowering the blade, the waypoints
+    (``waypoint_times``) and lifting it again."""
+    if not (math.isfinite(lower_speed) and lower_speed > 0 and lower_height >= 0):
+        raise ValueError(f"lower_speed must be positive and lower_height >= 0, got "
+                         f"{lower_speed}, {lower_height}")  # fmt: skip
+    lowering = 2 * lower_height / lower_speed
+    return float(waypoint_times(waypoints, push_speed, pusher_length)[-1]) + lowering
+
+
 def push_file(
     waypoints,
     grid: Grid,

@@ -396,3 +396,14 @@ def test_a_given_pile_is_posed_where_asked(tmp_path, checkpoint):
     (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
     assert ep["scene"]["pile_center"] == pytest.approx([0.42, -0.05])
     assert ep["scene"]["obstacles"] == [] and len(ep["pushes"]) == 1
+
+
+def test_planning_ahead_prints_the_loop_time_a_push(tmp_path, checkpoint, capsys):
+    out = tmp_path / "out"
+    argv = [*SMALL, "--checkpoint", checkpoint, "--ahead-iters", "1", "--min-gain", "none",
+            "--keep-going", "--out", str(out)]  # fmt: skip
+    assert load_script().main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "(ahead " in printed and "loop time a push" in printed and "planned ahead" in printed
+    (ep,) = json.loads((out / "episodes.json").read_text())["episodes"]
+    assert ep["planner"]["ahead_iters"] == 1 and ep["pushes"][1]["ahead_time"] > 0

@@ -116,6 +116,7 @@ PLANNER_OPTIONS = (
     "init_proposals",
     "policy_checkpoint",
     "min_gain",
+    "ahead_iters",
 )
 
 
@@ -210,6 +211,14 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.min_gain,
         help="stay (push nothing, the episode ends) when the best push is predicted to lower "
         "the plan cost by no more than this (none: always push)",
+    )
+    g.add_argument(
+        "--ahead-iters",
+        type=non_negative_int,
+        default=d.ahead_iters,
+        help="plan each push ahead on the field predicted after the push being executed, "
+        "then refine its best draws for this many Adam steps on the observed field (the "
+        "robot waits for the refinement only; unset: plan on the observed field)",
     )
     g.add_argument(
         "--policy-checkpoint",

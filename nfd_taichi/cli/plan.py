@@ -22,6 +22,7 @@ with OUT/plan.png (the perceived field, goals and the push).
 
 from __future__ import annotations
 
+import statistics
 import sys
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -181,6 +182,7 @@ def _main(args, command: str) -> int:
 
     from ..atomic_io import atomic_write_json
     from ..planning import Task, config_for_model, model_on_grid
+    from ..planning.ahead import loop_seconds
     from ..policies import check_task
     from ..scene import check_goal
 
@@ -255,13 +257,19 @@ def _main(args, command: str) -> int:
                 gain = ""
                 if p.get("predicted_gain") is not None:
                     gain = f"  gain predicted {p['predicted_gain']:.1f} / real {p['realised_gain']:.1f}"
+                ahead = "" if p.get("ahead_time") is None else f" (ahead {p['ahead_time']:.2f} s)"
                 print(
                     f"  push {p['push']}: normalized cost {p['normalized_cost']:.4f}  success "
-                    f"{p['success']:.3f}  planning {p['planning_time']:.2f} s"
+                    f"{p['success']:.3f}  planning {p['planning_time']:.2f} s{ahead}"
                     + gain
                     + ("  (blocked)" if p["blocked"] else ""),
                     flush=True,
                 )
+            if (loop := loop_seconds(rec["pushes"])) and len(loop) > 1:
+                how = "planned ahead" if plan_cfg.ahead_iters is not None else "sequential"
+                print(f"  loop time a push with a robot executing at the env's speed ({how}): "
+                      f"median {statistics.median(loop[1:]):.2f} s after the first "
+                      f"{loop[0]:.2f} s", flush=True)  # fmt: skip
             if rec.get("stopped", {}).get("why") == "success":
                 print(f"  all objects in: stopped after push {rec['stopped']['push']}", flush=True)
             if e == 0:  # once the first episode ran: a refusal in its set-up writes nothing

@@ -8,6 +8,7 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
+from ..execution import push_duration
 from ..grid import Grid
 from ..planning import PlannerConfig, Task, Weights, model_on_grid, predicted_cost
 from ..policies import Observation, Planner, check_task, make_planner
@@ -177,6 +178,7 @@ def run_episode(
         "pushes": [],
     }
     frames = [info["true_field"]] if keep_frames else None
+    robot = env.config  # the speeds a push executes at
     frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
     failed: list[tuple[np.ndarray, np.ndarray]] = []  # (start and end points, field after)
     metrics = {"cost": cost0, "normalized_cost": 1.0, "success": record["initial"]["success"]}
@@ -188,6 +190,7 @@ def run_episode(
         if plan.stay:
             record["pushes"].append(
                 {"push": k, "stay": True, "planning_time": plan.planning_time,
+                 "ahead_time": plan.ahead_time,
                  "predicted_cost": plan.predicted_cost, "still_cost": plan.still_cost,
                  "feasible": plan.feasible, "waypoints": plan.waypoints.tolist(),
                  "blocked": False, **metrics}
@@ -222,6 +225,13 @@ def run_episode(
             {
                 "push": k,
                 "planning_time": plan.planning_time,
+                # planned ahead while the previous push ran (planning.ahead), and the
+                # seconds a robot at the env's speeds takes to execute this push
+                "ahead_time": plan.ahead_time,
+                "execution_time": push_duration(
+                    plan.waypoints.numpy(), robot.pusher_length, robot.push_speed,
+                    robot.lower_height, robot.lower_speed,
+                ),  # fmt: skip
                 "predicted_cost": plan.predicted_cost,
                 "initial_predicted_cost": plan.initial_cost,
                 "predicted_gain": predicted_gain,

@@ -206,6 +206,8 @@ def run_key(
     budget += policy_tag(planner, cfg)
     if search and cfg.min_gain != PlannerConfig.min_gain:
         budget += "+nostay" if cfg.min_gain is None else f"+gain{cfg.min_gain:g}"
+    if planner in PLANNERS and cfg.ahead_iters is not None:
+        budget += f"+ahead{cfg.ahead_iters}"
     budget += "+go" if keep_going else ""
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
@@ -252,6 +254,8 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
             label += f", {cfg.init_proposals} draws from {cfg.init} {tag}"
     if search is not None and cfg.min_gain != PlannerConfig.min_gain:
         label += ", never stays" if cfg.min_gain is None else f", stays at gain ≤ {cfg.min_gain:g}"
+    if planner in PLANNERS and cfg.ahead_iters is not None:
+        label += f", planned ahead, refined {cfg.ahead_iters} steps"
     if cfg.edge_margin is not None:
         label += f", edge {cfg.edge_margin:g} m"
     if planner in PLANNERS and cfg.crop is not None:

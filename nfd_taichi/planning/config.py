@@ -100,6 +100,10 @@ class PlannerConfig:
     # stay (push nothing, ``Plan.stay``) when the best push found is predicted to lower the
     # plan cost by no more than this (plan-cost units; None: always push)
     min_gain: float | None = 0.0
+    # plan each push ahead, on the field the model predicts after the push being executed,
+    # then refine its best draws for this many Adam steps on the observed field (None: plan
+    # on the observed field alone; ``planning.ahead``)
+    ahead_iters: int | None = None
 
     def __post_init__(self) -> None:
         if self.planner not in ALL_PLANNERS:
@@ -152,6 +156,12 @@ class PlannerConfig:
         if self.edge_margin is not None and not (0 <= self.edge_margin < 0.5):
             raise ValueError(
                 f"PlannerConfig.edge_margin must be None or in [0, 0.5) m, got {self.edge_margin}"
+            )
+        if self.ahead_iters is not None and (
+            int(self.ahead_iters) != self.ahead_iters or self.ahead_iters < 0
+        ):
+            raise ValueError(
+                f"PlannerConfig.ahead_iters must be None or a non-negative integer, got {self.ahead_iters}"
             )
         if self.min_gain is not None and not math.isfinite(self.min_gain):
             raise ValueError(f"PlannerConfig.min_gain must be None or finite, got {self.min_gain}")

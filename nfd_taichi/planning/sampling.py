@@ -94,12 +94,10 @@ def initial_controls(
         # half the draws ∝ mass × (1 + EDF) (far mass first), half ∝ the movable mass itself,
         # so mass just outside a goal is drawn too while far stragglers dominate the weights
         near = (w > 0).double() * s2.double().flatten()
-        idx = torch.cat(
-            [
-                torch.multinomial(w, n - n // 2, replacement=True, generator=g),
-                torch.multinomial(near, n // 2, replacement=True, generator=g),
-            ]
-        )
+        parts = [torch.multinomial(w, n - n // 2, replacement=True, generator=g)]
+        if n // 2:  # a single draw (a one-draw short group) is the far-first kind
+            parts.append(torch.multinomial(near, n // 2, replacement=True, generator=g))
+        idx = torch.cat(parts)
     sd = s2.double().flatten()
     centroid = (xy * sd[:, None]).sum(0) / sd.sum() if sd.sum() > 1e-6 else xy.mean(0)
     mass = xy[idx] + (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * grid.resolution

@@ -73,6 +73,9 @@ class Plan:
     stay: bool = False
     # the plan cost of the observed field as it stands (None: a planner without a model)
     still_cost: float | None = None
+    # seconds spent planning this push ahead, on the field predicted after the previous
+    # push, while that push was executed (``planning.ahead``; None: not planned ahead)
+    ahead_time: float | None = None
 
 
 class _Adam:

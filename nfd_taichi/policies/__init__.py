@@ -62,6 +62,12 @@ def make_planner(name: str, model, cfg: PlannerConfig | None = None) -> Planner:
         init = None
         if cfg is not None and cfg.init != "none":
             init = POLICY_CLASSES[cfg.init].for_model(model, cfg)
+        if cfg is not None and cfg.ahead_iters is not None:
+            if init is not None:
+                raise ValueError("a search planned ahead is seeded by its ahead draws: use init none")
+            from ..planning.ahead import PlanAhead
+
+            return PlanAhead(ModelPlanner(model))
         return ModelPlanner(model, init)
     return POLICY_CLASSES[name].for_model(model, cfg)
 
