@@ -106,3 +106,13 @@ def test_ahead_iters_are_checked_and_exclude_a_learned_init(model):
     with pytest.raises(ValueError, match="ahead"):
         make_planner("opt", model, cfg)
     assert isinstance(make_planner("opt", model, config_for_model(model)), ModelPlanner)
+
+
+def test_reports_read_the_loop_time_of_records_with_and_without_execution_times():
+    from nfd_taichi.evaluation.summary import record_loop_seconds
+
+    w = [[0.4, 0.0, 0.0], [0.5, 0.0, 0.0]]
+    old = {"pusher": {"length": 0.05}, "pushes": [{"planning_time": 3.0, "waypoints": w}]}
+    assert record_loop_seconds(old) == pytest.approx([3.0 + push_duration(np.array(w), 0.05)])
+    new = {"pushes": [{"planning_time": 3.0, "waypoints": w, "execution_time": 9.0}]}
+    assert record_loop_seconds(new) == pytest.approx([12.0])

@@ -35,6 +35,7 @@ def rollout_table(rows: list[dict]) -> str:
         "norm. cost ± s.e.",
         "success ± s.e.",
         "plan time / push: median / p90 / max (s)",
+        "loop time / push with a robot, median (s)",
         "objects left outside (≤2 cm of goal, ≤3.5 cm of side)",
         "paper cost / success",
     ]
@@ -56,6 +57,7 @@ def rollout_table(rows: list[dict]) -> str:
                 _pm(r["mean_normalized_cost"], r["se_normalized_cost"], 4),
                 _pm(r["mean_success"], r["se_success"]),
                 times,
+                "–" if r.get("median_loop_time") is None else f"{r['median_loop_time']:.2f}",
                 left,
                 paper,
             ]

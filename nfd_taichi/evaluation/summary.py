@@ -106,6 +106,20 @@ def record_model(r: dict) -> str:
     return r.get("model", "") + (f" [{tag}]" if tag else "")
 
 
+def record_loop_seconds(r: dict) -> list[float]:
+    """Seconds each executed push of record ``r`` costs the loop with a robot executing it
+    (``planning.ahead.loop_seconds``); records without ``execution_time`` get it from their
+    waypoints at the env's default speeds (``execution.push_duration``)."""
+    from ..execution import push_duration
+    from ..planning.ahead import loop_seconds
+
+    length = float(r.get("pusher", {}).get("length", 0.05))
+    pushes = [p if p.get("stay") or "execution_time" in p
+              else {**p, "execution_time": push_duration(p["waypoints"], length)}
+              for p in r["pushes"]]  # fmt: skip
+    return loop_seconds(pushes)
+
+
 def _group(r: dict) -> tuple:
     return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), record_model(r),
             r["planner_name"], r["budget"])  # fmt: skip
@@ -127,6 +141,7 @@ def summarize(records: list[dict]) -> list[dict]:
         _, setting, scene, model, planner, _ = group
         last = [r["pushes"][-1] for r in rs]
         times = np.asarray([p["planning_time"] for r in rs for p in r["pushes"]])
+        loop = [t for r in rs for t in record_loop_seconds(r)]
         paper_cost, paper_success = paper_numbers(setting, planner, scene, model or "NFD")
         left = [record_leftovers(r) for r in rs if r["goals"]]
         by_push = padded_success(rs)
@@ -146,6 +161,8 @@ def summarize(records: list[dict]) -> list[dict]:
                 "p90_planning_time": float(np.percentile(times, 90)),
                 "max_planning_time": float(np.max(times)),
                 "share_of_pushes_over_10s": float(np.mean(times > 10.0)),
+                # with a robot executing each push while the next is planned ahead (if so)
+                "median_loop_time": float(np.median(loop)) if loop else None,
                 "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
                 "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
                 "paper_cost": paper_cost,
