@@ -148,3 +148,156 @@ def transport_backward(
             grad_s[p] = k * g_src + free * moved
             grad_shift[d0] = m * free * gi
             grad_shift[d0 + hw] = m * free * gj
+
+
+@ti.func
+def _head_index(b, i, j, hh, ww, k, n):
+    """Index of pixel ``(i, j)``'s first head channel in the output convolution's maps of
+    field ``b``, stored channels-last (``[B, H/k, W/k, n·k²]``): sub-pixel ``(i % k, j % k)``
+    of block ``(i // k, j // k)`` holds ``n`` channels (shift along i, along j, gate)."""
+    bi = i // k
+    bj = j // k
+    return ((b * hh + bi) * ww + bj) * (n * k * k) + ((i - bi * k) * k + (j - bj * k)) * n
+
+
+@ti.func
+def _sigmoid(x, fp: ti.template()):
+    one = ti.cast(1.0, fp)
+    return one / (one + ti.exp(-x))
+
+
+@ti.kernel
+def head_forward(
+    s: ti.types.ndarray(ndim=1),
+    z: ti.types.ndarray(ndim=1),
+    blocked: ti.types.ndarray(ndim=1),
+    out: ti.types.ndarray(ndim=1),
+    B: ti.i32,
+    H: ti.i32,
+    W: ti.i32,
+    k: ti.i32,
+    n: ti.i32,
+    max_shift: ti.f64,
+    spread: ti.i32,
+    fp: ti.template(),
+):
+    """The transport head on the raw output maps ``z``: each pixel's shift
+    ``max_shift·tanh(z)`` and (``n`` = 3) moving share ``σ(z_gate)``; ``out`` (pre-zeroed)
+    gets the moved mass, then the share that stays. One thread a field, as
+    ``transport_forward``."""
+    hw = H * W
+    hh = H // k
+    ww = W // k
+    per_field = blocked.shape[0] > hw
+    ms = ti.cast(max_shift, fp)
+    for it in range(B * spread):
+        if it % spread == 0:
+            b = it // spread
+            q0 = b * hw if per_field else 0
+            for i in range(H):
+                for j in range(W):
+                    p = b * hw + i * W + j
+                    m = s[p]
+                    if m != 0.0:
+                        zi = _head_index(b, i, j, hh, ww, k, n)
+                        mv = m
+                        if n == 3:
+                            mv = _sigmoid(z[zi + 2], fp) * m
+                        stay = mv * blocked[q0 + i * W + j]
+                        move = mv - stay
+                        pi = ti.cast(i, fp) + ms * ti.tanh(z[zi])
+                        pj = ti.cast(j, fp) + ms * ti.tanh(z[zi + 1])
+                        fi0 = ti.floor(pi)
+                        fj0 = ti.floor(pj)
+                        i0 = ti.cast(fi0, ti.i32)
+                        j0 = ti.cast(fj0, ti.i32)
+                        fi = pi - fi0
+                        fj = pj - fj0
+                        for a, c in ti.static(ti.ndrange(2, 2)):
+                            ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
+                            o = _open(blocked, q0, ti_, tj_, H, W, fp)
+                            if o > 0.0:
+                                t = b * hw + ti_ * W + tj_
+                                out[t] = out[t] + move * w * o  # this thread's field only
+                            stay += move * w * (ti.cast(1.0, fp) - o)
+                        out[p] = out[p] + stay
+            if n == 3:  # the mass that does not move: (s − moving) + moved, as in torch
+                for i in range(H):
+                    for j in range(W):
+                        p = b * hw + i * W + j
+                        m = s[p]
+                        if m != 0.0:
+                            zi = _head_index(b, i, j, hh, ww, k, n)
+                            out[p] = (m - _sigmoid(z[zi + 2], fp) * m) + out[p]
+
+
+@ti.kernel
+def head_backward(
+    s: ti.types.ndarray(ndim=1),
+    z: ti.types.ndarray(ndim=1),
+    blocked: ti.types.ndarray(ndim=1),
+    grad_out: ti.types.ndarray(ndim=1),
+    grad_s: ti.types.ndarray(ndim=1),
+    grad_z: ti.types.ndarray(ndim=1),
+    B: ti.i32,
+    H: ti.i32,
+    W: ti.i32,
+    k: ti.i32,
+    n: ti.i32,
+    max_shift: ti.f64,
+    fp: ti.template(),
+):
+    """Gradients of ``⟨grad_out, out⟩`` of ``head_forward`` w.r.t. ``s`` and ``z`` (every
+    entry of ``z`` belongs to one pixel: written, not accumulated), one image row a
+    thread."""
+    hw = H * W
+    hh = H // k
+    ww = W // k
+    per_field = blocked.shape[0] > hw
+    one = ti.cast(1.0, fp)
+    ms = ti.cast(max_shift, fp)
+    for row in range(B * H):
+        b = row // H
+        i = row - b * H
+        q0 = b * hw if per_field else 0
+        for j in range(W):
+            p = b * hw + i * W + j
+            zi = _head_index(b, i, j, hh, ww, k, n)
+            m = s[p]
+            g = one
+            if n == 3:
+                g = _sigmoid(z[zi + 2], fp)
+            mv = g * m
+            kb = blocked[q0 + i * W + j]
+            g_src = grad_out[p]
+            ta = ti.tanh(z[zi])
+            tb = ti.tanh(z[zi + 1])
+            pi = ti.cast(i, fp) + ms * ta
+            pj = ti.cast(j, fp) + ms * tb
+            fi0 = ti.floor(pi)
+            fj0 = ti.floor(pj)
+            i0 = ti.cast(fi0, ti.i32)
+            j0 = ti.cast(fj0, ti.i32)
+            fi = pi - fi0
+            fj = pj - fj0
+            moved = ti.cast(0.0, fp)
+            gi = ti.cast(0.0, fp)
+            gj = ti.cast(0.0, fp)
+            for a, c in ti.static(ti.ndrange(2, 2)):
+                ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, fi, fj, fp)
+                o = _open(blocked, q0, ti_, tj_, H, W, fp)
+                g_t = g_src
+                if o > 0.0:
+                    g_t = o * grad_out[b * hw + ti_ * W + tj_] + (one - o) * g_src
+                moved += w * g_t
+                gi += dwi * g_t
+                gj += dwj * g_t
+            free = one - kb
+            g_mv = kb * g_src + free * moved  # d⟨grad_out, moved⟩ / d(moving mass)
+            grad_z[zi] = mv * free * gi * ms * (one - ta * ta)
+            grad_z[zi + 1] = mv * free * gj * ms * (one - tb * tb)
+            if n == 3:  # out = m − g·m + T(g·m)
+                grad_s[p] = (one - g) * g_src + g * g_mv
+                grad_z[zi + 2] = m * (g_mv - g_src) * g * (one - g)
+            else:
+                grad_s[p] = g_mv
