@@ -199,4 +199,27 @@ def run(quick: bool = False, baseline: str | None = None, rounds: int = 1,
             / statistics.median(c[p]["median_s"] for c in result["current"])
             for p in PLANNERS
         }
+    result["rows"] = summary_rows(result)
     return result
+
+
+def summary_rows(result: dict) -> list[dict]:
+    """One record a (code, planner): the median over replays of their median and p90
+    seconds a push, the first push of a fresh process, and this code's speed-up."""
+    rows = []
+    runs = {"current": result["current"], "baseline": result.get("baseline_runs", [])}
+    for code, replays in runs.items():
+        for planner in PLANNERS if replays else ():
+            times = [r[planner] for r in replays if r[planner] is not None]
+            if not times:
+                continue
+            rows.append({
+                "kind": "closed loop", "code": code, "planner": planner,
+                "revision": None if code == "current" else result["baseline"],
+                "baseline": result["baseline"],
+                "median_s": statistics.median(t["median_s"] for t in times),
+                "p90_s": statistics.median(t["p90_s"] for t in times),
+                "first_s": statistics.median(r["first_s"] for r in replays),
+                "speedup": result.get("speedup", {}).get(planner) if code == "current" else None,
+            })  # fmt: skip
+    return rows
