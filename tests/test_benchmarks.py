@@ -36,6 +36,10 @@ def test_planner_benchmark_quick_run():
         assert times["first_s"] > 0
         assert 0 < times["opt"]["median_s"] <= times["opt"]["p90_s"] + 1e-12
     assert set(loop["speedup"]) == {"opt", "curve"} and loop["gflop_per_push"] > 0
+    for times in loop["loop_time"].values():  # with a robot: at least the execution's time
+        assert times["sequential"] > 1.0 and times["ahead"] > 1.0
+    rows = {(r["code"], r["planner"]): r for r in loop["rows"]}
+    assert rows[("current", "opt")]["speedup"] == loop["speedup"]["opt"]
     body = planner.report_body(result)
     assert "### closed loop" in body and "`HEAD`" in body
 

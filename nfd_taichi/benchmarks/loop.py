@@ -10,6 +10,8 @@ it, and the same pushes planned by another revision of the code in the same run.
   worktree (``baseline``). Replays alternate current and baseline ``rounds`` times, so a
   shared machine's drift falls on both. A fresh process's first push carries kernel
   compilation and loading; it is reported on its own, the median and p90 over the rest.
+- the loop's seconds a push with a robot executing each push at the env's speeds, planning
+  on the observed field and planning ahead (``planning.ahead``) on the same scenes;
 - equal plans: the replays' predicted costs of the same pushes against the loop's own (the
   same code: equal to float rounding) and the baseline's.
 """
@@ -23,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +43,7 @@ from ..policies import ModelPlanner
 BUDGET = {"samples": 256, "refine": 256, "iters": 10}
 QUICK_BUDGET = {"samples": 8, "refine": 2, "iters": 1}
 PLANNERS = ("opt", "curve")
+AHEAD_ITERS = 3  # the refining steps of the loop that plans ahead (``planning.ahead``)
 REPLAY = Path(__file__).with_name("replay_pushes.py")
 
 
@@ -64,23 +68,33 @@ class _Recorder:
         return plan
 
 
-def record(model, episodes: int, pushes: int, budget: dict) -> list[dict]:
+def record(model, episodes: int, pushes: int, budget: dict, ahead_iters: int) -> tuple:
     """The pushes of ``episodes`` dev scenes (every other one round an obstacle) for each
-    of ``PLANNERS``, in the order they were planned."""
+    of ``PLANNERS``, in the order they were planned, and each planner's loop seconds a push
+    with a robot executing the pushes (``summary.record_loop_seconds``): planning each push
+    on the observed field, and planning it ahead (``ahead_iters`` refining steps) on the
+    same scenes."""
+    from ..evaluation.summary import record_loop_seconds
+
     env = env_for_model(model)
-    cases = []
+    cases, loop = [], {}
     try:
         for planner in PLANNERS:
             rec = _Recorder(model, planner, budget)
             cfg = config_for_model(model, planner=planner, **budget)
+            seconds: dict = {"sequential": [], "ahead": []}
             for k in range(episodes):
                 seed = seeds.scene_seed("dev", k)
-                run_episode(env, model, "gather", cfg, seed, pushes, obstacle=k % 2 == 1,
-                            planner=rec)  # fmt: skip
+                for mode, c, p in (("sequential", cfg, rec),
+                                   ("ahead", replace(cfg, ahead_iters=ahead_iters), None)):  # fmt: skip
+                    r = run_episode(env, model, "gather", c, seed, pushes, obstacle=k % 2 == 1,
+                                    planner=p)  # fmt: skip
+                    seconds[mode] += record_loop_seconds(r)
+            loop[planner] = {m: statistics.median(v) for m, v in seconds.items()}
             cases += rec.cases
     finally:
         env.close()
-    return cases
+    return cases, loop
 
 
 def replay(root: str | None, cases: list[dict], checkpoint: str) -> list[dict]:
@@ -158,13 +172,14 @@ def run(quick: bool = False, baseline: str | None = None, rounds: int = 1,
         p.requires_grad_(False)
     budget = QUICK_BUDGET if quick else BUDGET
     episodes, pushes = (1, 2) if quick else (4, 5)
-    cases = record(model, episodes, pushes, budget)
+    cases, loop_time = record(model, episodes, pushes, budget, AHEAD_ITERS)
     loop = [{"seconds": c["seconds"], "predicted_cost": c["predicted_cost"]} for c in cases]
     public = [{k: v for k, v in c.items() if k not in ("seconds", "predicted_cost")} for c in cases]
     checkpoint = str(DEFAULT_CHECKPOINT)
     result: dict = {"budget": budget, "threads": torch.get_num_threads(), "baseline": baseline,
                     "rounds": rounds, "loop": _by_planner(cases, loop), "episodes": episodes,
-                    "pushes": pushes, "matmul_peak_gflops": peak,
+                    "pushes": pushes, "matmul_peak_gflops": peak, "loop_time": loop_time,
+                    "ahead_iters": AHEAD_ITERS,
                     "scenes": sorted({c["task"] + (" + obstacle" if c["obstacle_mask"] is not None
                                                    else "") for c in cases})}  # fmt: skip
     print(f"loop: {len(cases)} pushes recorded; {result['loop']}", flush=True)

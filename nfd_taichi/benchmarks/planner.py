@@ -277,4 +277,9 @@ def loop_body(r: dict) -> str:
         note += (f", {r['cost_gap_baseline']:.1e} (`{r['baseline']}` against the loop). "
                  "Speed-up of this commit over the baseline (median of the replays' medians): "
                  + ", ".join(f"{p} {v:.2f}×" for p, v in speed.items()))
+    lt = r["loop_time"]
+    note += (". With a robot executing each push at the env's speeds, the loop's median seconds "
+             "a push, planning on the observed field / planning ahead (refining "
+             f"{r['ahead_iters']} steps on the observed field), the same scenes: "
+             + ", ".join(f"{p} {t['sequential']:.2f} / {t['ahead']:.2f} s" for p, t in lt.items()))
     return "### closed loop\n\n" + markdown_table(headers, rows) + note + ".\n"
