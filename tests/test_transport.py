@@ -12,12 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nfd_taichi import Grid
-from nfd_taichi.fields.transport import (
-    transport,
-    transport_head,
-    transport_head_reference,
-    transport_reference,
-)
+from nfd_taichi.fields.transport import transport, transport_reference
 from nfd_taichi.models import ModelConfig, NFDModel
 
 HELDOUT = Path(__file__).parent / "data" / "heldout_small.h5"
@@ -160,55 +155,6 @@ def _pushes(grid: Grid, centre: np.ndarray, gen: np.random.Generator, n: int) ->
         xy[:, 1] = np.clip(xy[:, 1], grid.y_min, grid.y_max)
         out.append(np.concatenate([xy, yaw[:, None]], 1))
     return torch.tensor(np.stack(out), dtype=torch.float32)
-
-
-
-@pytest.mark.parametrize("stem", [1, 2])
-@pytest.mark.parametrize("stay_gate", [True, False])
-def test_the_fused_head_matches_its_torch_form_and_finite_differences(stem, stay_gate):
-    """The head's kernel reads the net's maps in place (channels-last or not) and equals
-    the reshuffle, activations, gate and transport in torch, forward and backward; float64
-    gradcheck w.r.t. the field and the maps; the mass is kept."""
-    g = torch.Generator().manual_seed(stem + 2 * stay_gate)
-    n, (b, h, w) = (3 if stay_gate else 2), (3, 8, 12)
-    s = (torch.rand(b, h, w, generator=g, dtype=torch.float64) > 0.4) * torch.rand(
-        b, h, w, generator=g, dtype=torch.float64
-    )
-    z = torch.randn(b, n * stem * stem, h // stem, w // stem, generator=g, dtype=torch.float64)
-    blocked = (torch.rand(b, h, w, generator=g) > 0.8).double()
-    for maps in (z, z.contiguous(memory_format=torch.channels_last)):
-        out = transport_head(s, maps, blocked, 2.5, stem, stay_gate)
-        ref = transport_head_reference(s, maps, blocked, 2.5, stem, stay_gate)
-        torch.testing.assert_close(out, ref, rtol=0, atol=1e-13)
-        assert float(out.sum()) == pytest.approx(float(s.sum()), rel=1e-12)
-        assert (out >= 0).all()
-    s1, z1 = s.clone().requires_grad_(True), z.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(
-        lambda a, c: transport_head(a, c, blocked, 2.5, stem, stay_gate), (s1, z1), eps=1e-6,
-        atol=1e-5,
-    )  # fmt: skip
-    weight = torch.randn(b, h, w, generator=g, dtype=torch.float64)
-    got = torch.autograd.grad((transport_head(s1, z1, blocked, 2.5, stem, stay_gate) * weight).sum(), (s1, z1))
-    want = torch.autograd.grad(
-        (transport_head_reference(s1, z1, blocked, 2.5, stem, stay_gate) * weight).sum(), (s1, z1)
-    )
-    for a, c in zip(got, want, strict=True):
-        torch.testing.assert_close(a, c, rtol=0, atol=1e-12)
-    # float32, as the planner runs it: equal to float rounding
-    s32, z32 = s.float(), z.float()
-    torch.testing.assert_close(transport_head(s32, z32, blocked, 2.5, stem, stay_gate),
-                               transport_head_reference(s32, z32, blocked, 2.5, stem, stay_gate),
-                               rtol=0, atol=1e-5)  # fmt: skip
-
-
-def test_the_fused_head_refuses_maps_of_another_shape():
-    s = torch.rand(1, 8, 8)
-    with pytest.raises(ValueError, match="z must be"):
-        transport_head(s, torch.rand(1, 12, 8, 8), None, 2.0, 2, True)
-    with pytest.raises(ValueError, match="multiples of the stem"):
-        transport_head(torch.rand(1, 7, 8), torch.rand(1, 12, 3, 4), None, 2.0, 2, True)
-    with pytest.raises(ValueError, match="NaN"):
-        transport_head(s, torch.full((1, 12, 4, 4), float("nan")), None, 2.0, 2, True)
 
 
 @pytest.mark.parametrize("rect", [False, True])

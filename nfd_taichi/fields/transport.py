@@ -36,11 +36,6 @@ def _check(s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None) -
         raise ValueError(
             f"s and shift must share a float32/float64 dtype, got {s.dtype}, {shift.dtype}"
         )
-    return _blocked(s, blocked)
-
-
-def _blocked(s: torch.Tensor, blocked: torch.Tensor | None) -> torch.Tensor:
-    """``blocked`` as ``[1 or B, H, W]`` in [0, 1], contiguous, in ``s``'s dtype."""
     if blocked is None:
         return s.new_zeros(1, *s.shape[1:])
     if blocked.dim() == 2:
@@ -131,97 +126,6 @@ def transport_reference(
     return out.view(bsz, h, w)
 
 
-class _TransportHead(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, s, z, blocked, max_shift: float, stem: int, heads: int):
-        from nfd_taichi.kernels import transport as kernel
-
-        s_ = s.detach().contiguous()
-        z_ = z.detach().permute(0, 2, 3, 1).contiguous()  # [B, H/k, W/k, n·k²]: a view if channels-last
-        out = torch.zeros_like(s_)
-        b, h, w = s_.shape
-        if s_.numel():
-            kernel.head_forward(
-                s_.view(-1), z_.view(-1), blocked.view(-1), out.view(-1), b, h, w, stem, heads,
-                float(max_shift), kernel.forward_spread(b, cpu_threads()), taichi_float(s_.dtype),
-            )  # fmt: skip
-        ctx.save_for_backward(s_, z_, blocked)
-        ctx.args = (stem, heads, float(max_shift))
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out: torch.Tensor):
-        from nfd_taichi.kernels import transport as kernel
-
-        s_, z_, blocked = ctx.saved_tensors
-        stem, heads, max_shift = ctx.args
-        grad_s, grad_z = torch.empty_like(s_), torch.empty_like(z_)
-        b, h, w = s_.shape
-        if s_.numel():
-            g = grad_out.detach().to(s_.dtype).contiguous()
-            kernel.head_backward(
-                s_.view(-1), z_.view(-1), blocked.view(-1), g.view(-1), grad_s.view(-1),
-                grad_z.view(-1), b, h, w, stem, heads, max_shift, taichi_float(s_.dtype),
-            )  # fmt: skip
-        return grad_s, grad_z.permute(0, 3, 1, 2), None, None, None, None
-
-
-def _check_head(s: torch.Tensor, z: torch.Tensor, stem: int, stay_gate: bool) -> int:
-    heads = 3 if stay_gate else 2
-    if s.dim() != 3 or s.shape[1] % stem or s.shape[2] % stem:
-        raise ValueError(f"s must be [B, H, W] with sides multiples of the stem {stem}, got {tuple(s.shape)}")
-    want = (s.shape[0], heads * stem * stem, s.shape[1] // stem, s.shape[2] // stem)
-    if tuple(z.shape) != want:
-        raise ValueError(f"z must be [B, heads·stem², H/stem, W/stem] = {want}, got {tuple(z.shape)}")
-    if z.dtype != s.dtype or s.dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"s and z must share a float32/float64 dtype, got {s.dtype}, {z.dtype}")
-    return heads
-
-
-def transport_head(
-    s: torch.Tensor,
-    z: torch.Tensor,
-    blocked: torch.Tensor | None,
-    max_shift: float,
-    stem: int,
-    stay_gate: bool,
-) -> torch.Tensor:
-    """The NFD transport head in one kernel: ``s [B, H, W]`` moved by the net's output maps
-    ``z [B, n·stem², H/stem, W/stem]`` (channel ``(i·stem + j)·n + a`` holds sub-pixel
-    ``(i, j)``'s shift along axis ``a``, ``max_shift·tanh``, then with ``stay_gate`` the
-    moving share ``σ``): ``(s − σ·s) + transport(σ·s, shift, blocked)``, the map of
-    ``transport_head_reference``, without the maps' reshuffle into pixels or the
-    activations' tensors. Differentiable w.r.t. ``s`` and ``z``."""
-    heads = _check_head(s, z, stem, stay_gate)
-    b = _blocked(s, blocked)
-    if not torch.isfinite(z).all():
-        raise ValueError("z contains NaN or inf")
-    ensure_taichi()
-    return _TransportHead.apply(s, z, b, float(max_shift), int(stem), heads)
-
-
-def transport_head_reference(
-    s: torch.Tensor,
-    z: torch.Tensor,
-    blocked: torch.Tensor | None,
-    max_shift: float,
-    stem: int,
-    stay_gate: bool,
-) -> torch.Tensor:
-    """``transport_head`` in torch: the maps reshuffled into pixels, the activations, the
-    gate and ``transport``."""
-    heads = _check_head(s, z, stem, stay_gate)
-    b, h, w = s.shape
-    k = stem
-    z = z.reshape(b, k, k, heads, h // k, w // k).permute(0, 3, 4, 1, 5, 2).reshape(b, heads, h, w)
-    shift = max_shift * torch.tanh(z[:, :2])
-    if not stay_gate:
-        return transport(s, shift, blocked)
-    moving = torch.sigmoid(z[:, 2]) * s
-    return (s - moving) + transport(moving, shift, blocked)
-
-
 _RING = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
 
 
@@ -248,10 +152,4 @@ def spill_overflow(
     return s
 
 
-__all__ = [
-    "spill_overflow",
-    "transport",
-    "transport_head",
-    "transport_head_reference",
-    "transport_reference",
-]
+__all__ = ["spill_overflow", "transport", "transport_reference"]

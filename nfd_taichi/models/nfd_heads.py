@@ -7,8 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..fields.transport import spill_overflow
-from ..fields.transport import transport_head as move_by_head
+from ..fields.transport import spill_overflow, transport
 from .nfd_config import ModelConfig
 
 
@@ -64,13 +63,20 @@ def transport_head(
 ) -> torch.Tensor:
     """Move the (padded) field ``s`` by the shifts ``z`` encodes: channel ``(i·k + j)·n +
     a`` holds sub-pixel ``(i, j)``'s shift along axis ``a`` (``n`` = 2), then its gate
-    (``n`` = 3, ``stay_gate``), read in place by one kernel (``fields.transport_head``).
-    The padding is blocked, so no mass leaves the ``h × w`` field."""
+    (``n`` = 3, ``stay_gate``). The padding is blocked, so no mass leaves the ``h × w``
+    field."""
     b, hp, wp = s.shape
-    wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype).reshape(-1, h, w)
-    if (hp, wp) != (h, w):
-        wall = F.pad(wall, (0, wp - w, 0, hp - h), value=1.0)
-    out = move_by_head(s, z, wall, config.max_shift, config.stem, config.stay_gate)
+    k, n = config.stem, z.shape[1] // config.stem**2
+    z = z.reshape(b, k, k, n, hp // k, wp // k).permute(0, 3, 4, 1, 5, 2)
+    z = z.reshape(b, n, hp, wp)
+    shift = config.max_shift * torch.tanh(z[:, :2])
+    wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
+    wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
+    if config.stay_gate:
+        moving = torch.sigmoid(z[:, 2]) * s
+        out = (s - moving) + transport(moving, shift, wall)
+    else:
+        out = transport(s, shift, wall)
     if config.spill_steps:
         out = spill_overflow(out, wall, config.spill_steps)
     return out[:, :h, :w]
