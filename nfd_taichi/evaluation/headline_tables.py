@@ -133,11 +133,11 @@ TIME_OF_NFD = value_of("time_vs_shipped_nfd", "{:.1f}× the time")
 
 def PLAN_AND_LOOP(r: Record) -> str:  # noqa: N802 (a cell, named like the others)
     """The planner's time a push and the loop's, with a robot executing each push."""
-    return f"{seconds('median_planning_time')(r)} / {seconds('median_loop_time')(r)}"
+    return f"{seconds('median_planning_time')(r)} ({seconds('median_loop_time')(r)})"
 
 
 def BASELINE_REVISION(r: Record) -> str:  # noqa: N802 (a cell, named like the others)
-    return f"revision `{r['baseline']}`, the same pushes replayed"
+    return f"revision `{r['baseline']}`, same pushes"
 
 CLOSED_LOOP_ROWS = (
     row("NFD-RS", "rollout_baselines", setting="gather", model=NFD, planner="rs"),
@@ -180,11 +180,11 @@ DEFAULT_ROWS = (
     row("0.5 × 1 m, expert", "rollout_transport", setting="gather", scene="workspace=0.5x1", planner="expert"),
     row("gather+obstacle, NFD-Curve", "rollout_transport_paper", setting="gather+obstacle", planner="curve"),
     row("split / spread", "rollout_transport_paper", setting=("split", "spread"), planner="opt"),
-    row("gather / +obstacle, planned ahead", "planning_ahead", setting=("gather", "gather+obstacle"), planner="opt"),
+    row("gather / +obst., planned ahead", "planning_ahead", setting=("gather", "gather+obstacle"), planner="opt"),
 )  # fmt: skip
 
 COMPUTE_ROWS = (
-    row("NFD-Opt a push in the closed loop, default model", "planner_speed", PUSH_TIME, BASELINE_REVISION, FASTER, kind="closed loop", code="current", planner="opt"),
+    row("NFD-Opt a push, closed loop, default model", "planner_speed", PUSH_TIME, BASELINE_REVISION, FASTER, kind="closed loop", code="current", planner="opt"),
     row("DPI-Opt, a push", "compute", PUSH_TIME, "the U-Net NFD-Opt, same run", TIME_OF_NFD, model="DPI", planner="opt"),
     row("render_pusher fwd + bwd, 2,560 poses", "benchmark_kernels", seconds("taichi_s"), "dense torch", FASTER, key="rasterizer", poses=2560),
     row("ξ: pybullet data / trained NFD / untrained MLP", "correlation", xi, DASH, DASH, name=("dataset", "NFD (trained)", "MLP (untrained)")),
@@ -238,7 +238,7 @@ TABLES = (
             ("after 10 pushes", success_after(10)),
             ("realised / predicted gain", realised_share),
             ("pushes realising < ½", under_half),
-            ("median plan / loop time", PLAN_AND_LOOP),
+            ("median plan time (loop, robot pushing)", PLAN_AND_LOOP),
         ),
         DEFAULT_ROWS,
     ),
