@@ -33,10 +33,9 @@ import torch
 
 from ..evaluation import seeds
 from ..evaluation.episode import env_for_model, run_episode
-from ..grid import Grid
 from ..models import load_model
 from ..models.checkpoint import DEFAULT_CHECKPOINT
-from ..planning import Task, config_for_model
+from ..planning import config_for_model
 from ..policies import ModelPlanner
 
 # the paper's budget (the planner section's "paper"), each planner in the loop
@@ -45,6 +44,7 @@ QUICK_BUDGET = {"samples": 8, "refine": 2, "iters": 1}
 PLANNERS = ("opt", "curve")
 AHEAD_ITERS = 3  # the refining steps of the loop that plans ahead (``planning.ahead``)
 REPLAY = Path(__file__).with_name("replay_pushes.py")
+REPO = Path(__file__).resolve().parents[2]  # the checkout this package runs from
 
 
 class _Recorder:
@@ -64,6 +64,7 @@ class _Recorder:
             "field": np.array(obs.field, dtype=np.float32), "seed": seed,
             "avoid": None if obs.avoid is None else np.array(obs.avoid),
             "seconds": plan.planning_time, "predicted_cost": plan.predicted_cost,
+            "task_object": task,  # this process only: replays rebuild it from the above
         })  # fmt: skip
         return plan
 
@@ -114,32 +115,29 @@ def replay(root: str | None, cases: list[dict], checkpoint: str) -> list[dict]:
 def checkout(rev: str, into: str) -> str:
     """A worktree of git revision ``rev`` of this package's repository at ``into``;
     ``ValueError`` where the package is not a git checkout or ``rev`` is unknown."""
-    repo = Path(__file__).resolve().parents[2]
     try:
-        subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", into, rev],
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", into, rev],
                        check=True, capture_output=True, text=True)  # fmt: skip
     except (OSError, subprocess.CalledProcessError) as e:
         detail = getattr(e, "stderr", "") or str(e)
-        raise ValueError(f"cannot check out revision {rev!r} of {repo}: {detail.strip()}") from e
+        raise ValueError(f"cannot check out revision {rev!r} of {REPO}: {detail.strip()}") from e
     return into
 
 
 def check_revision(rev: str) -> None:
     """``ValueError`` unless ``rev`` names a commit of this package's git repository."""
-    repo = Path(__file__).resolve().parents[2]
     try:
-        subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", "--quiet",
+        subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", "--quiet",
                         f"{rev}^{{commit}}"], check=True, capture_output=True)  # fmt: skip
     except (OSError, subprocess.CalledProcessError) as e:
         raise ValueError(
-            f"--baseline-rev {rev!r} is not a commit of the repository at {repo} (a git "
+            f"--baseline-rev {rev!r} is not a commit of the repository at {REPO} (a git "
             "checkout of nfd_taichi is needed to time another revision)"
         ) from e
 
 
 def remove_checkout(path: str) -> None:
-    repo = Path(__file__).resolve().parents[2]
-    subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", path],
+    subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", path],
                    check=False, capture_output=True)  # fmt: skip
 
 
@@ -174,7 +172,8 @@ def run(quick: bool = False, baseline: str | None = None, rounds: int = 1,
     episodes, pushes = (1, 2) if quick else (4, 5)
     cases, loop_time = record(model, episodes, pushes, budget, AHEAD_ITERS)
     loop = [{"seconds": c["seconds"], "predicted_cost": c["predicted_cost"]} for c in cases]
-    public = [{k: v for k, v in c.items() if k not in ("seconds", "predicted_cost")} for c in cases]
+    local = ("seconds", "predicted_cost", "task_object")
+    public = [{k: v for k, v in c.items() if k not in local} for c in cases]
     checkpoint = str(DEFAULT_CHECKPOINT)
     result: dict = {"budget": budget, "threads": torch.get_num_threads(), "baseline": baseline,
                     "rounds": rounds, "loop": _by_planner(cases, loop), "episodes": episodes,
@@ -187,10 +186,8 @@ def run(quick: bool = False, baseline: str | None = None, rounds: int = 1,
         from .planner import push_flops
 
         c = next(c for c in cases if c["planner"] == "opt")
-        task = Task.from_info(c["task"], {"goals": c["goals"], "obstacle_mask": c["obstacle_mask"]},
-                              Grid.from_dict(c["grid"]))  # fmt: skip
         cfg = config_for_model(model, planner="opt", **budget)
-        result["gflop_per_push"] = push_flops(model, c["field"], task, cfg) / 1e9
+        result["gflop_per_push"] = push_flops(model, c["field"], c["task_object"], cfg) / 1e9
     current, base = [], []
     with tempfile.TemporaryDirectory() as tmp:
         root = checkout(baseline, str(Path(tmp) / "baseline")) if baseline else None

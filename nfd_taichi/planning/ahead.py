@@ -24,23 +24,21 @@ import numpy as np
 import torch
 
 from .config import PlannerConfig
-from .scoring import model_on_grid
+from .scoring import _push_terms, _scene, model_on_grid
 from .search import Plan, plan_push
 from .task import Task
 
 
 def predicted_field(model, field_, waypoints: torch.Tensor, task: Task, cfg: PlannerConfig) -> np.ndarray:
     """The field ``[H, W]`` the model predicts after the push ``waypoints [T, 3]`` from
-    ``field_``, rolled out as the search scores it: cropped windows (or whole fields), the
-    task's obstacle blocked for a mass-conserving model."""
-    s0 = torch.as_tensor(np.asarray(field_), dtype=torch.float32)[None]
+    ``field_``: the search's own rollout of it (``scoring._push_terms``: cropped windows, or
+    whole fields less the drift; the obstacle blocked for a mass-conserving model)."""
     poses = torch.as_tensor(waypoints, dtype=torch.float32)[None]
-    walls = {}
-    if getattr(model, "conserves_mass", False) and task.obstacle_mask is not None:
-        walls = {"blocked": task.obstacle_mask.cpu().float()}
+    scene = _scene(model, field_, task, cfg, poses.shape[1] - 1)
     with torch.no_grad():
-        frames = model.rollout(s0, poses, crop=cfg.crop, crop_margin=cfg.crop_margin, **walls)
-    return frames[0, -1].clamp(min=0).numpy()
+        terms = _push_terms(model, scene, scene.s0, scene.movable, poses.to(scene.s0.device),
+                            scene.drift, cfg)  # fmt: skip
+    return terms.final[0].clamp(min=0).cpu().numpy()
 
 
 def best_draws(trace: list, plan: Plan, count: int) -> torch.Tensor:
