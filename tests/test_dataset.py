@@ -426,3 +426,36 @@ def test_physics_blow_up_mid_push_is_dropped_and_counted(monkeypatch):
     assert set(res.arrays["push"]) == {0}
     for name, a in res.arrays.items():
         assert np.isfinite(a).all(), name
+
+
+def test_endgame_pushes_are_aimed_from_behind_a_straggler_at_the_pile():
+    cfg, pcfg = EnvConfig(), PushConfig(endgame=True, curved_fraction=0.0)  # straight: one heading
+    rng = np.random.default_rng(1)
+    pile = np.array([0.45, 0.02])
+    straggler = pile + np.array([0.1, 0.05])
+    objects = np.concatenate([pile + rng.uniform(-0.02, 0.02, (20, 2)), straggler[None]])
+    for _ in range(30):
+        w = sample_push(rng, objects, cfg, pcfg, straggler[None], pile)
+        assert w is not None
+        heading = np.array([np.cos(w[0, 2]), np.sin(w[0, 2])])
+        to_pile = (pile - straggler) / np.linalg.norm(pile - straggler)
+        assert heading @ to_pile >= np.cos(pcfg.aim_spread) - 1e-6
+        # it starts behind the straggler, on the side away from the pile
+        assert (straggler - w[0, :2]) @ to_pile > 0
+        assert np.hypot(*(w[:, :2] - straggler).T).min() < 0.02  # and sweeps through it
+
+
+def test_endgame_scenes_hold_stragglers_pushed_to_the_pile(tmp_path):
+    out = str(tmp_path / "endgame.h5")
+    env_cfg = EnvConfig(num_objects=12, pile_spread=0.025)
+    pcfg = PushConfig(pushes_per_episode=2, endgame=True, stragglers=(2, 3))
+    generate_dataset(out, 20, seed=3, env_cfg=env_cfg, push_cfg=pcfg, progress=False)
+    ds = TransitionDataset(out)
+    assert ds.meta["pushes"]["endgame"] is True
+    assert "endgame" not in dataset_meta(EnvConfig(), PushConfig(), 0)["pushes"]  # old files resume
+    first = np.flatnonzero(ds.step == 0)
+    for row in first:
+        xy = ds.objects_t[row][:, :2]
+        centre = np.median(xy, axis=0)
+        apart = np.hypot(*(xy - centre).T) > pcfg.straggler_distance[0] - 0.02
+        assert 1 <= apart.sum() <= 3 + 1  # a few objects lie apart from the pile

@@ -942,3 +942,26 @@ def test_each_model_of_the_sweep_plans_in_closed_loop_and_the_table_shows_it(
     bad = ["prediction", "--data", tiny_data, "--rollout-trials", "2", "--out", str(tmp_path / "b")]
     assert main(bad) == 2 and "--patience" in capsys.readouterr().err
     assert not (tmp_path / "b.json").exists()
+
+
+def test_extra_data_joins_the_split_with_its_own_ids(tmp_path):
+    from nfd_taichi.data.generate import PushConfig, generate_dataset
+    from nfd_taichi.sim.env import EnvConfig
+    from nfd_taichi.training.data import EXTRA_ID_OFFSET
+    from nfd_taichi.training.loop import TrainConfig, train_dynamics
+
+    small = EnvConfig(num_objects=6, pile_spread=0.025)
+    a, b = str(tmp_path / "a.h5"), str(tmp_path / "b.h5")
+    generate_dataset(a, 30, seed=1, env_cfg=small, push_cfg=PushConfig(pushes_per_episode=2), progress=False)
+    generate_dataset(b, 30, seed=2, env_cfg=small, progress=False,
+                     push_cfg=PushConfig(pushes_per_episode=2, endgame=True, stragglers=(1, 2)))  # fmt: skip
+    cfg = TrainConfig(epochs=1, batch_size=16, val_fraction=0.3, extra_data=(b,))
+    model, _ = train_dynamics(a, cfg, progress=False)
+    seen = np.array(model.training_info["train_episodes"])
+    assert (seen < EXTRA_ID_OFFSET).any() and (seen >= EXTRA_ID_OFFSET).any()
+    assert model.training_info["extra_datasets"] == [b]
+    other = str(tmp_path / "c.h5")
+    generate_dataset(other, 10, seed=2, env_cfg=EnvConfig(num_objects=6, pusher_length=0.04),
+                     push_cfg=PushConfig(pushes_per_episode=2), progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="pusher"):
+        train_dynamics(a, TrainConfig(epochs=1, extra_data=(other,)), progress=False)

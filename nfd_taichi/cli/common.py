@@ -46,6 +46,13 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
 def optional_float(text: str) -> float | None:
     """A float, or ``none`` for None."""
     return None if text.strip().lower() == "none" else float(text)
@@ -117,6 +124,8 @@ PLANNER_OPTIONS = (
     "policy_checkpoint",
     "min_gain",
     "ahead_iters",
+    "adapt_steps",
+    "adapt_lr",
 )
 
 
@@ -219,6 +228,19 @@ def add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         help="plan each push ahead on the field predicted after the push being executed, "
         "then refine its best draws for this many Adam steps on the observed field (the "
         "robot waits for the refinement only; unset: plan on the observed field)",
+    )
+    g.add_argument(
+        "--adapt-steps",
+        type=non_negative_int,
+        default=d.adapt_steps,
+        help="before each push, fit a copy of the model to the episode's executed pushes for "
+        "this many Adam steps (unset: plan through the model as given)",
+    )
+    g.add_argument(
+        "--adapt-lr",
+        type=positive_float,
+        default=d.adapt_lr,
+        help="the learning rate of --adapt-steps",
     )
     g.add_argument(
         "--policy-checkpoint",

@@ -47,6 +47,8 @@ def build_parser():
                    help="pushes between scene resets")  # fmt: skip
     p.add_argument("--spacing", type=float, default=p_.waypoint_spacing,
                    help="waypoint spacing along a push, m")  # fmt: skip
+    p.add_argument("--endgame", action="store_true",
+                   help="endgame scenes: the pile with a few objects apart, pushed at it")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(p, "episodes")
     return p
@@ -122,7 +124,8 @@ def _main(args, command: str) -> int:
         pile_spread=args.pile_spread,
         pusher_length=args.pusher_length,
     )
-    push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode)
+    push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode,
+                          endgame=args.endgame)  # fmt: skip
     backend = backend_from_args(args)
     try:
         stats = generate_dataset(

@@ -44,6 +44,9 @@ def build_parser():
     t, m = TrainConfig(), ModelConfig()
     p = make_parser(__doc__)
     p.add_argument("--data", required=True, help="HDF5 transition dataset")
+    p.add_argument("--extra-data", nargs="+", default=[], metavar="H5",
+                   help="more transition files (same grid and pusher) whose episodes join the "
+                   "training and validation split")  # fmt: skip
     p.add_argument("--model", choices=MODELS + PARTICLE_MODELS, default="nfd",
                    help="which model to train")  # fmt: skip
     p.add_argument("--out", required=True, help="run folder for checkpoints")
@@ -326,6 +329,7 @@ def _main(args, command: str) -> int:
         max_steps=args.max_steps,
         patience=args.patience,
         whole_push=args.whole_push,
+        extra_data=tuple(args.extra_data),
         extra={"data": args.data, "command": command},
     )
     if args.model == "nfd":
@@ -369,10 +373,13 @@ def _check_run(args, config: TrainConfig, model_config) -> None:
 
     from ..data.dataset import TransitionDataset
     from ..models import build_model, load_model
+    from ..training.data import check_same_data
     from ..training.loop import stride_record
 
     ds = TransitionDataset(args.data)
     ds.split_by_episode(config.val_fraction, config.seed, config.dataset_rows)
+    for path in config.extra_data:
+        check_same_data(ds, TransitionDataset(path))
     build_model(args.model, ds.grid, ds.pusher, model_config)
     if args.model in PARTICLE_MODELS and (config.unroll > 1 or config.augment):
         raise ValueError("a particle model trains on single steps: no --unroll, no --augment")

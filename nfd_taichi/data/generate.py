@@ -35,6 +35,17 @@ class PushConfig:
     bend: float = 0.4  # Bezier control points off the chord by up to bend × length
     pile_center_margin: float = 0.1  # pile centres drawn this far inside the workspace
     max_deviation: float = 0.01  # a blocked pusher this far off its path is a fault
+    # endgame scenes (where a gathering planner ends): the dropped pile with ``stragglers``
+    # of its objects moved ``straggler_distance`` m from its centre, each push aimed from
+    # behind a straggler at the pile (its heading off by up to ``aim_spread`` rad)
+    endgame: bool = False
+    stragglers: tuple[int, int] = (2, 6)
+    straggler_distance: tuple[float, float] = (0.06, 0.16)
+    aim_spread: float = 0.35
+
+
+# PushConfig fields that only endgame data records in its meta
+ENDGAME_FIELDS = ("endgame", "stragglers", "straggler_distance", "aim_spread")
 
 
 @dataclass
@@ -96,23 +107,38 @@ def blade_clear(pose: np.ndarray, object_xy: np.ndarray, env_cfg: EnvConfig) -> 
 
 
 def sample_push(
-    rng: np.random.Generator, object_xy: np.ndarray, env_cfg: EnvConfig, push_cfg: PushConfig
+    rng: np.random.Generator,
+    object_xy: np.ndarray,
+    env_cfg: EnvConfig,
+    push_cfg: PushConfig,
+    targets: np.ndarray | None = None,
+    aim: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """Waypoints ``[T, 3]`` of a random straight or curved push that starts in free space
-    behind a random object and runs through it; None if no valid push was found."""
+    behind a random object (one of ``targets`` where given) and runs through it; with
+    ``aim`` (a point), headed at it (off by up to ``push_cfg.aim_spread``) and as long as
+    the way there, within ``length_range``. None if no valid push was found."""
     grid = env_cfg.grid
     half_len = env_cfg.pusher_length / 2
-    inside = object_xy[grid.contains(object_xy, margin=half_len)]
+    pool = object_xy if targets is None else targets
+    inside = pool[grid.contains(pool, margin=half_len)]
     if len(inside) == 0:
         return None
     spacing = push_cfg.waypoint_spacing
     for _ in range(20):
         target = inside[rng.integers(len(inside))]
-        theta = rng.uniform(-np.pi, np.pi)
+        if aim is None:
+            theta = rng.uniform(-np.pi, np.pi)
+        else:
+            to = aim - target
+            theta = _atan2(to[1], to[0]).item() + rng.uniform(-1, 1) * push_cfg.aim_spread
         d = np.array([math.cos(theta), math.sin(theta)])
         n = np.array([-d[1], d[0]])
         start = target - rng.uniform(*push_cfg.behind_range) * d
         length = rng.uniform(*push_cfg.length_range)
+        if aim is not None:  # to the pile, give or take a few centimetres
+            reach = float(np.hypot(*(aim - start))) + rng.uniform(-0.02, 0.02)
+            length = float(np.clip(reach, *push_cfg.length_range))
         if rng.uniform() < push_cfg.curved_fraction:
             off = rng.uniform(-push_cfg.bend, push_cfg.bend, size=3) * length
             fracs = (1 / 3, 2 / 3, 1.0)
@@ -156,6 +182,39 @@ def push_fault(info: dict, waypoints: np.ndarray, env: PileEnv, push_cfg: PushCo
     return None
 
 
+def scatter_stragglers(
+    env: PileEnv, rng: np.random.Generator, center: np.ndarray, push_cfg: PushConfig
+) -> dict:
+    """Move ``push_cfg.stragglers`` random objects of the settled pile round ``center`` to
+    ``straggler_distance`` from it (inside the workspace, upright at a random yaw), rebuild
+    the scene from those states and return its ``info``."""
+    from ..sim.bodies import object_half_height
+
+    cfg = env.config
+    states = env.object_states()
+    lo, hi = push_cfg.stragglers
+    k = min(int(rng.integers(lo, hi + 1)), len(states) - 1)
+    margin = cfg.pusher_length / 2 + cfg.object_size
+    z = object_half_height(cfg.objects, cfg.object_size) + 0.001
+    for i in rng.choice(len(states), size=k, replace=False):
+        for _ in range(50):
+            r, phi = rng.uniform(*push_cfg.straggler_distance), rng.uniform(-np.pi, np.pi)
+            xy = center + r * np.array([math.cos(phi), math.sin(phi)])
+            if env.grid.contains(xy[None], margin=margin)[0]:
+                break
+        yaw = rng.uniform(-np.pi, np.pi)
+        states[i] = [xy[0], xy[1], z, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    _, info = env.reset(options={"object_states": states})
+    return info
+
+
+def stragglers_of(object_xy: np.ndarray, center: np.ndarray, push_cfg: PushConfig) -> np.ndarray:
+    """The objects still apart from the pile at ``center``: farther than most of the nearest
+    straggler distance (``straggler_distance[0]``, less a centimetre)."""
+    far = np.hypot(*(object_xy - center).T) > push_cfg.straggler_distance[0] - 0.01
+    return object_xy[far]
+
+
 _ENV: PileEnv | None = None
 _ENV_KEY: str | None = None
 
@@ -184,10 +243,20 @@ def generate_episode(
         rng.uniform(grid.y_min + m, grid.y_max - m),
     )
     _, info = env.reset(seed=int(rng.integers(2**31)), options={"pile_center": center})
+    pile = np.asarray(center, dtype=np.float64)
+    if push_cfg.endgame:
+        info = scatter_stragglers(env, rng, pile, push_cfg)
     result = EpisodeResult(episode)
     chunks: list[dict[str, np.ndarray]] = []
     for p in range(push_cfg.pushes_per_episode):
-        w = sample_push(rng, info["object_poses"][:, :2], env_cfg, push_cfg)
+        xy = info["object_poses"][:, :2]
+        if push_cfg.endgame:
+            apart = stragglers_of(xy, pile, push_cfg)
+            if len(apart) == 0:  # all gathered: the scene is done
+                break
+            w = sample_push(rng, xy, env_cfg, push_cfg, apart, pile)
+        else:
+            w = sample_push(rng, xy, env_cfg, push_cfg)
         if w is None:
             result.faults["no_push_found"] += 1
             break
@@ -246,7 +315,8 @@ def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
             "pile_spread": env_cfg.pile_spread,
             "settle_time": env_cfg.settle_time,
         },
-        "pushes": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(push_cfg).items()},
+        "pushes": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(push_cfg).items()
+                   if push_cfg.endgame or k not in ENDGAME_FIELDS},  # older files stay resumable
         "seed": int(seed),
     }
 

@@ -11,6 +11,7 @@ import torch
 from ..execution import push_duration
 from ..grid import Grid
 from ..planning import PlannerConfig, Task, Weights, model_on_grid, predicted_cost
+from ..planning.adapt import Executed
 from ..policies import Observation, Planner, check_task, make_planner
 from ..scene import check_goal, obstacle_mask, sample_scene
 from ..sim.bodies import footprint_radius
@@ -181,16 +182,18 @@ def run_episode(
     robot = env.config  # the speeds a push executes at
     frame_poses: list = [None]  # the pusher pose seen in each frame (None: lifted out)
     failed: list[tuple[np.ndarray, np.ndarray]] = []  # (start and end points, field after)
+    executed: list[Executed] = []  # the field at every waypoint of each push, and the blade
     metrics = {"cost": cost0, "normalized_cost": 1.0, "success": record["initial"]["success"]}
     for k in range(pushes):
         failed = [(p, f) for p, f in failed if _unchanged(f, obs)]
         avoid = np.stack([p for p, _ in failed]) if failed else None
-        view = Observation(obs, info["object_poses"], radius, env.config.objects, avoid)
+        view = Observation(obs, info["object_poses"], radius, env.config.objects, avoid,
+                           tuple(executed))  # fmt: skip
         plan = planner.plan(view, task, cfg, seed=seed * 1000 + k)
         if plan.stay:
             record["pushes"].append(
                 {"push": k, "stay": True, "planning_time": plan.planning_time,
-                 "ahead_time": plan.ahead_time,
+                 "ahead_time": plan.ahead_time, "adapt_time": plan.adapt_time,
                  "predicted_cost": plan.predicted_cost, "still_cost": plan.still_cost,
                  "feasible": plan.feasible, "waypoints": plan.waypoints.tolist(),
                  "blocked": False, **metrics}
@@ -201,6 +204,7 @@ def run_episode(
         obs, _, _, _, info = env.step(plan.waypoints.numpy())
         if not np.isfinite(info["object_poses"]).all():  # its field and success mean nothing
             raise ValueError(f"scene seed {seed}, push {k}: the physics blew up (NaN poses)")
+        executed.append(Executed(info["fields"], info["reached"]))
         cost = float(task.eval_cost(torch.from_numpy(info["true_field"]).double()))
         metrics = {
             "cost": cost,
@@ -228,6 +232,8 @@ def run_episode(
                 # planned ahead while the previous push ran (planning.ahead), and the
                 # seconds a robot at the env's speeds takes to execute this push
                 "ahead_time": plan.ahead_time,
+                # of planning_time: fitting the model to the episode's pushes (planning.adapt)
+                "adapt_time": plan.adapt_time,
                 "execution_time": push_duration(
                     plan.waypoints.numpy(), robot.pusher_length, robot.push_speed,
                     robot.lower_height, robot.lower_speed,

@@ -208,6 +208,8 @@ def run_key(
         budget += "+nostay" if cfg.min_gain is None else f"+gain{cfg.min_gain:g}"
     if planner in PLANNERS and cfg.ahead_iters is not None:
         budget += f"+ahead{cfg.ahead_iters}"
+    if planner in PLANNERS and cfg.adapt_steps is not None:
+        budget += f"+adapt{cfg.adapt_steps}lr{cfg.adapt_lr:g}"
     budget += "+go" if keep_going else ""
     tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
@@ -256,6 +258,8 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
         label += ", never stays" if cfg.min_gain is None else f", stays at gain ≤ {cfg.min_gain:g}"
     if planner in PLANNERS and cfg.ahead_iters is not None:
         label += f", planned ahead, refined {cfg.ahead_iters} steps"
+    if planner in PLANNERS and cfg.adapt_steps is not None:
+        label += f", adapted {cfg.adapt_steps} steps a push (lr {cfg.adapt_lr:g})"
     if cfg.edge_margin is not None:
         label += f", edge {cfg.edge_margin:g} m"
     if planner in PLANNERS and cfg.crop is not None:

@@ -104,6 +104,11 @@ class PlannerConfig:
     # then refine its best draws for this many Adam steps on the observed field (None: plan
     # on the observed field alone; ``planning.ahead``)
     ahead_iters: int | None = None
+    # before each push, fit a copy of the model to the episode's executed pushes for this
+    # many Adam steps at ``adapt_lr`` (None: plan through the model as given;
+    # ``planning.adapt``)
+    adapt_steps: int | None = None
+    adapt_lr: float = 3e-5
 
     def __post_init__(self) -> None:
         if self.planner not in ALL_PLANNERS:
@@ -163,6 +168,14 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.ahead_iters must be None or a non-negative integer, got {self.ahead_iters}"
             )
+        if self.adapt_steps is not None and (
+            int(self.adapt_steps) != self.adapt_steps or self.adapt_steps < 0
+        ):
+            raise ValueError(
+                f"PlannerConfig.adapt_steps must be None or a non-negative integer, got {self.adapt_steps}"
+            )
+        if not (math.isfinite(self.adapt_lr) and self.adapt_lr > 0):
+            raise ValueError(f"PlannerConfig.adapt_lr must be positive, got {self.adapt_lr}")
         if self.min_gain is not None and not math.isfinite(self.min_gain):
             raise ValueError(f"PlannerConfig.min_gain must be None or finite, got {self.min_gain}")
         if not (0 < self.min_length <= self.max_length) or not (self.lr > 0):

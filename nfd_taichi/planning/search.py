@@ -76,21 +76,28 @@ class Plan:
     # seconds spent planning this push ahead, on the field predicted after the previous
     # push, while that push was executed (``planning.ahead``; None: not planned ahead)
     ahead_time: float | None = None
+    # seconds spent fitting the model to the episode's executed pushes before this plan
+    # (``planning.adapt``; included in ``planning_time``; None: not adapted)
+    adapt_time: float | None = None
 
 
 class _Adam:
-    """torch's Adam update (``torch.optim.adam.adam``, one tensor, the defaults of
-    ``torch.optim.Adam``) without an ``Optimizer``: constructing the first ``Optimizer`` of
-    a process imports ``torch._dynamo``, which cost a fresh planner's first push seconds."""
+    """torch's Adam update (``torch.optim.adam.adam``, the defaults of ``torch.optim.Adam``)
+    on a tensor or a list of tensors, without an ``Optimizer``: constructing the first
+    ``Optimizer`` of a process imports ``torch._dynamo``, which cost a fresh planner's first
+    push seconds."""
 
-    def __init__(self, x: torch.Tensor, lr: float) -> None:
-        self.x, self.lr = x, lr
-        self.exp_avg, self.exp_avg_sq = torch.zeros_like(x), torch.zeros_like(x)
-        self.steps = torch.tensor(0.0)
+    def __init__(self, x: torch.Tensor | list[torch.Tensor], lr: float) -> None:
+        self.xs = [x] if isinstance(x, torch.Tensor) else list(x)
+        self.lr = lr
+        self.exp_avg = [torch.zeros_like(v) for v in self.xs]
+        self.exp_avg_sq = [torch.zeros_like(v) for v in self.xs]
+        self.steps = [torch.tensor(0.0) for _ in self.xs]
 
-    def step(self, grad: torch.Tensor) -> None:
+    def step(self, grad: torch.Tensor | list[torch.Tensor]) -> None:
+        grads = [grad] if isinstance(grad, torch.Tensor) else list(grad)
         with torch.no_grad():
-            adam([self.x], [grad], [self.exp_avg], [self.exp_avg_sq], [], [self.steps],
+            adam(self.xs, grads, self.exp_avg, self.exp_avg_sq, [], self.steps,
                  foreach=False, amsgrad=False, beta1=0.9, beta2=0.999, lr=self.lr,
                  weight_decay=0.0, eps=1e-8, maximize=False)  # fmt: skip
 

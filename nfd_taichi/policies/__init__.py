@@ -65,9 +65,20 @@ def make_planner(name: str, model, cfg: PlannerConfig | None = None) -> Planner:
         if cfg is not None and cfg.ahead_iters is not None:
             if init is not None:
                 raise ValueError("a search planned ahead is seeded by its ahead draws: use init none")
+            if cfg.adapt_steps is not None:
+                raise ValueError(
+                    "a push planned ahead is planned before the push it follows is observed, "
+                    "so the model cannot adapt to it first: use ahead_iters or adapt_steps"
+                )
             from ..planning.ahead import PlanAhead
 
             return PlanAhead(ModelPlanner(model))
+        if cfg is not None and cfg.adapt_steps is not None:
+            if hasattr(model, "step_particles"):
+                raise ValueError(f"{model.label} plans from the true objects: it does not adapt")
+            from ..planning.adapt import Adapt
+
+            return Adapt(ModelPlanner(model, init))
         return ModelPlanner(model, init)
     return POLICY_CLASSES[name].for_model(model, cfg)
 

@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar, Protocol
 
 import numpy as np
@@ -24,13 +24,16 @@ class Observation:
     objects (``EnvConfig.objects``: cubes, octahedra, disk; None: not given). Goals and
     obstacles travel in the ``Task``. ``avoid [n, 2, 2]``: start and end points of pushes
     that achieved far less than predicted on a field like this one (the loop's memory of
-    its failures; searches choose them last)."""
+    its failures; searches choose them last). ``executed``: the episode's pushes so far, the
+    field at each waypoint and the blade pose reached there (``planning.adapt.Executed``;
+    what a planner that adapts its model learns from)."""
 
     field: np.ndarray
     object_poses: np.ndarray | None = None
     object_radius: float | None = None
     object_kind: str | None = None
     avoid: np.ndarray | None = None
+    executed: tuple = ()
 
 
 class Planner(Protocol):
@@ -70,6 +73,10 @@ class ModelPlanner:
             proposals = self.init.proposals(obs, task, cfg, cfg.init_proposals)
         return plan_push(self.field_model(obs, cfg, task.grid), obs.field, task, cfg, seed=seed,
                          proposals=proposals, avoid=obs.avoid)  # fmt: skip
+
+    def with_model(self, model) -> ModelPlanner:
+        """This planner (its ``init``) through another ``model``."""
+        return replace(self, model=model)
 
     def field_model(self, obs: Observation, cfg: PlannerConfig, grid=None):
         """The model the search scores: a field model itself; a particle model

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -168,3 +168,35 @@ def whole_pushes(data: Transitions) -> Transitions:
         o_t=None if data.o_t is None else data.o_t[first],
         o_t1=None if data.o_t1 is None else data.o_t1[last],
     )
+
+
+# episode and push ids of the k-th extra file of a training run start at k times this, so
+# they never meet the main file's (whose ids ``training_info["train_episodes"]`` records)
+EXTRA_ID_OFFSET = 10**7
+
+
+def offset_ids(data: Transitions, k: int) -> Transitions:
+    """``data`` with its episode and push ids moved up by ``k * EXTRA_ID_OFFSET``."""
+    return replace(data, episode=data.episode + k * EXTRA_ID_OFFSET, push=data.push + k * EXTRA_ID_OFFSET)
+
+
+def concat_transitions(parts: list[Transitions]) -> Transitions:
+    """The rows of ``parts`` one after another (ids as they are: make them distinct first)."""
+    def cat(name: str):
+        values = [getattr(p, name) for p in parts]
+        if any(v is None for v in values):
+            return None
+        return torch.cat(values) if torch.is_tensor(values[0]) else np.concatenate(values)
+
+    return Transitions(**{f.name: cat(f.name) for f in fields(Transitions)})
+
+
+def check_same_data(a, b) -> None:
+    """``ValueError`` unless transition datasets ``a`` and ``b`` share the grid, the pusher
+    and the waypoint spacing (one model trains on both)."""
+    if a.grid != b.grid:
+        raise ValueError(f"{b.path}: grid {b.grid} differs from {a.path}'s {a.grid}")
+    keys = ("length", "thickness", "waypoint_spacing")
+    pa, pb = ({k: p.get(k) for k in keys} for p in (a.pusher, b.pusher))
+    if pa != pb:
+        raise ValueError(f"{b.path}: pusher {pb} differs from {a.path}'s {pa}")

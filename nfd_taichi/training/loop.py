@@ -30,8 +30,11 @@ from ..models.nfd import ModelConfig
 from .augment import augment_batch, d4_fields_each, d4_poses_each
 from .data import (
     Transitions,
+    check_same_data,
+    concat_transitions,
     digest,
     load_transitions,
+    offset_ids,
     strided,
     subset_by_episode,
     whole_pushes,
@@ -69,6 +72,9 @@ class TrainConfig:
     patience: int | None = None
     # one prediction a push, from its start to its end ("single prediction"; ``whole_pushes``)
     whole_push: bool = False
+    # more transition files (same grid, pusher and spacing) whose episodes join the main
+    # file's, split into training and validation the same way
+    extra_data: tuple[str, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -383,6 +389,16 @@ def train_dynamics(
     objects = model_name in PARTICLE_MODELS
     train = strided(load_transitions(ds, train_idx, objects), config.stride)
     val = strided(load_transitions(ds, val_idx, objects), config.stride)
+    for k, path in enumerate(config.extra_data, start=1):
+        more = TransitionDataset(path)
+        check_same_data(ds, more)
+        t_idx, v_idx = more.split_by_episode(config.val_fraction, config.seed)
+        train = concat_transitions(
+            [train, offset_ids(strided(load_transitions(more, t_idx, objects), config.stride), k)]
+        )
+        val = concat_transitions(
+            [val, offset_ids(strided(load_transitions(more, v_idx, objects), config.stride), k)]
+        )
     if config.whole_push:
         train, val = whole_pushes(train), whole_pushes(val)
     # which episodes it saw, so an evaluation on a grown dataset can hold out all the others
@@ -393,6 +409,8 @@ def train_dynamics(
         "stride": config.stride,
         "train_episodes": [int(e) for e in np.unique(train.episode)],
     }
+    if config.extra_data:  # their episodes are offset_ids' (k * EXTRA_ID_OFFSET + episode)
+        model.training_info["extra_datasets"] = [str(p) for p in config.extra_data]
     if config.whole_push:  # a push of any length in one step: the lengths it saw
         chord = (train.x_t1[:, :2] - train.x_t[:, :2]).norm(dim=-1)
         model.training_info.update(whole_push=True, push_lengths=[float(chord.min()),
