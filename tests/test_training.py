@@ -960,6 +960,15 @@ def test_extra_data_joins_the_split_with_its_own_ids(tmp_path):
     seen = np.array(model.training_info["train_episodes"])
     assert (seen < EXTRA_ID_OFFSET).any() and (seen >= EXTRA_ID_OFFSET).any()
     assert model.training_info["extra_datasets"] == [b]
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.evaluation.prediction import held_out_rows
+
+    for k, path in enumerate((a, b)):  # each file's held-out rows: its episodes not trained on
+        ds = TransitionDataset(path)
+        trained = seen[(seen >= k * EXTRA_ID_OFFSET) & (seen < (k + 1) * EXTRA_ID_OFFSET)] - k * EXTRA_ID_OFFSET
+        held = held_out_rows(ds, model, 0.3, 0)
+        assert len(held) and not np.isin(ds.episode[held], trained).any()
+        assert np.isin(np.setdiff1d(np.unique(ds.episode), trained), ds.episode[held]).all()
     other = str(tmp_path / "c.h5")
     generate_dataset(other, 10, seed=2, env_cfg=EnvConfig(num_objects=6, pusher_length=0.04),
                      push_cfg=PushConfig(pushes_per_episode=2), progress=False)  # fmt: skip

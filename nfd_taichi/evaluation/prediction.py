@@ -14,12 +14,13 @@ The training-set size sweep that scores models trained here is ``size_sweep``'s.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import torch
 
 from ..models.checkpoint import model_stride
-from ..training.data import load_transitions, stride_pairs, strided, whole_pushes
+from ..training.data import EXTRA_ID_OFFSET, load_transitions, stride_pairs, strided, whole_pushes
 
 
 def particle_model(model) -> bool:
@@ -269,12 +270,29 @@ def identity_baseline(dataset, val_rows: np.ndarray, val, every: int = 1) -> dic
 
 
 def held_out_rows(dataset, model, val_fraction: float, seed: int) -> np.ndarray:
-    """Rows of the episodes ``model`` never trained on (``training_info["train_episodes"]``),
-    else the validation split of ``split_by_episode(val_fraction, seed)``."""
-    seen = getattr(model, "training_info", {}).get("train_episodes")
-    if seen is not None:
-        return np.flatnonzero(~np.isin(dataset.episode, np.asarray(seen)))
-    return dataset.split_by_episode(val_fraction, seed)[1]
+    """Rows of the episodes ``model`` never trained on (``training_info["train_episodes"]``,
+    the ids of the file it names as ``dataset`` and, offset by ``EXTRA_ID_OFFSET``, of its
+    ``extra_datasets``; every row of a file it did not train on), else the validation split
+    of ``split_by_episode(val_fraction, seed)``."""
+    info = getattr(model, "training_info", {})
+    seen = info.get("train_episodes")
+    if seen is None:
+        return dataset.split_by_episode(val_fraction, seed)[1]
+    seen = np.asarray(seen, dtype=np.int64)
+    files = [info.get("dataset"), *info.get("extra_datasets", [])]
+    here = [k for k, f in enumerate(files) if f is not None and _same_file(f, dataset.path)]
+    if not here and "extra_datasets" not in info:  # a run of one file: its ids, whatever the path
+        here = [0]
+    mine = np.concatenate([seen[(seen >= k * EXTRA_ID_OFFSET) & (seen < (k + 1) * EXTRA_ID_OFFSET)]
+                           - k * EXTRA_ID_OFFSET for k in here] or [np.zeros(0, np.int64)])  # fmt: skip
+    return np.flatnonzero(~np.isin(dataset.episode, mine))
+
+
+def _same_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
 
 
 def check_model_fits_data(model, dataset) -> None:
