@@ -30,6 +30,8 @@ def test_each_push_records_its_predicted_and_realised_gain(env, model):
     # the first push of a 12-cube pile moves mass toward the goal in reality too
     assert rec["pushes"][0]["realised_gain"] > 0
     assert rec["pushes"][0]["moved_mass"] > 0  # it moved mass in the true field
+    for p in rec["pushes"]:  # what moved as the blade lifted: a little, at the training friction
+        assert 0 <= p["settled_mass"] < 0.5 * p["moved_mass"]
 
 
 def test_a_planner_that_predicts_no_gain_stays_and_the_loop_stops(env, model):
@@ -155,6 +157,7 @@ def test_optimism_statistics_on_hand_made_records():
         lost_after_full,
         padded_success,
         repeats_null_push,
+        settled_share,
     )
 
     far = ((0.3, 0.1), (0.3, 0.2))
@@ -182,6 +185,10 @@ def test_optimism_statistics_on_hand_made_records():
 
     assert not repeats_null_push(with_moved(90, 6, 0, 3))
     assert repeats_null_push(with_moved(90, 0.4, 0, 3))
+    assert settled_share([a, b]) is None  # no push records what moved after the blade stopped
+    settled = {"pushes": [dict(p, moved_mass=10.0, settled_mass=s) for p, s in
+                          zip(b["pushes"], (1.0, 0.0, 3.0, 0.0), strict=True)]}  # fmt: skip
+    assert settled_share([settled]) == pytest.approx(4.0 / 40.0)
     by_push = padded_success([a, b])  # a stopped at success: its 1.0 carried on
     np.testing.assert_allclose(by_push, [[0.5, 1.0, 1.0, 1.0], [1.0, 0.9, 0.94, 0.96]])
     assert gain_stats([{"pushes": [_push(0, 0.1, 1.0)]}]) is None  # a planner without predictions

@@ -117,7 +117,7 @@ def run_episode(
 
     Returns a JSON-ready record: the scene, per push the planner's timing and prediction, the
     executed and reached waypoints, the mass it moved (``moved_mass``: pixels, half the L1
-    change of the true field), the metrics after the push, and the final object poses.
+    change of the true field; ``settled_mass``: the part after its last waypoint), the metrics after the push, and the final object poses.
     Each push of a planner that predicts (``Plan.predicted_cost``) records its
     ``predicted_gain`` and ``realised_gain``: the decrease of the planner's task cost
     (``Task.still_cost``) from the observed field before the push to the predicted plan
@@ -250,6 +250,9 @@ def run_episode(
                 "blocked": bool(info["blocked"]),
                 # pixels of mass the push moved in the true field (half its L1 change)
                 "moved_mass": 0.5 * float(np.abs(info["true_field"] - true_before).sum()),
+                # of it, what moved after the last waypoint, as the blade lifted (no model
+                # step predicts it)
+                "settled_mass": 0.5 * float(np.abs(info["true_field"] - info["fields"][-1]).sum()),
                 **metrics,
             }
         )

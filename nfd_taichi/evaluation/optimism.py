@@ -55,6 +55,17 @@ def gain_stats(records: list[dict]) -> dict | None:
     }
 
 
+def settled_share(records: list[dict]) -> float | None:
+    """The share of the mass executed pushes moved that moved after their last waypoint
+    (``settled_mass`` over ``moved_mass``, summed over pushes); None where no push records it."""
+    pairs = [(p["settled_mass"], p["moved_mass"]) for r in records for p in r["pushes"]
+             if p.get("settled_mass") is not None and not p.get("stay")]  # fmt: skip
+    if not pairs:
+        return None
+    settled, moved = np.asarray(pairs, dtype=np.float64).sum(0)
+    return float(settled / moved) if moved > 0 else float("nan")
+
+
 def lost_after_full(record: dict) -> bool:
     """Whether the trial lost more than ``LOST_AFTER_FULL`` success after first reaching 1."""
     success = [p["success"] for p in record["pushes"]]

@@ -84,7 +84,8 @@ def optimism_table(rows: list[dict]) -> str:
     headers = ["split", "setting", "scene", "model", "planner", "budget", "trials", "pushes",
                "predicted gain ± s.e.", "realised gain ± s.e.", "realised / predicted (total)",
                "pushes realising < ½ of the prediction", "trials losing > 0.05 after success 1",
-               "trials repeating a push that changed nothing", "stopped: success / stay"]  # fmt: skip
+               "trials repeating a push that changed nothing", "stopped: success / stay",
+               "moved after the blade stops (share)"]  # fmt: skip
     body = []
     for r in rows:
         g = r.get("gain")
@@ -96,7 +97,8 @@ def optimism_table(rows: list[dict]) -> str:
              _pm(g["mean_realised"], g["se_realised"], 1), f"{g['realised_share']:.3f}",
              f"{g['under_half']} ({g['share_under_half']:.3f})", r["lost_after_full"],
              r["repeated_null_push"],
-             f"{stopped.get('success', 0)} / {stopped.get('stay', 0)}"]
+             f"{stopped.get('success', 0)} / {stopped.get('stay', 0)}",
+             "–" if r.get("settled_share") is None else f"{r['settled_share']:.3f}"]
         )  # fmt: skip
     return markdown_table(headers, body) if body else ""
 

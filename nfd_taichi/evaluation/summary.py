@@ -9,7 +9,7 @@ import numpy as np
 
 from .. import metrics
 from ..grid import Grid
-from .optimism import gain_stats, lost_after_full, padded_success, repeats_null_push
+from .optimism import gain_stats, lost_after_full, padded_success, repeats_null_push, settled_share
 
 # the paper's Tables 1-2 (w/o obstacle) and 4 (w/ obstacle): (cost, success) by (setting,
 # planner, model family); the family of a row's model label: ``model_family``
@@ -170,6 +170,7 @@ def summarize(records: list[dict]) -> list[dict]:
                 "gain": gain_stats(rs),
                 "lost_after_full": sum(lost_after_full(r) for r in rs),
                 "repeated_null_push": sum(repeats_null_push(r) for r in rs),
+                "settled_share": settled_share(rs),
                 "stopped": {
                     why: sum(r.get("stopped", {}).get("why") == why for r in rs)
                     for why in ("success", "stay")
