@@ -72,6 +72,17 @@ def test_scene_options_reach_the_env_and_the_model_render():
         env.close()
     assert scene_label(scene) == "num_objects=7,objects=octahedra,pusher_length=0.075"
     assert scene_label({"num_objects": 50}) == ""  # the training scene has no label
+    assert scene_label({"objects": "beans", "size_range": [0.006, 0.01]}) == (
+        "objects=beans,size_range=0.006-0.01"
+    )
+    from nfd_taichi.evaluation.rollout_config import PRESETS
+
+    labels = set()
+    for scenes in PRESETS.values():  # every preset scene is a valid config of its own label
+        for sc in scenes.values():
+            RolloutConfig(scene=sc)
+            labels.add(scene_label(sc))
+    assert len(labels) == sum(len(v) for v in PRESETS.values()) - 1  # "" twice: training
     with pytest.raises(ValueError, match="unknown scene options"):
         RolloutConfig(scene={"gravity": 1.0})
     with pytest.raises(ValueError, match="objects"):

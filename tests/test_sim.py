@@ -291,3 +291,56 @@ def test_far_scenes_put_the_pile_at_least_the_far_distance_from_the_goal():
     assert RolloutConfig(settings=("far",)).planners_for("far") == RolloutConfig().planners
     with pytest.raises(ValueError, match="min_goal_distance"):
         sample_scene("gather", np.random.default_rng(0), grid, min_goal_distance=0.5)
+
+
+def test_drawn_sizes_are_binned_in_range_with_mass_by_volume_and_survive_a_restore():
+    from nfd_taichi.sim.bodies import SIZE_BINS
+
+    e = PileEnv(EnvConfig(num_objects=20, size_range=(0.006, 0.015)))
+    try:
+        _, info = e.reset(seed=4)
+        sizes = info["object_sizes"]
+        assert sizes.shape == (20,) and sizes.min() >= 0.006 and sizes.max() <= 0.015
+        assert 2 <= len(np.unique(sizes)) <= SIZE_BINS
+        masses = np.array([e.client.getDynamicsInfo(b, -1)[0] for b in e.bodies.objects])
+        np.testing.assert_allclose(masses, 0.01 * (sizes / CUBE) ** 3, rtol=1e-6)
+        # a restored scene keeps its drawn sizes: the same field again
+        _, again = e.reset(options={"object_states": info["object_states"]})
+        np.testing.assert_array_equal(again["object_sizes"], sizes)
+        np.testing.assert_array_equal(again["true_field"], e.true_field())
+        with pytest.raises(ValueError, match="object_sizes"):
+            e.reset(options={"object_states": info["object_states"][:5]})
+        # the same seed draws the same sizes and pile
+        _, twice = e.reset(seed=4)
+        np.testing.assert_array_equal(twice["object_sizes"], sizes)
+        np.testing.assert_array_equal(twice["true_field"], info["true_field"])
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="size_range"):
+        EnvConfig(size_range=(0.02, 0.01))
+    one = PileEnv(EnvConfig(num_objects=4))
+    try:  # one size for all: nothing drawn, every object the kind's size
+        np.testing.assert_array_equal(one.reset(seed=1)[1]["object_sizes"], np.full(4, CUBE))
+    finally:
+        one.close()
+
+
+def test_beans_come_to_rest_as_a_pile_and_are_pushed():
+    from nfd_taichi.sim.bodies import BEAN_WIDTH
+
+    e = PileEnv(EnvConfig(objects="beans", num_objects=60, size_range=(0.006, 0.01)))
+    try:
+        obs, info = e.reset(seed=0)
+        xy, z = info["object_poses"][:, :2], info["object_states"][:, 2]
+        # at rest on the table, lying on their sides, in a pile round the drop point
+        assert e._max_speed() < 2 * e.config.settle_speed
+        assert np.all(z > 0) and np.all(z < 3 * BEAN_WIDTH * 0.01)
+        assert np.percentile(np.hypot(*(xy - xy.mean(0)).T), 95) < 0.08
+        assert obs.sum() > 0 and obs.max() <= 1
+        push = straight(0.40, 0.56)
+        obs2, *_, after = e.step(push)
+        moved = np.hypot(*(after["object_poses"][:, :2] - xy).T)
+        assert moved.max() > 0.05  # the blade carried beans along
+        assert after["object_poses"][:, 0].max() > xy[:, 0].max()
+    finally:
+        e.close()

@@ -94,7 +94,7 @@ def scene_observations(model, count: int) -> list:
     from ..sim.bodies import footprint_radius
 
     env = env_for_model(model)
-    radius = footprint_radius(env.config.objects, env.config.object_size)
+    radius = footprint_radius(env.config.objects, env.config.largest_size)
     out = []
     try:
         for k in range(count):

@@ -89,6 +89,20 @@ def workspace_sides(text: str) -> tuple[float, float]:
     return sides
 
 
+def size_range(text: str) -> list[float]:
+    """``--size-range LO-HI`` (metres, e.g. 0.006-0.015) as ``[lo, hi]`` with 0 < lo <= hi."""
+    parts = text.split("-")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected LO-HI in metres, like 0.006-0.015, got {text!r}"
+        ) from None
+    if not (math.isfinite(hi) and 0 < lo <= hi):
+        raise argparse.ArgumentTypeError(f"expected 0 < LO <= HI, got {text!r}")
+    return [lo, hi]
+
+
 def add_workspace_argument(parser) -> None:
     parser.add_argument("--workspace", metavar="SIDE|XxY", help=WORKSPACE_HELP)
 

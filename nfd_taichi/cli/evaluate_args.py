@@ -20,6 +20,7 @@ from .common import (
     add_workspace_argument,
     comma_list,
     positive_int,
+    size_range,
 )
 
 
@@ -83,6 +84,9 @@ def add_rollout_parser(sub: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--num-objects", type=positive_int, default=e.num_objects, help="objects")
     g.add_argument("--object-size", type=float, help="object size, m (None: the kind's default)")
+    g.add_argument("--size-range", type=size_range, metavar="LO-HI",
+                   help="draw each object's size in LO-HI m (its mass scaling with the volume "
+                   "from --mass at --object-size), e.g. 0.006-0.015")  # fmt: skip
     g.add_argument("--pusher-length", type=float, default=e.pusher_length,
                    help="blade length, m (the model renders the same blade)")  # fmt: skip
     g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")

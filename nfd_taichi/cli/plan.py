@@ -32,6 +32,7 @@ from ..perception import MIN_HEIGHT, OBJECT_HSV
 from ..planning import PLANNERS, PlannerConfig
 from ..planning.config import LEARNED_POLICIES
 from ..scene import GOAL_HALF_SIZE, TASKS
+from ..sim.env import DEFAULT_SIZES
 from .common import (
     ALL_PLANNERS,
     add_device_argument,
@@ -48,6 +49,7 @@ from .common import (
     planning_model,
     positive_int,
     set_threads,
+    size_range,
     workspace_sides,
 )
 
@@ -81,10 +83,13 @@ def build_parser():
         help="episode k is trial seed+k of this seed split (an evaluation's scene and planner seeds)",
     )
     p.add_argument(
-        "--objects", choices=("cubes", "octahedra", "disk"), default="cubes", help="object kind"
+        "--objects", choices=sorted(DEFAULT_SIZES), default="cubes", help="object kind"
     )
+    p.add_argument("--size-range", type=size_range, metavar="LO-HI",
+                   help="draw each object's size in LO-HI m, e.g. 0.006-0.015 (None: the kind's)")  # fmt: skip
     p.add_argument(
-        "--num-objects", type=positive_int, default=None, help="objects (None: 50, 1 for disk)"
+        "--num-objects", type=positive_int, default=None,
+        help="objects (None: 50; 1 disk; 300 beans)"
     )
     p.add_argument(
         "--pusher-length", type=float, default=None, help="blade length, m (None: the model's)"
@@ -193,7 +198,7 @@ def _main(args, command: str) -> int:
         scene_seed(args.split, args.seed + args.episodes - 1)
     sides = None if args.workspace is None else workspace_sides(args.workspace)
     set_threads(args.threads)
-    num_objects = args.num_objects or (1 if args.objects == "disk" else 50)
+    num_objects = args.num_objects or {"disk": 1, "beans": 300}.get(args.objects, 50)
     model = planning_model(args.checkpoint, args.device)
     cfg = config_for_model(model, planner=args.planner, **planner_options(args), seed=args.seed)
     policy = _policy(cfg)
@@ -220,7 +225,8 @@ def _main(args, command: str) -> int:
     from ..evaluation.media import save_episode_figure, save_episode_gif
 
     env = env_for_model(
-        model, objects=args.objects, num_objects=num_objects, observation=args.observation
+        model, objects=args.objects, num_objects=num_objects, size_range=args.size_range,
+        observation=args.observation
     )
 
     # a given pile poses the whole scene (check_scene); else goals, if given, join a sampled one

@@ -117,7 +117,7 @@ def expert_episode(episode: int, env_cfg: EnvConfig, data_cfg: ExpertDataConfig)
     task = Task.from_info("gather", info, grid)
     expert = ExpertPlanner(float(env_cfg.pusher_length), float(env_cfg.pusher_thickness))
     cfg = data_cfg.plan_config()
-    radius = footprint_radius(env.config.objects, env.config.object_size)
+    radius = footprint_radius(env.config.objects, env.config.largest_size)
     goal = task.goal_mask.numpy().astype(np.uint8)
     obstacle = np.zeros(grid.shape, np.uint8)
     if task.obstacle_mask is not None:

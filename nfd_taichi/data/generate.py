@@ -99,7 +99,7 @@ def blade_clear(pose: np.ndarray, object_xy: np.ndarray, env_cfg: EnvConfig) -> 
     d = np.array([math.cos(pose[2]), math.sin(pose[2])])
     rel = object_xy - pose[:2]
     u, v = rel @ np.array([-d[1], d[0]]), rel @ d
-    clear = env_cfg.object_size
+    clear = env_cfg.largest_size
     hit = (np.abs(u) <= env_cfg.pusher_length / 2 + clear) & (
         np.abs(v) <= env_cfg.pusher_thickness / 2 + clear
     )
@@ -194,8 +194,8 @@ def scatter_stragglers(
     states = env.object_states()
     lo, hi = push_cfg.stragglers
     k = min(int(rng.integers(lo, hi + 1)), len(states) - 1)
-    margin = cfg.pusher_length / 2 + cfg.object_size
-    z = object_half_height(cfg.objects, cfg.object_size) + 0.001
+    margin = cfg.pusher_length / 2 + cfg.largest_size
+    sizes = env.object_sizes
     for i in rng.choice(len(states), size=k, replace=False):
         for _ in range(50):
             r, phi = rng.uniform(*push_cfg.straggler_distance), rng.uniform(-np.pi, np.pi)
@@ -203,6 +203,7 @@ def scatter_stragglers(
             if env.grid.contains(xy[None], margin=margin)[0]:
                 break
         yaw = rng.uniform(-np.pi, np.pi)
+        z = object_half_height(cfg.objects, float(sizes[i])) + 0.001
         states[i] = [xy[0], xy[1], z, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
     _, info = env.reset(options={"object_states": states})
     return info
@@ -303,6 +304,7 @@ def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
             "kind": env_cfg.objects,
             "num_objects": env_cfg.num_objects,
             "size": env_cfg.object_size,
+            **({"size_range": list(env_cfg.size_range)} if env_cfg.size_range else {}),
             "mass": env_cfg.mass,
             "friction": env_cfg.friction,
         },

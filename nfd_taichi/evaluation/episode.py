@@ -151,7 +151,7 @@ def run_episode(
                 "or min_goal_distance with it"
             )
         scene = check_scene(scene, kind, env.grid)
-    radius = footprint_radius(env.config.objects, env.config.object_size)
+    radius = footprint_radius(env.config.objects, env.config.largest_size)
     obs, info = env.reset(seed=seed, options=scene)
     task = Task.from_info(kind, info, env.grid, weights)
     # costs and frames from the true field: the observation may be a perceived one

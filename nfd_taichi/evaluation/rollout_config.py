@@ -15,7 +15,8 @@ from . import seeds
 
 # the EnvConfig fields a rollout may change: objects, pusher, physics and what is observed
 SCENE_OPTIONS = (
-    "objects", "num_objects", "object_size", "pusher_length", "mass", "friction", "observation"
+    "objects", "num_objects", "object_size", "size_range", "pusher_length", "mass", "friction",
+    "observation",
 )  # fmt: skip
 # and the workspace: [size_x, size_y] metres at the model's resolution and centre (absent:
 # the model's own grid), a scene option that is not an EnvConfig field
@@ -36,6 +37,11 @@ PRESETS = {
         "mass x10": {"mass": 0.1},
         "25 cubes": {"num_objects": 25},
         "100 cubes": {"num_objects": 100},
+        "friction 0.1": {"friction": 0.1},
+        "mass x0.1, friction 0.2": {"mass": 0.001, "friction": 0.2},
+        "150 cubes": {"num_objects": 150},
+        "mixed sizes 0.6-1.5 cm": {"size_range": [0.006, 0.015]},
+        "300 beans 6-10 mm": {"objects": "beans", "num_objects": 300, "size_range": [0.006, 0.01]},
     },
     # the fully convolutional model zero-shot on other tables at its resolution
     "workspaces": {
@@ -168,6 +174,8 @@ def scene_label(scene: dict) -> str:
     def text(k: str, v) -> str:
         if k == WORKSPACE:
             return f"{k}={'x'.join(f'{float(s):g}' for s in v)}"
+        if k == "size_range":
+            return f"{k}={'-'.join(f'{float(s):g}' for s in v)}"
         return f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
 
     return ",".join(text(k, v) for k, v in changed.items())

@@ -21,6 +21,12 @@ PUSHER_CLEARANCE = 0.001  # blade bottom above the table
 PUSHER_MASS = 1.0
 PUSHER_MAX_FORCE = 50.0
 DISK_HEIGHT = 0.01
+# beans: capsules lying flat, width over length as a kidney bean's; rolling and spinning
+# friction (m: the lever of the resisting torque) let a bean roll a little and come to rest
+BEAN_WIDTH = 0.6
+BEAN_ROLLING_FRICTION = 1e-3
+# objects of drawn sizes share this many shapes (sizes rounded to the nearest bin)
+SIZE_BINS = 5
 # colours for the RGB-D camera (sim/rgbd_camera.py); the segmentation camera sees body ids only
 OBJECT_RGBA = (0.9, 0.35, 0.05, 1.0)  # orange: nfd_taichi.perception.OBJECT_HSV
 TABLE_RGBA = (0.6, 0.6, 0.6, 1.0)  # grey: no hue to mistake for the objects'
@@ -108,42 +114,84 @@ def object_shapes(client: BulletClient, kind: str, size: float) -> tuple[int, in
                 pb.GEOM_CYLINDER, radius=size / 2, length=DISK_HEIGHT, rgbaColor=OBJECT_RGBA
             ),
         )
-    raise ValueError(f"unknown object kind {kind!r}; expected 'cubes', 'octahedra' or 'disk'")
+    if kind == "beans":
+        r = BEAN_WIDTH * size / 2
+        flat = client.getQuaternionFromEuler([0, np.pi / 2, 0])  # the capsule's axis along x
+        return (
+            client.createCollisionShape(
+                pb.GEOM_CAPSULE, radius=r, height=size - 2 * r, collisionFrameOrientation=flat
+            ),
+            client.createVisualShape(
+                pb.GEOM_CAPSULE, radius=r, length=size - 2 * r, visualFrameOrientation=flat,
+                rgbaColor=OBJECT_RGBA,
+            ),
+        )  # fmt: skip
+    raise ValueError(f"unknown object kind {kind!r}; expected one of {OBJECT_KINDS}")
+
+
+OBJECT_KINDS = ("beans", "cubes", "disk", "octahedra")
 
 
 def object_half_height(kind: str, size: float) -> float:
+    if kind == "beans":
+        return BEAN_WIDTH * size / 2
     return DISK_HEIGHT / 2 if kind == "disk" else size / 2
 
 
 def footprint_radius(kind: str, size: float) -> float:
     """Radius (m) of the disc an object covers on the table seen from above, whatever its
-    yaw: half a cube's face diagonal, half an octahedron's tip-to-tip extent, the disk's."""
+    yaw: half a cube's face diagonal, half an octahedron's tip-to-tip extent or a bean's
+    length, the disk's."""
     return size / np.sqrt(2.0) if kind == "cubes" else size / 2
 
 
 def object_top_height(kind: str, size: float) -> float:
     """Height of an object's top above the table when it rests flat: a cube's edge, the
-    disk's thickness, an octahedron's face-to-face distance (size / √3)."""
+    disk's thickness, an octahedron's face-to-face distance (size / √3), a bean's width."""
     if kind == "octahedra":
         return size / np.sqrt(3.0)
+    if kind == "beans":
+        return BEAN_WIDTH * size
     return DISK_HEIGHT if kind == "disk" else size
+
+
+def size_bins(sizes: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``sizes`` rounded to the nearest of ``SIZE_BINS`` sizes spanning [lo, hi] (one shape
+    each keeps the batched body call)."""
+    if hi <= lo:
+        return np.full(len(sizes), float(hi))
+    bins = np.linspace(lo, hi, SIZE_BINS)
+    return bins[np.abs(np.asarray(sizes)[:, None] - bins[None]).argmin(1)]
 
 
 def add_objects(
     client: BulletClient,
     kind: str,
-    size: float,
-    mass: float,
+    size: float | np.ndarray,
+    mass: float | np.ndarray,
     friction: float,
     positions: np.ndarray,
     orientations: np.ndarray,
 ) -> list[int]:
-    """All objects in one batched body call (fast), then each body's dynamics set."""
-    col, vis = object_shapes(client, kind, size)
+    """All objects of one size in one batched body call (fast), then each body's dynamics
+    set; ``size`` and ``mass`` one for all or one per object (sizes of a few distinct values:
+    ``size_bins``). Bodies come in ``positions``' order."""
+    k = len(positions)
+    sizes = np.broadcast_to(np.asarray(size, dtype=np.float64), (k,))
+    masses = np.broadcast_to(np.asarray(mass, dtype=np.float64), (k,))
+    distinct = np.unique(sizes)
+    if len(distinct) > 1:
+        ids = np.empty(k, dtype=np.int64)
+        for s in distinct:
+            i = np.flatnonzero(sizes == s)
+            ids[i] = add_objects(client, kind, float(s), masses[i], friction, positions[i],
+                                 orientations[i])  # fmt: skip
+        return ids.tolist()
+    col, vis = object_shapes(client, kind, float(distinct[0]))
     if len(positions) == 1:
         ids = [
             client.createMultiBody(
-                mass,
+                float(masses[0]),
                 col,
                 vis,
                 basePosition=positions[0].tolist(),
@@ -154,7 +202,7 @@ def add_objects(
     else:
         ids = list(
             client.createMultiBody(
-                mass,
+                float(masses[0]),
                 col,
                 vis,
                 batchPositions=positions.tolist(),
@@ -165,11 +213,14 @@ def add_objects(
             client.resetBasePositionAndOrientation(
                 body, client.getBasePositionAndOrientation(body)[0], orn.tolist()
             )
-    for body in ids:
+    for body, m in zip(ids, masses, strict=True):
         # with maximal coordinates the mass must be passed again (design.md)
-        client.changeDynamics(body, -1, mass=mass, lateralFriction=friction)
+        client.changeDynamics(body, -1, mass=float(m), lateralFriction=friction)
         if kind == "octahedra":
             client.changeDynamics(body, -1, collisionMargin=0.0005)
+        if kind == "beans":
+            client.changeDynamics(body, -1, rollingFriction=BEAN_ROLLING_FRICTION,
+                                  spinningFriction=BEAN_ROLLING_FRICTION)  # fmt: skip
     return ids
 
 

@@ -22,19 +22,23 @@ from .camera import TopDownCamera
 from .rgbd_camera import RGBDCamera, object_perception
 
 CONSTRAINT_ERP = 0.25  # pybullet's fraction of a constraint's error corrected per step
-DEFAULT_SIZES = {"cubes": 0.01, "octahedra": 0.006, "disk": 0.08}
+DEFAULT_SIZES = {"cubes": 0.01, "octahedra": 0.006, "disk": 0.08, "beans": 0.008}
 OBSERVATIONS = ("segmentation", "camera")
 
 
 @dataclass
 class EnvConfig:
     """Scene, pusher and physics parameters. ``object_size`` None = the kind's default
-    (cube edge 1 cm, octahedron tip-to-tip 6 mm, disk diameter 8 cm)."""
+    (cube edge 1 cm, octahedron tip-to-tip 6 mm, disk diameter 8 cm, bean length 8 mm);
+    ``mass`` is an object's of that size. ``size_range`` (lo, hi) m draws each object's size
+    uniformly at every drop (``bodies.SIZE_BINS`` distinct sizes), its mass scaling with
+    the volume."""
 
     grid: Grid = field(default_factory=Grid)
     objects: str = "cubes"
     num_objects: int = 50
     object_size: float | None = None
+    size_range: tuple[float, float] | None = None
     mass: float = 0.01
     friction: float = 0.5
     pile_center: tuple[float, float] = (0.5, 0.0)
@@ -70,6 +74,14 @@ class EnvConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EnvConfig.{name} must be a positive finite number, got {v}")
+        if self.size_range is not None:
+            try:
+                lo, hi = (float(v) for v in self.size_range)
+            except (TypeError, ValueError):
+                raise ValueError(f"size_range must be (lo, hi) m, got {self.size_range!r}") from None
+            if not (math.isfinite(hi) and 0 < lo <= hi):
+                raise ValueError(f"size_range must hold 0 < lo <= hi, finite, got {self.size_range!r}")
+            self.size_range = (lo, hi)
         if int(self.num_objects) != self.num_objects or self.num_objects < 1:
             raise ValueError(f"num_objects must be a positive integer, got {self.num_objects}")
         if not (self.friction >= 0 and self.pile_spread >= 0):
@@ -80,6 +92,11 @@ class EnvConfig:
         d = asdict(self)
         d["grid"] = self.grid.to_dict()
         return d
+
+    @property
+    def largest_size(self) -> float:
+        """The largest object's size (m): what clearances and reaches must allow for."""
+        return max(self.object_size, self.size_range[1] if self.size_range else 0.0)
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
@@ -111,6 +128,7 @@ class PileEnv:
         self.client = bodies.connect()
         self.bodies: bodies.SceneBodies | None = None
         self.rng = np.random.default_rng()
+        self.object_sizes = np.zeros(0)
         self.goals: list[dict] = []
         self.obstacles: list[dict] = []
         self.num_pushes = 0
@@ -150,12 +168,22 @@ class PileEnv:
                     f"object_states must be finite [K, 7] (xyz + quaternion), got {states.shape}"
                 )
             pos, orn = states[:, :3], states[:, 3:]
+            sizes = options.get("object_sizes")
+            if sizes is None:  # one size for all, or the sizes of the last drop
+                sizes = self.object_sizes if cfg.size_range else [cfg.object_size] * len(states)
+            sizes = np.asarray(sizes, dtype=np.float64)
+            if sizes.shape != (len(states),):
+                raise ValueError(
+                    f"object_sizes must give one size per object ({len(states)}), got "
+                    f"{sizes.shape}; a restored scene of drawn sizes needs them"
+                )
         else:
             center = options.get("pile_center", cfg.pile_center)
-            pos, orn = self._drop_positions(np.asarray(center, dtype=np.float64))
-        objects = bodies.add_objects(
-            c, cfg.objects, cfg.object_size, cfg.mass, cfg.friction, pos, orn
-        )
+            sizes = self._draw_sizes()
+            pos, orn = self._drop_positions(np.asarray(center, dtype=np.float64), sizes)
+        self.object_sizes = sizes
+        masses = cfg.mass * (sizes / cfg.object_size) ** 3
+        objects = bodies.add_objects(c, cfg.objects, sizes, masses, cfg.friction, pos, orn)
         obstacles = [bodies.add_obstacle(c, o) for o in self.obstacles]
         for g in self.goals:
             bodies.add_goal_marker(c, g)
@@ -181,19 +209,32 @@ class PileEnv:
         info = self._info(truth)
         return obs, info
 
-    def _drop_positions(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _draw_sizes(self) -> np.ndarray:
+        """Each object's size: ``object_size``, or drawn in ``size_range`` and binned."""
+        cfg = self.config
+        if cfg.size_range is None:
+            return np.full(cfg.num_objects, float(cfg.object_size))
+        lo, hi = cfg.size_range
+        return bodies.size_bins(self.rng.uniform(lo, hi, size=cfg.num_objects), lo, hi)
+
+    def _drop_positions(
+        self, center: np.ndarray, sizes: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Random clump: xy uniform in a disc, objects stacked in layers where they overlap."""
         cfg = self.config
-        k, size = cfg.num_objects, cfg.object_size
+        k = cfg.num_objects
         r = cfg.pile_spread * np.sqrt(self.rng.uniform(size=k))
         phi = self.rng.uniform(0, 2 * np.pi, size=k)
         xy = center + np.stack([r * np.cos(phi), r * np.sin(phi)], axis=1)
-        h = bodies.object_half_height(cfg.objects, size)
+        h = np.array([bodies.object_half_height(cfg.objects, s) for s in sizes])
         z = np.empty(k)
-        clear = size * math.sqrt(2) * 1.05
+        clear = sizes.max() * math.sqrt(2) * 1.05
         for i in range(k):
             below = np.hypot(*(xy[:i] - xy[i]).T) < clear if i else np.zeros(0, bool)
-            z[i] = h + 0.001 if not below.any() else z[:i][below].max() + 2 * h + 0.002
+            if not below.any():
+                z[i] = h[i] + 0.001
+            else:  # on the highest one below, clear of it
+                z[i] = (z[:i][below] + (h[:i][below] + h[i])).max() + 0.002
         yaw = self.rng.uniform(-np.pi, np.pi, size=k)
         orn = np.stack([np.zeros(k), np.zeros(k), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
         return np.concatenate([xy, z[:, None]], axis=1), orn
@@ -232,7 +273,7 @@ class PileEnv:
         c = self.client
         xy = [c.getBasePositionAndOrientation(b)[0][:2] for b in self.bodies.objects]
         # half the space diagonal bounds every supported shape's reach from its centre
-        reach = 0.87 * self.config.object_size
+        reach = 0.87 * self.config.largest_size
         return self.camera.density(c, self.bodies.objects, np.asarray(xy), reach)
 
     def object_states(self) -> np.ndarray:
@@ -277,6 +318,7 @@ class PileEnv:
             "true_field": truth,
             "object_poses": poses,
             "object_states": self.object_states(),
+            "object_sizes": self.object_sizes.copy(),
             "goal_mask": self.goal_mask,
             "goal_masks": self.goal_masks,
             "goals": [dict(g) for g in self.goals],
