@@ -459,3 +459,43 @@ def test_endgame_scenes_hold_stragglers_pushed_to_the_pile(tmp_path):
         centre = np.median(xy, axis=0)
         apart = np.hypot(*(xy - centre).T) > pcfg.straggler_distance[0] - 0.02
         assert 1 <= apart.sum() <= 3 + 1  # a few objects lie apart from the pile
+
+
+def test_drawn_physics_vary_by_episode_and_ride_on_every_row(tmp_path):
+    from nfd_taichi.data.generate import episode_rng
+    from nfd_taichi.data.physics import PHYSICS_COLUMNS, KindRange, PhysicsRanges
+    from nfd_taichi.training.data import load_transitions
+
+    ranges = PhysicsRanges(
+        kinds={"cubes": KindRange(1.0, (4, 8), (0.006, 0.015)),
+               "beans": KindRange(1.0, (10, 16), (0.006, 0.01))},
+    )  # fmt: skip
+    base = EnvConfig(pile_spread=0.025)
+    draws = [ranges.draw(episode_rng(5, e), base) for e in range(12)]
+    assert draws == [ranges.draw(episode_rng(5, e), base) for e in range(12)]  # seeded alone
+    assert {d.objects for d in draws} == {"cubes", "beans"}
+    assert any(d.size_range for d in draws) and not all(d.size_range for d in draws)
+    for d in draws:
+        assert 0.1 <= d.friction <= 1.0 and d.pusher_length == base.pusher_length
+        assert ranges.kinds[d.objects].count[0] <= d.num_objects <= ranges.kinds[d.objects].count[1]
+    out = str(tmp_path / "drawn.h5")
+    generate_dataset(out, 25, seed=5, env_cfg=base, push_cfg=PushConfig(pushes_per_episode=1),
+                     progress=False, ranges=ranges)  # fmt: skip
+    generate_dataset(out, 40, seed=5, env_cfg=base, push_cfg=PushConfig(pushes_per_episode=1),
+                     progress=False, ranges=ranges, resume=True)  # its meta survives the file
+    ds = TransitionDataset(out)
+    assert ds.meta["physics"]["columns"] == list(PHYSICS_COLUMNS)
+    assert ds.objects_t.shape[1] == 0 and not ds.records_objects
+    phys = ds.physics
+    assert phys.shape == (len(ds), len(PHYSICS_COLUMNS))
+    for e in np.unique(ds.episode):  # one scene an episode: the draw of its own seed
+        rows = phys[ds.episode == e]
+        assert (rows == rows[0]).all()
+        d = draws[e]
+        np.testing.assert_allclose(rows[0, :3], [d.friction, math.log10(d.mass / 0.01 * (
+            {"cubes": 0.01, "beans": 0.008}[d.objects] / d.object_size) ** 3), d.num_objects],
+            rtol=1e-5, atol=1e-6)  # fmt: skip
+    assert len(np.unique(phys[:, 0])) > 1
+    with pytest.raises(ValueError, match="records no object poses"):
+        load_transitions(ds, np.arange(4), objects=True)
+    assert load_transitions(ds, np.arange(4)).s_t.shape[0] == 4  # a field model trains on it

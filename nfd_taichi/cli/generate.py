@@ -49,6 +49,10 @@ def build_parser():
                    help="waypoint spacing along a push, m")  # fmt: skip
     p.add_argument("--endgame", action="store_true",
                    help="endgame scenes: the pile with a few objects apart, pushed at it")  # fmt: skip
+    p.add_argument("--draw-physics", action="store_true",
+                   help="draw each episode's friction (0.1-1), mass (x0.1-x10), object kind, "
+                   "count and sizes (data.physics.PhysicsRanges); rows carry it as `physics`; "
+                   "--objects and --num-objects are then drawn")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(p, "episodes")
     return p
@@ -117,6 +121,7 @@ def _expert(args, command: str) -> int:
 
 def _main(args, command: str) -> int:
     from ..data.generate import generate_dataset
+    from ..data.physics import PhysicsRanges
 
     env_cfg = EnvConfig(
         objects=args.objects,
@@ -137,6 +142,7 @@ def _main(args, command: str) -> int:
             push_cfg=push_cfg,
             progress=not args.no_progress,
             backend=backend,
+            ranges=PhysicsRanges() if args.draw_physics else None,
         )
     finally:
         backend.shutdown()

@@ -29,6 +29,9 @@ ARRAY_NAMES = (
     "s_t", "s_t1", "x_t", "x_t1", "episode", "push", "step", "objects_t", "objects_t1"
 )  # fmt: skip
 DONE_COLUMNS = ("episode", "end_row", "pushes_kept", "pushes_dropped")
+# arrays only some files hold: ``physics [N, P]`` float32, each row's drawn scene physics
+# (``data.physics.PHYSICS_COLUMNS``, named in ``meta["physics"]["columns"]``)
+OPTIONAL_ARRAYS = ("physics",)
 
 
 @contextlib.contextmanager
@@ -77,12 +80,12 @@ class EpisodeWriter:
             f.attrs["meta"] = json.dumps(meta, sort_keys=True)
             for name, (shape, dtype, chunk) in self.specs.items():
                 big = len(shape) >= 2
-                f.create_dataset(
+                f.create_dataset(  # an empty axis (no objects recorded) chunks as one
                     name,
                     shape=(0, *shape),
-                    maxshape=(None, *shape),
+                    maxshape=(None, *(d or None for d in shape)),
                     dtype=dtype,
-                    chunks=(chunk, *shape),
+                    chunks=(chunk, *(d or 1 for d in shape)),
                     compression="gzip" if big else None,
                     compression_opts=4 if big else None,
                     shuffle=big,
@@ -179,7 +182,10 @@ class TransitionWriter(EpisodeWriter):
     def __init__(self, path: str, meta: dict, resume: bool = False) -> None:
         grid = Grid.from_dict(meta["grid"])
         k = int(meta["objects"]["num_objects"])
-        super().__init__(path, meta, _specs(grid.shape, k), resume)
+        specs = _specs(grid.shape, k)
+        if "physics" in meta:
+            specs["physics"] = ((len(meta["physics"]["columns"]),), np.float32, ROW_CHUNK)
+        super().__init__(path, meta, specs, resume)
 
 
 def check_episode_file(path: str, names, kind: str) -> tuple[dict, dict | None, int]:
@@ -245,6 +251,9 @@ class TransitionDataset:
     def __init__(self, path: str) -> None:
         self.path = path
         self.meta, self.stats, self.n = check_episode_file(path, ARRAY_NAMES, "transition")
+        self.names = ARRAY_NAMES + (("physics",) if "physics" in self.meta else ())
+        if "physics" in self.meta:
+            check_episode_file(path, self.names, "transition")  # every array whole
         self.grid = Grid.from_dict(self.meta["grid"])
         self._cache: dict[str, np.ndarray] = {}
         try:
@@ -267,8 +276,8 @@ class TransitionDataset:
         }
 
     def __getitem__(self, name: str) -> np.ndarray:
-        if name not in ARRAY_NAMES:
-            raise KeyError(f"no array {name!r}; arrays are {ARRAY_NAMES}")
+        if name not in self.names:
+            raise KeyError(f"no array {name!r} in {self.path}; arrays are {self.names}")
         if name not in self._cache:
             try:
                 with h5py.File(self.path, "r") as f:
@@ -286,9 +295,14 @@ class TransitionDataset:
         return self._cache[name]
 
     def __getattr__(self, name: str) -> np.ndarray:
-        if name in ARRAY_NAMES:
+        if name in ARRAY_NAMES + OPTIONAL_ARRAYS:
             return self[name]
         raise AttributeError(name)
+
+    @property
+    def records_objects(self) -> bool:
+        """Whether rows hold the object poses (not where each episode draws its scene)."""
+        return int(self.meta["objects"]["num_objects"]) > 0
 
     def split_by_episode(
         self, val_fraction: float, seed: int = 0, rows: int | None = None

@@ -21,6 +21,7 @@ import numpy as np
 from ..distributed import Backend, LocalBackend
 from ..locking import hold_lock
 from ..sim.env import EnvConfig, PileEnv
+from .physics import PHYSICS_COLUMNS, PhysicsRanges, physics_vector
 
 
 @dataclass
@@ -232,10 +233,15 @@ def _env_for(env_cfg: EnvConfig) -> PileEnv:
 
 
 def generate_episode(
-    episode: int, seed: int, env_cfg: EnvConfig, push_cfg: PushConfig
-) -> EpisodeResult:
-    """Reset a scene for ``episode`` and record its random pushes as transitions."""
+    episode: int, seed: int, env_cfg: EnvConfig, push_cfg: PushConfig,
+    ranges: PhysicsRanges | None = None,
+) -> EpisodeResult:  # fmt: skip
+    """Reset a scene for ``episode`` and record its random pushes as transitions; with
+    ``ranges`` the episode's physics is drawn first (rows carry it as ``physics``; object
+    poses are not recorded, their count varying)."""
     rng = episode_rng(seed, episode)
+    if ranges is not None:
+        env_cfg = ranges.draw(rng, env_cfg)
     env = _env_for(env_cfg)
     grid = env_cfg.grid
     m = push_cfg.pile_center_margin
@@ -268,28 +274,43 @@ def generate_episode(
             break  # the scene is suspect from here on: end the episode
         f, x, obj = info["fields"], info["reached"], info["waypoint_object_poses"]
         t = len(w) - 1
-        chunks.append(
-            {
-                "s_t": f[:-1],
-                "s_t1": f[1:],
-                "x_t": x[:-1],
-                "x_t1": x[1:],
-                "episode": np.full(t, episode),
-                "push": np.full(t, episode * push_cfg.pushes_per_episode + p),
-                "step": np.arange(t),
-                "objects_t": obj[:-1],
-                "objects_t1": obj[1:],
-            }
-        )
+        if ranges is not None:
+            obj = obj[:, :0]
+        chunk = {
+            "s_t": f[:-1],
+            "s_t1": f[1:],
+            "x_t": x[:-1],
+            "x_t1": x[1:],
+            "episode": np.full(t, episode),
+            "push": np.full(t, episode * push_cfg.pushes_per_episode + p),
+            "step": np.arange(t),
+            "objects_t": obj[:-1],
+            "objects_t1": obj[1:],
+        }
+        if ranges is not None:
+            chunk["physics"] = np.repeat(physics_vector(env_cfg, env.object_sizes)[None], t, 0)
+        chunks.append(chunk)
         result.pushes_kept += 1
     if chunks:
         result.arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
     return result
 
 
-def dataset_meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
+def dataset_meta(
+    env_cfg: EnvConfig, push_cfg: PushConfig, seed: int, ranges: PhysicsRanges | None = None
+) -> dict:
     """The file's ``meta``: the settings the data depend on, not how the run was spread
-    over processes (resume ignores a ``workers`` entry where a file has one)."""
+    over processes (resume ignores a ``workers`` entry where a file has one). With
+    ``ranges``: ``physics`` (the ranges and ``PHYSICS_COLUMNS``), and ``objects`` says the
+    scene is drawn (no object poses: ``num_objects`` 0)."""
+    meta = _meta(env_cfg, push_cfg, seed)
+    if ranges is not None:
+        meta["objects"] = {"kind": "drawn", "num_objects": 0}
+        meta["physics"] = {"ranges": ranges.to_dict(), "columns": list(PHYSICS_COLUMNS)}
+    return meta
+
+
+def _meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
     import pybullet
 
     return {
@@ -334,23 +355,25 @@ def generate_dataset(
     progress: bool = True,
     max_episodes: int | None = None,
     backend: Backend | None = None,
+    ranges: PhysicsRanges | None = None,
 ) -> dict:
     """Write at least ``transitions`` rows (whole episodes) to ``out``; returns run stats.
 
     Writes into ``out + ".partial"`` and renames it to ``out`` when done; ``resume`` continues
     a partial file (or extends a finished one), whichever backend wrote it. Episodes run on
-    ``backend`` (None: ``LocalBackend(workers)``)."""
+    ``backend`` (None: ``LocalBackend(workers)``); ``ranges`` draws each episode's physics
+    (``data.physics``)."""
     from .dataset import TransitionWriter
 
     if transitions < 1:
         raise ValueError(f"transitions must be positive, got {transitions}")
     env_cfg = env_cfg or EnvConfig()
     push_cfg = push_cfg or PushConfig()
-    meta = dataset_meta(env_cfg, push_cfg, seed)
+    meta = dataset_meta(env_cfg, push_cfg, seed, ranges)
     return write_episodes(
         out, transitions, lambda path, resume_: TransitionWriter(path, meta, resume=resume_),
-        lambda e: (e, seed, env_cfg, push_cfg), generate_episode, workers, resume, progress,
-        max_episodes, backend,
+        lambda e: (e, seed, env_cfg, push_cfg, ranges), generate_episode, workers, resume,
+        progress, max_episodes, backend,
     )  # fmt: skip
 
 

@@ -44,6 +44,11 @@ def load_transitions(dataset, indices: np.ndarray, objects: bool = False) -> Tra
     idx = np.sort(np.asarray(indices, dtype=np.int64))
     if idx.size == 0:
         raise ValueError("no transitions selected")
+    if objects and not getattr(dataset, "records_objects", True):
+        raise ValueError(
+            f"{dataset.path} records no object poses (its episodes draw their scene): a "
+            "particle model trains on a file of one scene"
+        )
 
     def take(name: str) -> np.ndarray:
         return np.asarray(getattr(dataset, name)[idx])
