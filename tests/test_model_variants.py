@@ -251,3 +251,64 @@ def test_forward_equals_the_textbook_pixel_shuffle_net(config):
         s, r0, r1 = (torch.rand(2, h, w, generator=g, dtype=torch.float64) for _ in range(3))
         with torch.no_grad():
             torch.testing.assert_close(model(s, r0, r1), _textbook_forward(model, s, r0, r1))
+
+
+@pytest.mark.parametrize("head", ["gated", "transport"])
+def test_a_model_that_sees_obstacles_takes_the_mask_whole_and_windowed(head, tmp_path):
+    grid = Grid(size=0.8, n=128, center=(0.5, 0.0))
+    config = ModelConfig((8, 16), head=head, obstacle_input=True)
+    model = _random_model(config, grid, seed=5)
+    assert model.sees_obstacles and model.inputs == 4 and model.label.endswith(" obstacles")
+    assert not NFDModel(grid, STEM).sees_obstacles
+    margin = model.receptive_radius()
+    crop = math.ceil((2 * margin + 16) / model.alignment) * model.alignment
+    obstacle = grid.disk_mask((0.5, 0.02), 0.03).double()
+    s0 = _pile(2, grid, seed=6) * (1 - obstacle)
+    poses = _pushes(grid, [(0.45, 0.0, 0.0), (0.55, 0.1, 1.0)], steps=2)
+    with torch.no_grad():
+        seen = model.rollout(s0, poses, blocked=obstacle)
+        unseen = model.rollout(s0, poses)
+        windowed = model.rollout(s0, poses, crop=crop, crop_margin=margin, blocked=obstacle)
+        # the mask as a fourth input: the same as a batch of masks, and it changes the step
+        batch = model.rollout(s0, poses, blocked=obstacle.expand(2, -1, -1))
+        step = model.step(s0, poses[:, 0], poses[:, 1], obstacle)
+    torch.testing.assert_close(batch, seen, atol=1e-12, rtol=0)
+    torch.testing.assert_close(step, seen[:, 0], atol=1e-12, rtol=0)
+    assert float((seen - unseen).abs().max()) > 1e-3
+    if head == "transport":  # walls: none of the mass enters the obstacle, windowed or not
+        inside = obstacle.bool()
+        for rolled in (seen, windowed):
+            assert rolled[:, :, inside].abs().max() == 0
+            torch.testing.assert_close(rolled.sum((2, 3)), s0.sum((1, 2))[:, None].expand(2, 2))
+        return
+    origin = model.crop_windows(poses, crop)
+    for b in range(2):  # where the first window writes, it equals the whole-field step
+        i0, j0 = origin[b, 0].tolist()
+        sl = (slice(i0 + margin, i0 + crop - margin), slice(j0 + margin, j0 + crop - margin))
+        torch.testing.assert_close(windowed[b, 0][sl], seen[b, 0][sl], atol=1e-10, rtol=0)
+    path = tmp_path / "seeing.pt"
+    model.save(path)
+    again = NFDModel.load(path, grid).double().eval()
+    assert again.config.obstacle_input and again.config == model.config
+    for (name, a), b in zip(again.state_dict().items(), model.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b.float().double(), atol=0, rtol=0, msg=name)
+    assert "obstacle_input" not in STEM.to_dict()  # older checkpoints read as before
+
+
+def test_the_planner_hands_the_obstacle_to_a_model_that_sees_it():
+    from nfd_taichi.planning import Task, config_for_model
+    from nfd_taichi.planning.scoring import _scene
+
+    grid = Grid()
+    obstacle = grid.disk_mask((0.5, 0.05), 0.03)
+    task = Task("gather", grid, [{"center": (0.58, 0.1), "half_size": (0.06, 0.06)}], obstacle)
+    field = grid.disk_mask((0.44, -0.05), 0.04).float() * 0.7
+    for config, walled in [(STEM, False), (ModelConfig(obstacle_input=True), True),
+                           (ModelConfig(head="transport"), True)]:  # fmt: skip
+        model = NFDModel(grid, config)
+        model.training_info = {"waypoint_spacing": 0.03}
+        cfg = config_for_model(model, planner="opt", samples=4, refine=2, iters=1, seed=0)
+        scene = _scene(model, field, task, cfg, 8)
+        assert ("blocked" in scene.walls) == walled
+        if walled:
+            assert torch.equal(scene.walls["blocked"], obstacle.float())

@@ -1,7 +1,7 @@
 """The NFD dynamics model: a shallow fully convolutional U-Net over density fields.
 
 Input channels ``[s_t, r(x_t), r(x_{t+1})]`` (field and the rendered pusher before and after
-the step), output ``s_{t+1}``. Two output heads are available (``head``):
+the step), and with ``obstacle_input`` the obstacle mask as a fourth; output ``s_{t+1}``. Two output heads are available (``head``):
 
 - ``"absolute"``: ``s_{t+1} = σ(z)``;
 - ``"gated"`` (a residual form): ``s_{t+1} = (1 - g)·s_t + g·c`` with ``g = σ(z_g)``,
@@ -95,7 +95,7 @@ class NFDModel(nn.Module):
         # named enc0.., mid, ..dec0 and created in this order (the weights' names and the
         # seeded initialisation do not depend on the depth's code path)
         for k in range(self.levels):
-            setattr(self, f"enc{k}", _double_conv(3 * k2 if k == 0 else c[k - 1], c[k]))
+            setattr(self, f"enc{k}", _double_conv(self.inputs * k2 if k == 0 else c[k - 1], c[k]))
         self.mid = _double_conv(c[-2], c[-1])
         for k in reversed(range(self.levels)):
             if self.config.skip == "concat":
@@ -115,27 +115,35 @@ class NFDModel(nn.Module):
         r_t: torch.Tensor,
         r_t1: torch.Tensor,
         blocked: torch.Tensor | None = None,
+        obstacle: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predicted ``s_{t+1}`` ``[B, H, W]`` from three ``[B, H, W]`` fields (in [0, 1] for
         the absolute and gated heads); ``blocked`` ``[H, W]`` / ``[B, H, W]``: pixels the
-        transport head moves no mass into or out of (the other heads ignore it)."""
+        transport head moves no mass into or out of (the other heads ignore it);
+        ``obstacle`` (same shapes; None: none): the mask a model with ``obstacle_input``
+        sees (the others ignore it)."""
         if s.dim() != 3 or r_t.shape != s.shape or r_t1.shape != s.shape:
             raise ValueError(
                 "forward expects s, r_t, r_t1 all [B, H, W] of one shape, got "
                 f"{tuple(s.shape)}, {tuple(r_t.shape)}, {tuple(r_t1.shape)}"
             )
         h, w = s.shape[-2:]
-        k = self.config.stem
+        k, n = self.config.stem, self.inputs
+        inputs = [s, r_t, r_t1]
+        if n == 4:
+            o = s.new_zeros(()) if obstacle is None else obstacle.to(s.dtype)
+            inputs.append(o.expand_as(s))
         ph, pw = (-h) % self.alignment, (-w) % self.alignment
         if ph or pw:
-            s, r_t, r_t1 = (F.pad(f, (0, pw, 0, ph)) for f in (s, r_t, r_t1))
+            inputs = [F.pad(f, (0, pw, 0, ph)) for f in inputs]
+            s = inputs[0]
         b, hp, wp = s.shape
 
-        # space-to-depth into channels-last memory: channel (i·k + j)·3 + c for sub-pixel
+        # space-to-depth into channels-last memory: channel (i·k + j)·n + c for sub-pixel
         # (i, j) of input c. The inputs are interleaved first, then each k × k block moved
         # (two contiguous copies: faster, forward and backward, than one strided stack)
-        x = torch.stack([s, r_t, r_t1], -1).view(b, hp // k, k, wp // k, k, 3)
-        x = x.transpose(2, 3).reshape(b, hp // k, wp // k, 3 * k * k).permute(0, 3, 1, 2)
+        x = torch.stack(inputs, -1).view(b, hp // k, k, wp // k, k, n)
+        x = x.transpose(2, 3).reshape(b, hp // k, wp // k, n * k * k).permute(0, 3, 1, 2)
         skips = []
         for level in range(self.levels):
             x = getattr(self, f"enc{level}")(x if level == 0 else F.max_pool2d(x, 2))
@@ -163,7 +171,18 @@ class NFDModel(nn.Module):
         text += "" if c.head == "gated" else f" {c.head}"
         text += f" spill{c.spill_steps}" if c.head == "transport" and c.spill_steps else ""
         text += " stay-gate" if c.head == "transport" and c.stay_gate else ""
+        text += " obstacles" if c.obstacle_input else ""
         return text + span_label(self)
+
+    @property
+    def inputs(self) -> int:
+        """Input channels: field, blade before, blade after (and the obstacle mask)."""
+        return 4 if self.config.obstacle_input else 3
+
+    @property
+    def sees_obstacles(self) -> bool:
+        """Whether the net takes the obstacle mask as an input."""
+        return self.config.obstacle_input
 
     @property
     def conserves_mass(self) -> bool:
@@ -227,8 +246,16 @@ class NFDModel(nn.Module):
             raise ValueError(f"{name} must be [B, H, W], got shape {tuple(s.shape)}")
         self.grid.check_field(s, name)
 
-    def step(self, s: torch.Tensor, poses_t: torch.Tensor, poses_t1: torch.Tensor) -> torch.Tensor:
-        """One prediction ``[B, H, W]``: render ``poses_t``, ``poses_t1`` ``[B, 3]`` and apply."""
+    def step(
+        self,
+        s: torch.Tensor,
+        poses_t: torch.Tensor,
+        poses_t1: torch.Tensor,
+        blocked: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """One prediction ``[B, H, W]``: render ``poses_t``, ``poses_t1`` ``[B, 3]`` and apply;
+        ``blocked`` (``[H, W]`` / ``[B, H, W]``): the obstacle mask, walls for the transport
+        head and the input of a model that sees obstacles."""
         self._check_state(s, "s")
         if poses_t.shape != (s.shape[0], 3) or poses_t1.shape != (s.shape[0], 3):
             raise ValueError(
@@ -236,7 +263,7 @@ class NFDModel(nn.Module):
                 f"{tuple(poses_t.shape)}, {tuple(poses_t1.shape)}"
             )
         r = self.render(torch.stack([poses_t, poses_t1], 1).to(s.dtype))
-        return self(s, r[:, 0], r[:, 1])
+        return self(s, r[:, 0], r[:, 1], blocked, blocked)
 
     def rollout(
         self,
@@ -252,7 +279,8 @@ class NFDModel(nn.Module):
         Predictions are fed back; the result is differentiable w.r.t. ``poses`` and ``s0``.
         ``pusher``: ``render(poses)`` if the caller has it already (planners score it too);
         cropped rollouts render the blade into each window themselves. ``blocked [H, W]``
-        (an obstacle mask): pixels the transport head moves no mass into or out of.
+        (an obstacle mask; or ``[B, H, W]``): pixels the transport head moves no mass into or
+        out of, and the mask a model that ``sees_obstacles`` takes as input.
 
         With ``crop``, each step runs the net on a ``crop × crop`` window around the pusher
         (centred between its two poses, snapped to ``alignment``, kept inside the field) and
@@ -279,7 +307,7 @@ class NFDModel(nn.Module):
         # zero tensor of all T+1 frames
         frames, s, out = r.unbind(1), s0, []
         for t in range(poses.shape[1] - 1):
-            s = self(s, frames[t], frames[t + 1], blocked)
+            s = self(s, frames[t], frames[t + 1], blocked, blocked)
             out.append(s)
         return torch.stack(out, 1)
 
@@ -302,7 +330,9 @@ class NFDModel(nn.Module):
         self._check_state(s0, "s0")
         return rollout_windows(self, s0, poses, crop, crop_margin, blocked)
 
-    def drift(self, s0: torch.Tensor, steps: int) -> torch.Tensor:
+    def drift(
+        self, s0: torch.Tensor, steps: int, blocked: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The change ``[B, steps, H, W]`` the model predicts with no pusher in the field:
         ``ŝ_t − s0`` rolled out from ``s0 [B, H, W]`` with empty pusher fields.
 
@@ -315,7 +345,7 @@ class NFDModel(nn.Module):
         empty = torch.zeros_like(s0)
         s, out = s0, []
         for _ in range(int(steps)):
-            s = self(s, empty, empty)
+            s = self(s, empty, empty, blocked, blocked)
             out.append(s - s0)
         return torch.stack(out, 1)
 

@@ -22,6 +22,8 @@ class ModelConfig:
     # the transport head moves the share g = σ(z_g) of each pixel's mass and leaves the rest
     # exactly in place (a pixel half under the blade splits; a still one does not blur)
     stay_gate: bool = False
+    # a fourth input: the obstacle mask, so the net sees where mass must stop
+    obstacle_input: bool = False
 
     def __post_init__(self) -> None:
         if len(self.channels) < 2 or any(int(c) != c or c < 1 for c in self.channels):
@@ -41,6 +43,7 @@ class ModelConfig:
         object.__setattr__(self, "max_shift", float(self.max_shift))
         object.__setattr__(self, "spill_steps", int(self.spill_steps))
         object.__setattr__(self, "stay_gate", bool(self.stay_gate))
+        object.__setattr__(self, "obstacle_input", bool(self.obstacle_input))
 
     def to_dict(self) -> dict:
         return {
@@ -51,6 +54,7 @@ class ModelConfig:
             "max_shift": self.max_shift,
             "spill_steps": self.spill_steps,
             "stay_gate": self.stay_gate,
+            **({"obstacle_input": True} if self.obstacle_input else {}),
         }
 
     @classmethod
@@ -64,4 +68,5 @@ class ModelConfig:
             d.get("max_shift", 8.0),
             d.get("spill_steps", 0),
             d.get("stay_gate", False),
+            d.get("obstacle_input", False),
         )

@@ -110,8 +110,8 @@ def rollout_windows(
 
     keep = inner(origin[..., 0], h)[..., :, None] & inner(origin[..., 1], w)[..., None, :]
     keep = keep.flatten(2).to(s0.dtype).unbind(1)
-    walls = None
-    if blocked is not None and model.config.head == "transport":
+    walls = None  # the obstacle mask, flat: the transport head's walls, an input to see
+    if blocked is not None and (model.config.head == "transport" or model.sees_obstacles):
         walls = blocked.to(s0.dtype).reshape(-1, h * w).expand(b, -1).reshape(-1)
     # the blade before and after each step rendered straight into that step's window:
     # the pose moved by the window's offset, on a crop-sized grid at the field's corner
@@ -135,11 +135,12 @@ def rollout_windows(
         # the transport head moves no mass across the unwritten margin (it conserves the
         # field's mass through the windows too), nor into an obstacle
         wall = None
+        obstacle = None if walls is None else walls[idx].view(b, crop, crop)
         if model.config.head == "transport":
             wall = 1 - keep[t].view(b, crop, crop)
-            if walls is not None:
-                wall = torch.maximum(wall, walls[idx].view(b, crop, crop))
-        step = (model(window, r[:, 0], r[:, 1], wall) - window).flatten(1) * keep[t]
+            if obstacle is not None:
+                wall = torch.maximum(wall, obstacle)
+        step = (model(window, r[:, 0], r[:, 1], wall, obstacle) - window).flatten(1) * keep[t]
         s.index_add_(0, idx, step.flatten())
         index.append(idx.view(b, -1) - base)
         change.append(step)

@@ -5,7 +5,7 @@ breaking a constraint, meeting no movable mass or repeating a failed one behind 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -28,9 +28,11 @@ class _Scene:
     drift: torch.Tensor | None  # [1, T, H, W] for whole-field rollouts with drift correction
     lost_price: float  # Task.lost_mass_price(s0)
     avoid: torch.Tensor | None = None  # [n, 2, 2]: start and end points of failed pushes
-    # a mass-conserving model (``conserves_mass``): no balancing of its predictions, and the
-    # obstacles passed to its rollouts as blocked pixels
+    # a mass-conserving model (``conserves_mass``): no balancing of its predictions
     conserving: bool = False
+    # the obstacle mask as the rollouts' ``blocked`` (``{"blocked": mask}``) for a model
+    # that conserves mass (walls) or sees obstacles (an input); {} otherwise
+    walls: dict = field(default_factory=dict)
 
 
 def model_on_grid(model, grid: Grid):
@@ -82,15 +84,20 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int, avoid=None
     movable = s0 * (task.seed_weights(s0) > 0).to(s0.dtype)
     s0, movable, task = s0.to(device), movable.to(device), task.to(device)
     drift = None
+    conserving = bool(getattr(model, "conserves_mass", False))
+    o = task.obstacle_mask
+    walled = conserving or bool(getattr(model, "sees_obstacles", False))
+    walls = {"blocked": o.to(s0.dtype)} if walled and o is not None else {}
     # cropped rollouts keep the field outside their windows as observed: no drift to remove
     if cfg.drift_correction and cfg.crop is None:
         with torch.no_grad():
-            drift = model.drift(s0[None], steps)
+            drift = model.drift(s0[None], steps, **walls)
     if avoid is not None:
         avoid = torch.as_tensor(np.asarray(avoid), dtype=torch.float32).reshape(-1, 2, 2)
         avoid = avoid.to(device) if len(avoid) else None
-    conserving = bool(getattr(model, "conserves_mass", False))
-    return _Scene(s0[None], task, movable, drift, task.lost_mass_price(s0), avoid, conserving)
+    return _Scene(
+        s0[None], task, movable, drift, task.lost_mass_price(s0), avoid, conserving, walls
+    )
 
 
 def check_spacing(model, cfg: PlannerConfig) -> None:
@@ -133,7 +140,7 @@ def _push_terms(model, scene: _Scene, start, movable, poses, drift, cfg: Planner
     one = start.shape[0] == 1
     expanded = start.expand(poses.shape[0], *start.shape[-2:])
     o = None if task.obstacle_mask is None else task.obstacle_mask.to(start.dtype)
-    walls = {"blocked": o} if scene.conserving and o is not None else {}
+    walls = scene.walls
     if cfg.crop is not None:
         # every term from the windows: ⟨·, s_t⟩ from the changes, ⟨·, r(x_i)⟩ from the blade
         # rendered in them; no whole-field frame or rendering
@@ -200,7 +207,7 @@ def _evaluate(model, scene: _Scene, pushes: list[torch.Tensor], cfg: PlannerConf
             movable = task.movable_mass(field_)
             if cfg.crop is None and cfg.drift_correction:
                 with torch.no_grad():
-                    drift = model.drift(field_.detach(), poses.shape[1] - 1)
+                    drift = model.drift(field_.detach(), poses.shape[1] - 1, **scene.walls)
         terms = _push_terms(model, scene, field_, movable, poses, drift, cfg)
         field_ = terms.final
         state, blade = _plus(state, terms.state), _plus(blade, terms.blade)
