@@ -499,3 +499,29 @@ def test_drawn_physics_vary_by_episode_and_ride_on_every_row(tmp_path):
     with pytest.raises(ValueError, match="records no object poses"):
         load_transitions(ds, np.arange(4), objects=True)
     assert load_transitions(ds, np.arange(4)).s_t.shape[0] == 4  # a field model trains on it
+
+
+def test_obstacle_episodes_record_the_mask_and_keep_the_blade_off_it(tmp_path):
+    from nfd_taichi.data.generate import blade_hits
+    from nfd_taichi.scene import obstacle_mask
+
+    out = str(tmp_path / "walls.h5")
+    env_cfg = EnvConfig(num_objects=10, pile_spread=0.025)
+    pcfg = PushConfig(pushes_per_episode=2, obstacle_fraction=1.0)
+    generate_dataset(out, 30, seed=7, env_cfg=env_cfg, push_cfg=pcfg, progress=False)
+    ds = TransitionDataset(out)
+    assert ds.meta["pushes"]["obstacle_fraction"] == 1.0
+    assert "obstacle_fraction" not in dataset_meta(EnvConfig(), PushConfig(), 0)["pushes"]
+    mask = ds.obstacle
+    assert mask.shape == (len(ds), *ds.grid.shape) and mask.dtype == np.uint8
+    for e in np.unique(ds.episode):
+        rows = np.flatnonzero(ds.episode == e)
+        assert mask[rows].any() and (mask[rows] == mask[rows[0]]).all()  # one obstacle a scene
+        walls = mask[rows[0]].astype(bool)
+        assert not (ds.s_t[rows][:, walls] > 0.5).any()  # no cube stands in it
+        assert not blade_hits(ds.x_t[rows].astype(np.float64), walls, env_cfg)
+    # the blade test against a mask drawn from the scene's own rule
+    grid = env_cfg.grid
+    wall = obstacle_mask([{"shape": "box", "center": (0.5, 0.0), "half_size": (0.02, 0.02)}], grid)
+    assert blade_hits(np.array([[0.5, 0.0, 0.0]]), wall, env_cfg)
+    assert not blade_hits(np.array([[0.5, 0.08, 0.0]]), wall, env_cfg)

@@ -974,3 +974,40 @@ def test_extra_data_joins_the_split_with_its_own_ids(tmp_path):
                      push_cfg=PushConfig(pushes_per_episode=2), progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="pusher"):
         train_dynamics(a, TrainConfig(epochs=1, extra_data=(other,)), progress=False)
+
+
+def test_a_model_that_sees_obstacles_trains_on_obstacle_data(tmp_path):
+    from nfd_taichi.data.dataset import TransitionDataset
+    from nfd_taichi.data.generate import PushConfig, generate_dataset
+    from nfd_taichi.sim.env import EnvConfig
+    from nfd_taichi.training.data import concat_transitions
+    from nfd_taichi.training.loop import obstacle_of
+
+    path = str(tmp_path / "walls.h5")
+    generate_dataset(
+        path, transitions=40, seed=4,
+        env_cfg=EnvConfig(grid=Grid(size=0.2, n=32), num_objects=8, settle_time=0.3,
+                          pile_spread=0.02),
+        push_cfg=PushConfig(pushes_per_episode=2, pile_center_margin=0.07,
+                            length_range=(0.04, 0.1), obstacle_fraction=1.0,
+                            obstacle_size=(0.01, 0.015), obstacle_gap=(0.0, 0.02)),
+        progress=False,
+    )  # fmt: skip
+    ds = TransitionDataset(path)
+    data = load_transitions(ds, np.arange(len(ds)))
+    assert data.obstacle is not None and data.obstacle.shape == data.s_t.shape
+    seeing = NFDModel(ds.grid, ModelConfig(obstacle_input=True))
+    assert obstacle_of(seeing, data, np.arange(3)) is not None
+    assert obstacle_of(NFDModel(ds.grid), data, np.arange(3)) is None  # it takes no mask
+    mixed = concat_transitions([data, replace(data, obstacle=None)])  # a file without: no walls
+    assert mixed.obstacle[len(data):].sum() == 0 and torch.equal(mixed.obstacle[: len(data)],
+                                                                  data.obstacle)  # fmt: skip
+    for unroll in (1, 2):
+        cfg = TrainConfig(epochs=2, batch_size=8, lr=3e-3, seed=0, val_fraction=0.25,
+                          augment=True, unroll=unroll)  # fmt: skip
+        model, result = train_dynamics(
+            path, cfg, ModelConfig(obstacle_input=True), out_dir=tmp_path / f"u{unroll}",
+            progress=False,
+        )  # fmt: skip
+        assert model.sees_obstacles and np.isfinite(result["best_val_mse"])
+        assert NFDModel.load(tmp_path / f"u{unroll}" / "best.pt").config.obstacle_input

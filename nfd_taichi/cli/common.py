@@ -53,6 +53,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def unit_fraction(text: str) -> float:
+    """An argparse type: a number in [0, 1]."""
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
 def optional_float(text: str) -> float | None:
     """A float, or ``none`` for None."""
     return None if text.strip().lower() == "none" else float(text)

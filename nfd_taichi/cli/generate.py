@@ -25,6 +25,7 @@ from .common import (
     entry_point,
     make_parser,
     positive_int,
+    unit_fraction,
 )
 
 
@@ -49,6 +50,9 @@ def build_parser():
                    help="waypoint spacing along a push, m")  # fmt: skip
     p.add_argument("--endgame", action="store_true",
                    help="endgame scenes: the pile with a few objects apart, pushed at it")  # fmt: skip
+    p.add_argument("--obstacles", type=unit_fraction, default=p_.obstacle_fraction, metavar="SHARE",
+                   help="this share of the episodes places a cylinder or box beside the pile "
+                   "(rows then hold its mask, `obstacle`); pushes keep the blade off it")  # fmt: skip
     p.add_argument("--draw-physics", action="store_true",
                    help="draw each episode's friction (0.1-1), mass (x0.1-x10), object kind, "
                    "count and sizes (data.physics.PhysicsRanges); rows carry it as `physics`; "
@@ -130,7 +134,7 @@ def _main(args, command: str) -> int:
         pusher_length=args.pusher_length,
     )
     push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode,
-                          endgame=args.endgame)  # fmt: skip
+                          endgame=args.endgame, obstacle_fraction=args.obstacles)  # fmt: skip
     backend = backend_from_args(args)
     try:
         stats = generate_dataset(

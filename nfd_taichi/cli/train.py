@@ -71,6 +71,9 @@ def build_parser():
     p.add_argument("--head", choices=HEADS, default=m.head, help="output head")
     p.add_argument("--max-shift", type=float, default=m.max_shift,
                    help="transport head: the largest shift of a pixel's mass a prediction (pixels)")  # fmt: skip
+    p.add_argument("--obstacle-input", action="store_true",
+                   help="the obstacle mask as a fourth input (data with obstacles: "
+                   "generate_data.py --obstacles)")  # fmt: skip
     p.add_argument("--stay-gate", action="store_true",
                    help="transport head: move a predicted share of each pixel's mass, the rest stays")  # fmt: skip
     p.add_argument("--spill-steps", type=int, default=m.spill_steps,
@@ -341,6 +344,7 @@ def _main(args, command: str) -> int:
             args.max_shift,
             args.spill_steps,
             args.stay_gate,
+            args.obstacle_input,
         )
         arch = asdict(model_config)
     elif args.model == "dpi":

@@ -30,8 +30,9 @@ ARRAY_NAMES = (
 )  # fmt: skip
 DONE_COLUMNS = ("episode", "end_row", "pushes_kept", "pushes_dropped")
 # arrays only some files hold: ``physics [N, P]`` float32, each row's drawn scene physics
-# (``data.physics.PHYSICS_COLUMNS``, named in ``meta["physics"]["columns"]``)
-OPTIONAL_ARRAYS = ("physics",)
+# (``data.physics.PHYSICS_COLUMNS``, named in ``meta["physics"]["columns"]``), and
+# ``obstacle [N, H, W]`` uint8, the obstacle mask of each row's scene (data with obstacles)
+OPTIONAL_ARRAYS = ("physics", "obstacle")
 
 
 @contextlib.contextmanager
@@ -185,7 +186,14 @@ class TransitionWriter(EpisodeWriter):
         specs = _specs(grid.shape, k)
         if "physics" in meta:
             specs["physics"] = ((len(meta["physics"]["columns"]),), np.float32, ROW_CHUNK)
+        if has_obstacles(meta):
+            specs["obstacle"] = (tuple(grid.shape), np.uint8, FIELD_CHUNK)
         super().__init__(path, meta, specs, resume)
+
+
+def has_obstacles(meta: dict) -> bool:
+    """Whether a transition file's episodes place obstacles (rows hold ``obstacle``)."""
+    return float(meta.get("pushes", {}).get("obstacle_fraction", 0.0)) > 0
 
 
 def check_episode_file(path: str, names, kind: str) -> tuple[dict, dict | None, int]:
@@ -251,8 +259,10 @@ class TransitionDataset:
     def __init__(self, path: str) -> None:
         self.path = path
         self.meta, self.stats, self.n = check_episode_file(path, ARRAY_NAMES, "transition")
-        self.names = ARRAY_NAMES + (("physics",) if "physics" in self.meta else ())
-        if "physics" in self.meta:
+        self.names = ARRAY_NAMES + (("physics",) if "physics" in self.meta else ()) + (
+            ("obstacle",) if has_obstacles(self.meta) else ()
+        )
+        if self.names != ARRAY_NAMES:
             check_episode_file(path, self.names, "transition")  # every array whole
         self.grid = Grid.from_dict(self.meta["grid"])
         self._cache: dict[str, np.ndarray] = {}

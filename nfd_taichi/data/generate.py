@@ -43,10 +43,17 @@ class PushConfig:
     stragglers: tuple[int, int] = (2, 6)
     straggler_distance: tuple[float, float] = (0.06, 0.16)
     aim_spread: float = 0.35
+    # this share of the episodes places an obstacle (a cylinder of radius
+    # ``obstacle_size`` m or a yawed box of that half side) ``obstacle_gap`` m beyond the
+    # pile's drop disc, in a random direction; pushes keep the blade off it
+    obstacle_fraction: float = 0.0
+    obstacle_size: tuple[float, float] = (0.015, 0.035)
+    obstacle_gap: tuple[float, float] = (0.0, 0.06)
 
 
-# PushConfig fields that only endgame data records in its meta
+# PushConfig fields that only endgame data records in its meta, and only data with obstacles
 ENDGAME_FIELDS = ("endgame", "stragglers", "straggler_distance", "aim_spread")
+OBSTACLE_FIELDS = ("obstacle_fraction", "obstacle_size", "obstacle_gap")
 
 
 @dataclass
@@ -107,6 +114,45 @@ def blade_clear(pose: np.ndarray, object_xy: np.ndarray, env_cfg: EnvConfig) -> 
     return not hit.any()
 
 
+def blade_hits(poses: np.ndarray, mask: np.ndarray, env_cfg: EnvConfig, margin: float = 0.005) -> bool:
+    """Whether the blade at any of ``poses [T, 3]``, grown by ``margin`` m, covers a pixel of
+    ``mask [H, W]`` (an obstacle): 9 × 3 points over its footprint, looked up in the mask."""
+    grid = env_cfg.grid
+    a = np.linspace(-0.5, 0.5, 9)[:, None] * (env_cfg.pusher_length + 2 * margin)
+    b = np.linspace(-0.5, 0.5, 3)[None, :] * (env_cfg.pusher_thickness + 2 * margin)
+    c, s_ = np.cos(poses[:, 2])[:, None, None], np.sin(poses[:, 2])[:, None, None]
+    # blade frame: x along the push (thickness), y along the blade (length)
+    x = poses[:, 0, None, None] + b * c - a * s_
+    y = poses[:, 1, None, None] + b * s_ + a * c
+    ij = np.floor(grid.world_to_pixel(np.stack([x, y], -1).reshape(-1, 2))).astype(np.int64)
+    h, w = mask.shape
+    inside = (ij[:, 0] >= 0) & (ij[:, 0] < h) & (ij[:, 1] >= 0) & (ij[:, 1] < w)
+    return bool(mask[ij[inside, 0], ij[inside, 1]].any())
+
+
+def sample_obstacle(
+    rng: np.random.Generator, pile: np.ndarray, env_cfg: EnvConfig, push_cfg: PushConfig
+) -> dict | None:
+    """An obstacle ``push_cfg.obstacle_gap`` beyond the pile's drop disc, wholly inside the
+    workspace (None if none fits in 20 draws): a cylinder or a yawed box."""
+    for _ in range(20):
+        size = float(rng.uniform(*push_cfg.obstacle_size))
+        box = bool(rng.uniform() < 0.5)
+        reach = size * (math.sqrt(2) if box else 1.0)
+        r = env_cfg.pile_spread + reach + float(rng.uniform(*push_cfg.obstacle_gap))
+        phi = float(rng.uniform(-np.pi, np.pi))
+        at = pile + r * np.array([math.cos(phi), math.sin(phi)])
+        if not env_cfg.grid.contains(at[None], margin=reach)[0]:
+            continue
+        centre = (float(at[0]), float(at[1]))
+        if box:
+            yaw = float(rng.uniform(-np.pi / 2, np.pi / 2))
+            return {"shape": "box", "center": centre, "half_size": (size, size), "yaw": yaw,
+                    "height": 0.1}  # fmt: skip
+        return {"shape": "cylinder", "center": centre, "radius": size, "height": 0.1}
+    return None
+
+
 def sample_push(
     rng: np.random.Generator,
     object_xy: np.ndarray,
@@ -114,11 +160,13 @@ def sample_push(
     push_cfg: PushConfig,
     targets: np.ndarray | None = None,
     aim: np.ndarray | None = None,
+    obstacle: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """Waypoints ``[T, 3]`` of a random straight or curved push that starts in free space
     behind a random object (one of ``targets`` where given) and runs through it; with
     ``aim`` (a point), headed at it (off by up to ``push_cfg.aim_spread``) and as long as
-    the way there, within ``length_range``. None if no valid push was found."""
+    the way there, within ``length_range``; with ``obstacle`` (a mask ``[H, W]``), the blade
+    never over it (``blade_hits``). None if no valid push was found."""
     grid = env_cfg.grid
     half_len = env_cfg.pusher_length / 2
     pool = object_xy if targets is None else targets
@@ -163,7 +211,7 @@ def sample_push(
         if not ok[0]:
             continue
         last = len(ok) if ok.all() else int(np.argmin(ok))  # cut where it leaves the workspace
-        if last >= 3:
+        if last >= 3 and (obstacle is None or not blade_hits(poses[:last], obstacle, env_cfg)):
             return poses[:last]
     return None
 
@@ -206,7 +254,7 @@ def scatter_stragglers(
         yaw = rng.uniform(-np.pi, np.pi)
         z = object_half_height(cfg.objects, float(sizes[i])) + 0.001
         states[i] = [xy[0], xy[1], z, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
-    _, info = env.reset(options={"object_states": states})
+    _, info = env.reset(options={"object_states": states, "obstacles": env.obstacles})
     return info
 
 
@@ -249,8 +297,13 @@ def generate_episode(
         rng.uniform(grid.x_min + m, grid.x_max - m),
         rng.uniform(grid.y_min + m, grid.y_max - m),
     )
-    _, info = env.reset(seed=int(rng.integers(2**31)), options={"pile_center": center})
     pile = np.asarray(center, dtype=np.float64)
+    options: dict = {"pile_center": center}
+    if push_cfg.obstacle_fraction > 0 and rng.uniform() < push_cfg.obstacle_fraction:
+        placed = sample_obstacle(rng, pile, env_cfg, push_cfg)
+        options["obstacles"] = [placed] if placed else []
+    _, info = env.reset(seed=int(rng.integers(2**31)), options=options)
+    walls = info["obstacle_mask"] if info["obstacle_mask"].any() else None
     if push_cfg.endgame:
         info = scatter_stragglers(env, rng, pile, push_cfg)
     result = EpisodeResult(episode)
@@ -261,9 +314,9 @@ def generate_episode(
             apart = stragglers_of(xy, pile, push_cfg)
             if len(apart) == 0:  # all gathered: the scene is done
                 break
-            w = sample_push(rng, xy, env_cfg, push_cfg, apart, pile)
+            w = sample_push(rng, xy, env_cfg, push_cfg, apart, pile, walls)
         else:
-            w = sample_push(rng, xy, env_cfg, push_cfg)
+            w = sample_push(rng, xy, env_cfg, push_cfg, obstacle=walls)
         if w is None:
             result.faults["no_push_found"] += 1
             break
@@ -289,6 +342,8 @@ def generate_episode(
         }
         if ranges is not None:
             chunk["physics"] = np.repeat(physics_vector(env_cfg, env.object_sizes)[None], t, 0)
+        if push_cfg.obstacle_fraction > 0:
+            chunk["obstacle"] = np.repeat(info["obstacle_mask"][None].astype(np.uint8), t, 0)
         chunks.append(chunk)
         result.pushes_kept += 1
     if chunks:
@@ -339,7 +394,8 @@ def _meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
             "settle_time": env_cfg.settle_time,
         },
         "pushes": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(push_cfg).items()
-                   if push_cfg.endgame or k not in ENDGAME_FIELDS},  # older files stay resumable
+                   if (push_cfg.endgame or k not in ENDGAME_FIELDS)
+                   and (push_cfg.obstacle_fraction > 0 or k not in OBSTACLE_FIELDS)},  # older files stay resumable
         "seed": int(seed),
     }
 

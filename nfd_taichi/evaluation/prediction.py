@@ -37,6 +37,9 @@ def predict_fields(model, dataset, first: np.ndarray, poses: np.ndarray, **optio
     pose = torch.from_numpy(poses.astype(np.float32))
     if not particle_model(model):
         s0 = torch.from_numpy(dataset.s_t[first].astype(np.float32))
+        takes = getattr(model, "sees_obstacles", False) or getattr(model, "conserves_mass", False)
+        if takes and "obstacle" in getattr(dataset, "names", ()):  # the scene's obstacle, as planned
+            options = {**options, "blocked": torch.from_numpy(dataset.obstacle[first]).float()}
         return model.rollout(s0, pose, **options)
     if options:
         raise ValueError(f"{model.label} predicts whole fields: no cropped rollouts")

@@ -24,6 +24,8 @@ class Transitions:
     # object centres [N, K, 2] before and after each step (particle models; None: not loaded)
     o_t: torch.Tensor | None = None
     o_t1: torch.Tensor | None = None
+    # the obstacle mask of each row's scene [N, H, W] uint8 (None: the data has none)
+    obstacle: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.s_t.shape[0])
@@ -63,6 +65,9 @@ def load_transitions(dataset, indices: np.ndarray, objects: bool = False) -> Tra
         step=take("step").astype(np.int64),
         o_t=_centres(dataset, "objects_t", idx) if objects else None,
         o_t1=_centres(dataset, "objects_t1", idx) if objects else None,
+        obstacle=torch.from_numpy(take("obstacle").astype(np.uint8))
+        if "obstacle" in getattr(dataset, "names", ())
+        else None,
     )
 
 
@@ -147,6 +152,7 @@ def strided(data: Transitions, stride: int) -> Transitions:
         step=(step // k)[resort],
         o_t=None if data.o_t is None else data.o_t[start],
         o_t1=None if data.o_t1 is None else data.o_t1[end],
+        obstacle=None if data.obstacle is None else data.obstacle[start],
     )
 
 
@@ -172,6 +178,7 @@ def whole_pushes(data: Transitions) -> Transitions:
         step=np.zeros(len(first), dtype=np.int64),
         o_t=None if data.o_t is None else data.o_t[first],
         o_t1=None if data.o_t1 is None else data.o_t1[last],
+        obstacle=None if data.obstacle is None else data.obstacle[first],
     )
 
 
@@ -189,6 +196,9 @@ def concat_transitions(parts: list[Transitions]) -> Transitions:
     """The rows of ``parts`` one after another (ids as they are: make them distinct first)."""
     def cat(name: str):
         values = [getattr(p, name) for p in parts]
+        if name == "obstacle" and any(v is not None for v in values):  # none: an empty mask
+            values = [torch.zeros(p.s_t.shape, dtype=torch.uint8) if v is None else v
+                      for p, v in zip(parts, values, strict=True)]  # fmt: skip
         if any(v is None for v in values):
             return None
         return torch.cat(values) if torch.is_tensor(values[0]) else np.concatenate(values)

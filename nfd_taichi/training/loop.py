@@ -124,15 +124,31 @@ def unrolled_loss(
 
     rows = starts[:, None] + torch.arange(steps)  # [B, steps]: each window's transitions
     s, x, x1, s1 = data.s_t[starts], data.x_t[rows], data.x_t1[rows], data.s_t1[rows]
+    o = obstacle_of(model, data, starts)
     if symmetry is not None:  # one transform a window, not one a step
         ks, grid = symmetry
         s, s1 = d4_fields_each(s, ks), d4_fields_each(s1, ks)
         x, x1 = d4_poses_each(x, ks, grid), d4_poses_each(x1, ks, grid)
+        o = None if o is None else d4_fields_each(o, ks)
     loss = 0.0
     for j in range(steps):
-        s = model.step(s, x[:, j], x1[:, j])
+        s = model_step(model, s, x[:, j], x1[:, j], o)
         loss = loss + ((s - s1[:, j]) ** 2).mean()
     return loss / steps
+
+
+def obstacle_of(model: nn.Module, data: Transitions, rows) -> torch.Tensor | None:
+    """The obstacle masks of ``rows`` (float) where the data has them and ``model`` takes
+    them (it sees obstacles, or conserves mass and walls them off); None otherwise."""
+    takes = getattr(model, "sees_obstacles", False) or getattr(model, "conserves_mass", False)
+    if data.obstacle is None or not takes:
+        return None
+    return data.obstacle[rows].float()
+
+
+def model_step(model: nn.Module, s, x, x1, obstacle: torch.Tensor | None) -> torch.Tensor:
+    """``model.step``, with the obstacle mask where there is one."""
+    return model.step(s, x, x1) if obstacle is None else model.step(s, x, x1, obstacle)
 
 
 @torch.no_grad()
@@ -161,7 +177,8 @@ def single_step_mse(model: nn.Module, data: Transitions, batch_size: int = 256) 
     total, count = 0.0, 0
     for a in range(0, len(data), batch_size):
         sl = slice(a, a + batch_size)
-        pred = model.step(data.s_t[sl], data.x_t[sl], data.x_t1[sl])
+        pred = model_step(model, data.s_t[sl], data.x_t[sl], data.x_t1[sl],
+                          obstacle_of(model, data, sl))  # fmt: skip
         total += float(((pred - data.s_t1[sl]) ** 2).sum())
         count += pred.numel()
     return total / count
@@ -269,9 +286,12 @@ def train_model(
                 loss = unrolled_loss(model, train, starts[idx], config.unroll, sym)
             else:
                 s, s1, x, x1 = train.s_t[idx], train.s_t1[idx], train.x_t[idx], train.x_t1[idx]
-                if config.augment:
-                    s, s1, x, x1 = augment_batch(s, s1, x, x1, grid, gen)
-                loss = ((model.step(s, x, x1) - s1) ** 2).mean()
+                o = obstacle_of(model, train, idx)
+                if config.augment:  # the mask under each sample's transform, with its field
+                    both = s if o is None else torch.stack([s, o], 1)
+                    both, s1, x, x1 = augment_batch(both, s1, x, x1, grid, gen)
+                    s, o = (both, None) if o is None else both.unbind(1)
+                loss = ((model_step(model, s, x, x1, o) - s1) ** 2).mean()
             if config.lr_schedule == "cosine":
                 fraction = global_step / (config.epochs * steps_per_epoch)
                 for group in opt.param_groups:
