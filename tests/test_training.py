@@ -1011,3 +1011,27 @@ def test_a_model_that_sees_obstacles_trains_on_obstacle_data(tmp_path):
         )  # fmt: skip
         assert model.sees_obstacles and np.isfinite(result["best_val_mse"])
         assert NFDModel.load(tmp_path / f"u{unroll}" / "best.pt").config.obstacle_input
+
+
+def test_a_model_widened_to_see_obstacles_starts_as_the_one_it_starts_from():
+    from nfd_taichi.training.loop import with_obstacle_input
+
+    grid = Grid()
+    for config in (ModelConfig(head="transport", stay_gate=True), ModelConfig(stem=1)):
+        torch.manual_seed(0)
+        base = NFDModel(grid, config).eval()
+        with torch.no_grad():
+            for p in base.parameters():
+                p.normal_(0.0, 0.3)
+        wide = NFDModel(grid, replace(config, obstacle_input=True)).eval()
+        wide.load_state_dict(with_obstacle_input(base.state_dict(), config.stem))
+        g = torch.Generator().manual_seed(1)
+        s, r0, r1 = (torch.rand(2, 64, 64, generator=g) for _ in range(3))
+        o = (torch.rand(2, 64, 64, generator=g) < 0.2).float()
+        with torch.no_grad():
+            torch.testing.assert_close(wide(s, r0, r1, o, o), base(s, r0, r1, o), atol=0, rtol=0)
+        # the new channel's weights are zero, the others as they were
+        w, w0 = wide.enc0[0].weight, base.enc0[0].weight
+        k2 = config.stem**2
+        assert torch.equal(w[:, 3::4], torch.zeros_like(w[:, 3::4])) and w.shape[1] == 4 * k2
+        assert torch.equal(w[:, [c for c in range(4 * k2) if c % 4 != 3]], w0)

@@ -373,6 +373,28 @@ def _architecture(model: nn.Module) -> tuple[str, dict]:
     return type(model).__name__, model.checkpoint_dict()["config"]
 
 
+def _gains_obstacle_input(theirs: tuple[str, dict], mine: tuple[str, dict]) -> bool:
+    """Whether ``mine`` is ``theirs`` (an NFD model) with the obstacle mask as an input."""
+    if theirs[0] != "NFDModel" or mine[0] != "NFDModel":
+        return False
+    return {**theirs[1], "obstacle_input": True} == mine[1]
+
+
+def with_obstacle_input(state: dict, stem: int) -> dict:
+    """An NFD state dict of three inputs widened to four: the first convolution's weights
+    for the obstacle channel (one a stem sub-pixel, channel ``(i·k + j)·4 + 3``) start at
+    zero, so the widened model predicts exactly as the one it starts from."""
+    state = dict(state)
+    name = "enc0.0.weight"
+    w = state[name]  # [out, 3·k², 3, 3]
+    k2 = stem * stem
+    wide = w.new_zeros(w.shape[0], 4 * k2, *w.shape[2:])
+    for p in range(k2):
+        wide[:, 4 * p : 4 * p + 3] = w[:, 3 * p : 3 * p + 3]
+    state[name] = wide
+    return state
+
+
 def _config_record(config: TrainConfig) -> dict[str, Any]:
     return asdict(config)
 
@@ -449,8 +471,11 @@ def train_dynamics(
 
         start = load_model(config.init, ds.grid)
         theirs, mine = (_architecture(m) for m in (start, model))
-        if theirs != mine:
+        if theirs == mine:
+            model.load_state_dict(start.state_dict())
+        elif _gains_obstacle_input(theirs, mine):
+            model.load_state_dict(with_obstacle_input(start.state_dict(), model.config.stem))
+        else:
             raise ValueError(f"--init {config.init}: another architecture ({theirs}, not {mine})")
-        model.load_state_dict(start.state_dict())
     result = train_model(model, train, val, config, out_dir, resume, progress)
     return model, result
