@@ -31,8 +31,7 @@ from ..evaluation.seeds import SPLITS, scene_seed
 from ..perception import MIN_HEIGHT, OBJECT_HSV
 from ..planning import PLANNERS, PlannerConfig
 from ..planning.config import LEARNED_POLICIES
-from ..scene import GOAL_HALF_SIZE, TASKS
-from ..sim.env import DEFAULT_SIZES
+from ..scene import DEFAULT_SIZES, GOAL_HALF_SIZE, TASKS
 from .common import (
     ALL_PLANNERS,
     add_device_argument,

@@ -17,12 +17,12 @@ import numpy as np
 
 from .. import metrics, scene
 from ..grid import Grid
+from ..scene import DEFAULT_SIZES
 from . import bodies
 from .camera import TopDownCamera
 from .rgbd_camera import RGBDCamera, object_perception
 
 CONSTRAINT_ERP = 0.25  # pybullet's fraction of a constraint's error corrected per step
-DEFAULT_SIZES = {"cubes": 0.01, "octahedra": 0.006, "disk": 0.08, "beans": 0.008}
 OBSERVATIONS = ("segmentation", "camera")
 
 
