@@ -37,8 +37,8 @@ def predict_fields(model, dataset, first: np.ndarray, poses: np.ndarray, **optio
     pose = torch.from_numpy(poses.astype(np.float32))
     if not particle_model(model):
         s0 = torch.from_numpy(dataset.s_t[first].astype(np.float32))
-        takes = getattr(model, "sees_obstacles", False) or getattr(model, "conserves_mass", False)
-        if takes and "obstacle" in getattr(dataset, "names", ()):  # the scene's obstacle, as planned
+        if getattr(model, "takes_obstacle", False) and "obstacle" in getattr(dataset, "names", ()):
+            # the scene's obstacle, as the planner hands it over
             options = {**options, "blocked": torch.from_numpy(dataset.obstacle[first]).float()}
         return model.rollout(s0, pose, **options)
     if options:

@@ -185,6 +185,12 @@ class NFDModel(nn.Module):
         return self.config.obstacle_input
 
     @property
+    def takes_obstacle(self) -> bool:
+        """Whether rollouts use the obstacle mask (``blocked``): as walls (the transport head)
+        or as an input (``sees_obstacles``); callers hand it over only then."""
+        return self.sees_obstacles or self.conserves_mass
+
+    @property
     def conserves_mass(self) -> bool:
         """Whether every prediction keeps the field's total mass (the transport head)."""
         return self.config.head == "transport"

@@ -111,7 +111,7 @@ def rollout_windows(
     keep = inner(origin[..., 0], h)[..., :, None] & inner(origin[..., 1], w)[..., None, :]
     keep = keep.flatten(2).to(s0.dtype).unbind(1)
     walls = None  # the obstacle mask, flat: the transport head's walls, an input to see
-    if blocked is not None and (model.config.head == "transport" or model.sees_obstacles):
+    if blocked is not None and model.takes_obstacle:
         walls = blocked.to(s0.dtype).reshape(-1, h * w).expand(b, -1).reshape(-1)
     # the blade before and after each step rendered straight into that step's window:
     # the pose moved by the window's offset, on a crop-sized grid at the field's corner

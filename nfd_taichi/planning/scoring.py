@@ -86,7 +86,7 @@ def _scene(model, field_, task: Task, cfg: PlannerConfig, steps: int, avoid=None
     drift = None
     conserving = bool(getattr(model, "conserves_mass", False))
     o = task.obstacle_mask
-    walled = conserving or bool(getattr(model, "sees_obstacles", False))
+    walled = bool(getattr(model, "takes_obstacle", False))
     walls = {"blocked": o.to(s0.dtype)} if walled and o is not None else {}
     # cropped rollouts keep the field outside their windows as observed: no drift to remove
     if cfg.drift_correction and cfg.crop is None:

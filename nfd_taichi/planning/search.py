@@ -117,7 +117,8 @@ def _extend(model, scene, task, cfg, basis, margin, ctrl, g: torch.Generator):
                 movable = scene.task.movable_mass(field_) if k else scene.movable
                 drift = None
                 if cfg.crop is None and cfg.drift_correction:
-                    drift = scene.drift if k == 0 else model.drift(field_, poses.shape[1] - 1, **scene.walls)
+                    steps = poses.shape[1] - 1
+                    drift = scene.drift if k == 0 else model.drift(field_, steps, **scene.walls)
                 field_ = _push_terms(model, scene, field_, movable, poses, drift, cfg).final
             ends.append(field_)
         ends = torch.cat(ends).cpu()

@@ -140,8 +140,7 @@ def unrolled_loss(
 def obstacle_of(model: nn.Module, data: Transitions, rows) -> torch.Tensor | None:
     """The obstacle masks of ``rows`` (float) where the data has them and ``model`` takes
     them (it sees obstacles, or conserves mass and walls them off); None otherwise."""
-    takes = getattr(model, "sees_obstacles", False) or getattr(model, "conserves_mass", False)
-    if data.obstacle is None or not takes:
+    if data.obstacle is None or not getattr(model, "takes_obstacle", False):
         return None
     return data.obstacle[rows].float()
 
