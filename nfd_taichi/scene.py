@@ -19,6 +19,8 @@ TASKS = ("gather", "split", "spread")
 # object kinds and their default sizes (m): cube edge, octahedron tip to tip, disk diameter,
 # bean length (here, not in sim/, so that callers without pybullet can name them)
 DEFAULT_SIZES = {"cubes": 0.01, "octahedra": 0.006, "disk": 0.08, "beans": 0.008}
+# the training scene's object mass (kg, a cube of the default size) and lateral friction
+DEFAULT_MASS, DEFAULT_FRICTION = 0.01, 0.5
 GOALS_PER_TASK = {"gather": 1, "split": 2, "spread": 0}
 GOAL_HALF_SIZE = 0.06  # 12 cm × 12 cm goal zones, as in the paper's appendix
 OBSTACLE_RADIUS = 0.02

@@ -525,3 +525,21 @@ def test_obstacle_episodes_record_the_mask_and_keep_the_blade_off_it(tmp_path):
     wall = obstacle_mask([{"shape": "box", "center": (0.5, 0.0), "half_size": (0.02, 0.02)}], grid)
     assert blade_hits(np.array([[0.5, 0.0, 0.0]]), wall, env_cfg)
     assert not blade_hits(np.array([[0.5, 0.08, 0.0]]), wall, env_cfg)
+
+
+def test_the_scene_physics_of_the_command_line_are_the_files(tmp_path):
+    from nfd_taichi.cli import generate
+
+    common = ["--transitions", "4", "--pushes-per-episode", "4", "--num-objects", "12",
+              "--pile-spread", "0.02", "--no-progress"]  # fmt: skip
+    base, slick = str(tmp_path / "base.h5"), str(tmp_path / "slick.h5")
+    assert generate.main(["--out", base, *common]) == 0
+    argv = ["--out", slick, *common, "--friction", "0.2", "--mass", "0.002",
+            "--size-range", "0.008-0.012"]  # fmt: skip
+    assert generate.main(argv) == 0
+    a, b = TransitionDataset(base), TransitionDataset(slick)
+    objects = b.meta["objects"]
+    assert (objects["friction"], objects["mass"], objects["size_range"]) == (0.2, 0.002, [0.008, 0.012])
+    assert a.meta["objects"]["friction"] == EnvConfig().friction
+    # same seed, same pushes drawn: the fields differ only by the physics
+    assert not np.array_equal(a.s_t[:], b.s_t[:])

@@ -92,6 +92,9 @@ def test_generate_refused_leaves_the_disk_as_it_was(tmp_path, capsys):
     _refused(capsys, generate.main, argv, "pile_spread")
     argv = ["expert", "--out", str(tmp_path / "e.h5"), "--pushes", "5", "--first-seed", "1000"]
     _refused(capsys, generate.main, argv, "overlap the 'dev' split")
+    argv = ["--out", str(tmp_path / "d.h5"), "--transitions", "5", "--draw-physics",
+            "--friction", "0.2"]  # fmt: skip
+    _refused(capsys, generate.main, argv, "drop --friction")
     assert _listing(tmp_path) == before
 
 

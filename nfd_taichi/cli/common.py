@@ -39,6 +39,13 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+# pybullet multiplies the two bodies' coefficients at a contact
+FRICTION_HELP = (
+    "each body's lateral friction (table, objects, pusher); a contact's coefficient is the "
+    "product of its two bodies', so the training 0.5 is 0.25 and 0.2 is 0.04"
+)
+
+
 def non_negative_float(text: str) -> float:
     value = float(text)
     if not value >= 0:

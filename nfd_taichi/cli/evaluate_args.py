@@ -11,6 +11,7 @@ from ..models import MODELS
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
 from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
+    FRICTION_HELP,
     HelpFormatter,
     add_backend_arguments,
     add_device_argument,
@@ -90,7 +91,7 @@ def add_rollout_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--pusher-length", type=float, default=e.pusher_length,
                    help="blade length, m (the model renders the same blade)")  # fmt: skip
     g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")
-    g.add_argument("--friction", type=float, default=e.friction, help="lateral friction")
+    g.add_argument("--friction", type=float, default=e.friction, help=FRICTION_HELP)
     g.add_argument("--observation", choices=OBSERVATIONS, default=e.observation,
                    help="the planner's field: the segmentation render, or the one perceived "
                    "in the RGB-D camera's image (costs and success stay true)")  # fmt: skip

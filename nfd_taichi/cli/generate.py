@@ -20,11 +20,15 @@ import sys
 from ..data.generate import PushConfig
 from ..sim.env import DEFAULT_SIZES, EnvConfig
 from .common import (
+    FRICTION_HELP,
     add_backend_arguments,
     backend_from_args,
     entry_point,
     make_parser,
+    non_negative_float,
+    positive_float,
     positive_int,
+    size_range,
     unit_fraction,
 )
 
@@ -44,6 +48,10 @@ def build_parser():
     p.add_argument("--num-objects", type=positive_int, default=e.num_objects, help="objects")
     p.add_argument("--pile-spread", type=float, default=e.pile_spread, help="pile radius, m")
     p.add_argument("--pusher-length", type=float, default=e.pusher_length, help="blade length, m")
+    p.add_argument("--size-range", type=size_range, metavar="LO-HI",
+                   help="draw each object's size in LO-HI m, e.g. 0.006-0.015")  # fmt: skip
+    p.add_argument("--mass", type=positive_float, default=e.mass, help="object mass, kg")
+    p.add_argument("--friction", type=non_negative_float, default=e.friction, help=FRICTION_HELP)
     p.add_argument("--pushes-per-episode", type=positive_int, default=p_.pushes_per_episode,
                    help="pushes between scene resets")  # fmt: skip
     p.add_argument("--spacing", type=float, default=p_.waypoint_spacing,
@@ -127,11 +135,19 @@ def _main(args, command: str) -> int:
     from ..data.generate import generate_dataset
     from ..data.physics import PhysicsRanges
 
+    if args.draw_physics:
+        fixed = [f"--{k.replace('_', '-')}" for k in ("size_range", "mass", "friction")
+                 if getattr(args, k) != getattr(EnvConfig(), k)]  # fmt: skip
+        if fixed:
+            raise ValueError(f"--draw-physics draws the physics: drop {', '.join(fixed)}")
     env_cfg = EnvConfig(
         objects=args.objects,
         num_objects=args.num_objects,
         pile_spread=args.pile_spread,
         pusher_length=args.pusher_length,
+        size_range=args.size_range,
+        mass=args.mass,
+        friction=args.friction,
     )
     push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode,
                           endgame=args.endgame, obstacle_fraction=args.obstacles)  # fmt: skip

@@ -31,9 +31,10 @@ from ..evaluation.seeds import SPLITS, scene_seed
 from ..perception import MIN_HEIGHT, OBJECT_HSV
 from ..planning import PLANNERS, PlannerConfig
 from ..planning.config import LEARNED_POLICIES
-from ..scene import DEFAULT_SIZES, GOAL_HALF_SIZE, TASKS
+from ..scene import DEFAULT_FRICTION, DEFAULT_MASS, DEFAULT_SIZES, GOAL_HALF_SIZE, TASKS
 from .common import (
     ALL_PLANNERS,
+    FRICTION_HELP,
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
@@ -43,9 +44,11 @@ from .common import (
     cpu_count,
     entry_point,
     make_parser,
+    non_negative_float,
     parse_weights,
     planner_options,
     planning_model,
+    positive_float,
     positive_int,
     set_threads,
     size_range,
@@ -93,6 +96,8 @@ def build_parser():
     p.add_argument(
         "--pusher-length", type=float, default=None, help="blade length, m (None: the model's)"
     )
+    p.add_argument("--mass", type=positive_float, default=DEFAULT_MASS, help="object mass, kg")
+    p.add_argument("--friction", type=non_negative_float, default=DEFAULT_FRICTION, help=FRICTION_HELP)
     p.add_argument(
         "--goal",
         type=float,
@@ -225,7 +230,7 @@ def _main(args, command: str) -> int:
 
     env = env_for_model(
         model, objects=args.objects, num_objects=num_objects, size_range=args.size_range,
-        observation=args.observation
+        mass=args.mass, friction=args.friction, observation=args.observation
     )
 
     # a given pile poses the whole scene (check_scene); else goals, if given, join a sampled one

@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import metrics, scene
 from ..grid import Grid
-from ..scene import DEFAULT_SIZES
+from ..scene import DEFAULT_FRICTION, DEFAULT_MASS, DEFAULT_SIZES
 from . import bodies
 from .camera import TopDownCamera
 from .rgbd_camera import RGBDCamera, object_perception
@@ -39,8 +39,8 @@ class EnvConfig:
     num_objects: int = 50
     object_size: float | None = None
     size_range: tuple[float, float] | None = None
-    mass: float = 0.01
-    friction: float = 0.5
+    mass: float = DEFAULT_MASS
+    friction: float = DEFAULT_FRICTION
     pile_center: tuple[float, float] = (0.5, 0.0)
     pile_spread: float = 0.04  # radius (m) of the disc the pile is dropped into
     pusher_length: float = 0.05
