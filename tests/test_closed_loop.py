@@ -192,3 +192,33 @@ def test_optimism_statistics_on_hand_made_records():
     by_push = padded_success([a, b])  # a stopped at success: its 1.0 carried on
     np.testing.assert_allclose(by_push, [[0.5, 1.0, 1.0, 1.0], [1.0, 0.9, 0.94, 0.96]])
     assert gain_stats([{"pushes": [_push(0, 0.1, 1.0)]}]) is None  # a planner without predictions
+
+
+def test_a_loop_replayed_at_a_stay_threshold_is_the_loop_run_with_it(env, model):
+    from nfd_taichi.evaluation.optimism import stayed_at
+    from nfd_taichi.evaluation.rollout_config import budget_label, run_key
+
+    def trial(min_gain):
+        cfg = config_for_model(model, planner="rs", samples=8, seed=0, min_gain=min_gain)
+        rec = run_episode(env, model, "gather", cfg, seed=11, pushes=3, stop_at_success=False)
+        rec.update(split="dev", setting="gather", planner_name="rs", trial=0, scene_options={},
+                   budget=budget_label("rs", cfg), key=run_key("dev", "gather", "rs", cfg, 0))  # fmt: skip
+        return rec
+
+    recorded = trial(0.0)
+    gains = [p["predicted_gain"] for p in recorded["pushes"]]
+    assert len(gains) == 3 and all(g > 0 for g in gains)
+    threshold = sorted(gains)[1]  # stays at the first push predicted to gain no more
+    run = trial(threshold)
+    replay = stayed_at(recorded, threshold)
+    assert replay["key"] == run["key"] != recorded["key"] and replay["budget"] == run["budget"]
+    assert replay["stopped"] == run["stopped"] == {"push": replay["stopped"]["push"], "why": "stay"}
+    assert len(replay["pushes"]) == len(run["pushes"]) < 3
+    for a, b in zip(replay["pushes"], run["pushes"], strict=True):
+        for k in ("stay", "success", "cost", "predicted_cost"):
+            assert a.get(k) == pytest.approx(b.get(k)), k
+        np.testing.assert_allclose(a["waypoints"], b["waypoints"])
+    assert replay["final_object_poses"] is None  # what the objects did then is not recorded
+    assert stayed_at(recorded, 0.0)["pushes"] == recorded["pushes"]  # nothing below every gain
+    assert stayed_at(run, 0.0) is None  # a lower threshold than it was run with
+    assert stayed_at({**recorded, "planner": {**recorded["planner"], "horizon": 2}}, 5.0) is None

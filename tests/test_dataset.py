@@ -24,7 +24,7 @@ from nfd_taichi.data.generate import (
     resample_path,
     sample_push,
 )
-from nfd_taichi.sim.env import EnvConfig
+from nfd_taichi.sim.env import EnvConfig, PileEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(num_objects=6, pile_spread=0.025)
@@ -543,3 +543,26 @@ def test_the_scene_physics_of_the_command_line_are_the_files(tmp_path):
     assert a.meta["objects"]["friction"] == EnvConfig().friction
     # same seed, same pushes drawn: the fields differ only by the physics
     assert not np.array_equal(a.s_t[:], b.s_t[:])
+
+
+def test_a_push_faults_where_an_object_crosses_a_side_not_where_one_lay_outside():
+    from nfd_taichi.data.generate import push_fault
+
+    env = PileEnv(EnvConfig(num_objects=2))
+    g = env.grid
+    y = g.center[1]
+    quat = [0.0, 0.0, 0.0, 1.0]
+    # one cube beyond the +x side from the start, one inside near it
+    states = [[g.x_max + 0.05, y + 0.1, 0.005, *quat], [g.x_max - 0.03, y, 0.005, *quat]]
+    yaw = np.pi / 2  # the blade faces +x
+    try:
+        env.reset(options={"object_states": states})
+        aside = np.array([[g.x_min + 0.05, y, yaw], [g.x_min + 0.10, y, yaw]])
+        _, _, _, _, info = env.step(aside)
+        assert push_fault(info, aside, env, PushConfig()) is None  # the outside one never moved in
+        across = np.array([[g.x_max - 0.09, y, yaw], [g.x_max - 0.006, y, yaw]])
+        _, _, _, _, info = env.step(across)
+        assert env.object_poses()[1, 0] > g.x_max  # pushed over the side
+        assert push_fault(info, across, env, PushConfig()) == "left_workspace"
+    finally:
+        env.close()

@@ -231,6 +231,16 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     for r in paired:
         assert r["success_after"] == r["success_before"] == pytest.approx(final[r["setting"]])
         assert r["difference"] == 0.0
+    # --stay-at: every trial also as its loop would have run staying at that predicted gain
+    stays, kept = tmp_path / "stays", tmp_path / "kept.jsonl.gz"
+    argv_stay = ["summarize", str(out), "--report", str(stays), "--stay-at", "1e9"]
+    assert evaluate.main([*argv_stay, "--archive", str(kept)]) == 0
+    stay_rows = json.loads(stays.with_suffix(".json").read_text())["rows"]
+    replayed = [r for r in stay_rows if "stays at gain ≤ 1e+09" in r["budget"]]
+    assert len(stay_rows) == 2 * len(rows) and len(replayed) == len(rows)
+    assert all(r["stopped"]["stay"] == r["trials"] and r["gain"] is None for r in replayed)
+    assert read_records(kept) == read_records(out / "trials.jsonl")  # the recorded trials only
+    assert evaluate.main([*argv_stay, "--worst-figures"]) == 2  # replays know no final poses
 
 
 def test_leftover_counts_classify_objects_outside_the_goal():

@@ -122,6 +122,21 @@ def add_workspace_argument(parser) -> None:
     parser.add_argument("--workspace", metavar="SIDE|XxY", help=WORKSPACE_HELP)
 
 
+def number_list(item: Callable[[str], float]) -> Callable[[str], tuple[float, ...]]:
+    """An argparse type for ``a,b,c`` lists of numbers, each parsed by ``item``."""
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            items = tuple(item(t) for t in text.split(",") if t)
+        except (ValueError, argparse.ArgumentTypeError) as e:
+            raise argparse.ArgumentTypeError(f"{text!r}: {e}") from None
+        if not items:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected numbers like 5,10")
+        return items
+
+    return parse
+
+
 def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
     """An argparse type for ``a,b,c`` lists whose items must be in ``choices``."""
 

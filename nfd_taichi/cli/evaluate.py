@@ -150,6 +150,18 @@ def _summarize(args, command: str) -> int:
     if repeats:
         print(f"{repeats} trial records found in more than one source, counted once",
               file=sys.stderr)  # fmt: skip
+    recorded = records
+    if args.stay_at:
+        from ..evaluation.optimism import stayed_at
+
+        if args.worst_figures:
+            raise ValueError("--worst-figures needs the final poses a --stay-at replay lacks")
+        keys = {r["key"] for r in records}
+        replays = [x for gain in args.stay_at for r in recorded
+                   if (x := stayed_at(r, gain)) is not None and x["key"] not in keys]  # fmt: skip
+        if not replays:
+            raise ValueError(f"--stay-at {args.stay_at}: no trial here can be replayed so")
+        records = recorded + replays
     base = None
     if args.paired:
         base = unique_records(
@@ -170,7 +182,7 @@ def _summarize(args, command: str) -> int:
     write_rollout_report(args.report, records, command, worst_figures=args.worst_figures,
                          policies=policies)  # fmt: skip
     if args.archive:
-        write_archive(args.archive, records)
+        write_archive(args.archive, recorded)
     print(Path(args.report).with_suffix(".md").read_text())
     if rows is not None:
         stem = f"{args.report}_paired"

@@ -20,6 +20,8 @@ from .common import (
     add_weight_argument,
     add_workspace_argument,
     comma_list,
+    non_negative_float,
+    number_list,
     positive_int,
     size_range,
 )
@@ -139,6 +141,11 @@ def add_summarize_parser(sub: argparse._SubParsersAction) -> None:
                    "commit=2d9b6cb4c364; repeatable, each one drops its own matches")  # fmt: skip
     s.add_argument("--base-where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
                    help="the same for the --paired base records")  # fmt: skip
+    s.add_argument("--stay-at", type=number_list(non_negative_float), metavar="GAIN[,GAIN...]",
+                   help="add every trial replayed as its loop would have run with --min-gain "
+                   "GAIN: the stay changes no plan, so the loop is the recorded one up to the "
+                   "first push predicted to gain no more (plan-cost units); the archive keeps "
+                   "the recorded trials only")  # fmt: skip
 
 
 def add_sweep_parser(sub: argparse._SubParsersAction) -> None:

@@ -221,8 +221,12 @@ def push_fault(info: dict, waypoints: np.ndarray, env: PileEnv, push_cfg: PushCo
     fields, poses = info["fields"], info["waypoint_object_poses"]
     if not (np.isfinite(fields).all() and np.isfinite(poses).all()):
         return "nan"
+    # an object crossing a workspace side adds or takes mass the field cannot explain; one
+    # that lay outside throughout (a slippery drop scatters some) changes nothing in it
     states = info["object_states"]
-    if (~env.grid.contains(states[:, :2])).any() or (states[:, 2] < -0.005).any():
+    inside = [env.grid.contains(p[:, :2]) for p in poses]
+    inside.append(env.grid.contains(states[:, :2]) & (states[:, 2] >= -0.005))
+    if any((now != inside[0]).any() for now in inside[1:]):
         return "left_workspace"
     if info["blocked"]:
         dev = np.hypot(*(info["reached"][:, :2] - waypoints[:, :2]).T).max()

@@ -4,6 +4,8 @@ pushes repeated after they changed nothing."""
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 
 from ..planning.search import AVOID_RADIUS
@@ -107,3 +109,56 @@ def padded_success(records: list[dict]) -> np.ndarray:
         s = [p["success"] for p in r["pushes"]][:n]
         rows.append(s + [s[-1]] * (n - len(s)))
     return np.asarray(rows, dtype=np.float64)
+
+
+def stayed_at(record: dict, min_gain: float) -> dict | None:
+    """The trial ``record`` as its loop would have run with ``PlannerConfig.min_gain`` =
+    ``min_gain``: the stay is decided after the search and changes no plan, so the loop is
+    the recorded one up to the first push predicted to gain no more than ``min_gain``, where
+    it stays (the metrics of the push before; the objects' final poses are then unknown,
+    None). None for a record that cannot be replayed so: a planner without a predicted gain,
+    a horizon of several pushes (its stay weighs the later pushes), or one recorded with a
+    higher threshold than ``min_gain``."""
+    from ..planning import PlannerConfig, Weights
+    from .rollout_config import budget_label, run_key
+
+    cfg = record.get("planner", {})
+    recorded = cfg.get("min_gain", 0.0)
+    if cfg.get("horizon", 1) != 1 or (recorded is not None and recorded > min_gain):
+        return None
+    if not any(p.get("predicted_gain") is not None for p in record["pushes"]):
+        return None
+    initial = record.get("initial", {})  # the loop's metrics before any push (run_episode)
+    pushes, before = [], {"cost": initial.get("cost"), "normalized_cost": 1.0,
+                          "success": initial.get("success")}  # fmt: skip
+    cut = False
+    for p in record["pushes"]:
+        gain = p.get("predicted_gain")
+        if not p.get("stay") and gain is not None and gain <= min_gain:
+            metrics = {k: before[k] for k in ("cost", "normalized_cost", "success")}
+            pushes.append({"push": p["push"], "stay": True, "planning_time": p["planning_time"],
+                           "predicted_cost": p["predicted_cost"],
+                           "still_cost": p["predicted_cost"] + gain, "feasible": p["feasible"],
+                           "waypoints": p["waypoints"], "blocked": False, **metrics})  # fmt: skip
+            cut = True
+            break
+        pushes.append(p)
+        before = p
+    names = {f.name for f in fields(PlannerConfig)}
+    planner = PlannerConfig(**{k: v for k, v in cfg.items() if k in names and k != "min_gain"},
+                            min_gain=min_gain)  # fmt: skip
+    known = {f.name for f in fields(Weights)}
+    weights = Weights(**{k: tuple(v) if isinstance(v, list) else v  # JSON made tuples lists
+                         for k, v in (record.get("weights") or {}).items() if k in known})
+    keep_going = record["budget"].endswith(", on after success")
+    out = {**record, "pushes": pushes, "planner": {**cfg, "min_gain": min_gain}}
+    out["key"] = run_key(record.get("split", "dev"), record["setting"], record["planner_name"],
+                         planner, record["trial"], weights, record.get("scene_options"),
+                         keep_going)  # fmt: skip
+    out["budget"] = budget_label(record["planner_name"], planner, weights) + (
+        ", on after success" if keep_going else ""
+    )
+    if cut:
+        out["stopped"] = {"push": pushes[-1]["push"], "why": "stay"}
+        out["final_object_poses"] = None
+    return out

@@ -170,7 +170,7 @@ def paired_table(rows: list[dict]) -> str:
     for r in rows:
         left = (
             f"{r['left_outside_before']} → {r['left_outside_after']}"
-            if r["left_outside_before"] is not None
+            if r["left_outside_before"] is not None and r["left_outside_after"] is not None
             else "–"
         )
         body.append(

@@ -82,8 +82,11 @@ def mean_and_se(values) -> tuple[float, float]:
     return float(v.mean()), se
 
 
-def record_leftovers(record: dict) -> dict[str, int]:
-    """``metrics.leftover_counts`` of a trial record's final object poses."""
+def record_leftovers(record: dict) -> dict[str, int] | None:
+    """``metrics.leftover_counts`` of a trial record's final object poses; None where the
+    record does not know them (a loop replayed from its records, ``optimism.stayed_at``)."""
+    if record.get("final_object_poses") is None:
+        return None
     grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
     xy = np.asarray(record["final_object_poses"], dtype=np.float64)[:, :2]
     return metrics.leftover_counts(xy, record["goals"], grid)
@@ -164,7 +167,8 @@ def summarize(records: list[dict]) -> list[dict]:
                 # with a robot executing each push while the next is planned ahead (if so)
                 "median_loop_time": float(np.median(loop)) if loop else None,
                 "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
-                "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]} if left else None,
+                "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]}
+                if left and None not in left else None,
                 "paper_cost": paper_cost,
                 "paper_success": paper_success,
                 "gain": gain_stats(rs),
@@ -248,6 +252,12 @@ def split_gaps(rows: list[dict]) -> list[dict]:
     return out
 
 
+def _outside(records: list[dict]) -> int | None:
+    """The objects ``records`` left outside the goals in all, None where one does not know."""
+    counts = [record_leftovers(r) for r in records] if records[0]["goals"] else [None]
+    return None if None in counts else sum(c["outside"] for c in counts)
+
+
 def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
     setting, scene, planner and trial number (any budget), over the trials both have — the mean of
@@ -282,10 +292,7 @@ def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
         after = np.array([r["pushes"][-1]["success"] for r, _ in pairs])
         before = np.array([b["pushes"][-1]["success"] for _, b in pairs])
         diff, se = mean_and_se(after - before)
-        left = [
-            sum(record_leftovers(x)["outside"] for x in side) if side[0]["goals"] else None
-            for side in ([b for _, b in pairs], [r for r, _ in pairs])
-        ]
+        left = [_outside(side) for side in ([b for _, b in pairs], [r for r, _ in pairs])]
         rows.append(
             {
                 **dict(zip(GROUP_FIELDS, group, strict=True)),
