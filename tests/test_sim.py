@@ -344,3 +344,23 @@ def test_beans_come_to_rest_as_a_pile_and_are_pushed():
         assert after["object_poses"][:, 0].max() > xy[:, 0].max()
     finally:
         e.close()
+
+
+def test_a_slippery_push_is_observed_at_rest_once_told_to_settle():
+    start = flat_states([(0.45, 0.0), (0.46, 0.012), (0.46, -0.012)])
+    w = straight(0.39, 0.55)
+
+    def push(settle: bool) -> tuple[dict, float]:
+        env = PileEnv(EnvConfig(num_objects=3, friction=0.2, settle_after_push=settle))
+        try:
+            env.reset(options={"object_states": start})
+            info = env.step(w)[4]
+            return info, env._max_speed()
+        finally:
+            env.close()
+
+    (moving, speed), (rested, rest_speed) = push(False), push(True)
+    assert speed > EnvConfig().settle_speed > rest_speed  # carried cubes slide on at 0.2
+    # the waypoints' fields are the same either way: only the observation after waits
+    np.testing.assert_array_equal(rested["fields"], moving["fields"])
+    assert rested["object_poses"][:, 0].max() > moving["object_poses"][:, 0].max()  # slid on

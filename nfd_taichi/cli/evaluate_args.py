@@ -94,6 +94,9 @@ def add_rollout_parser(sub: argparse._SubParsersAction) -> None:
                    help="blade length, m (the model renders the same blade)")  # fmt: skip
     g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")
     g.add_argument("--friction", type=float, default=e.friction, help=FRICTION_HELP)
+    g.add_argument("--settle-after-push", action="store_true",
+                   help="after each push's lift, wait until every object rests before the "
+                   "field is observed (a slippery table's cubes slide on)")  # fmt: skip
     g.add_argument("--observation", choices=OBSERVATIONS, default=e.observation,
                    help="the planner's field: the segmentation render, or the one perceived "
                    "in the RGB-D camera's image (costs and success stay true)")  # fmt: skip

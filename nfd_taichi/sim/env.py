@@ -55,6 +55,9 @@ class EnvConfig:
     solver_iterations: int = 10
     settle_time: float = 1.0  # max seconds of settling after the pile is dropped
     settle_speed: float = 0.005  # settled once no object moves faster (m/s)
+    # after each push's lift, step on until every object rests (at most settle_time), so the
+    # field observed is of a scene at rest, as a camera sees it once the arm is out of view
+    settle_after_push: bool = False
     supersample: int = 4
     block_tolerance: float = 0.003  # pusher this far (m) behind its target = blocked
     # "segmentation": the top-down render (ground truth); "camera": the field perceived in
@@ -247,6 +250,14 @@ class PileEnv:
             if s % 24 == 23 and self._max_speed() < cfg.settle_speed:
                 break
 
+    def _come_to_rest(self) -> None:
+        """Step until no object moves faster than ``settle_speed`` (none if none does)."""
+        cfg = self.config
+        for _ in range(int(cfg.settle_time / cfg.time_step)):
+            if self._max_speed() < cfg.settle_speed:
+                break
+            self._physics_step()
+
     def _max_speed(self) -> float:
         c = self.client
         return max(np.linalg.norm(c.getBaseVelocity(b)[0]) for b in self.bodies.objects)
@@ -433,6 +444,8 @@ class PileEnv:
         park = self._park
         c.resetBasePositionAndOrientation(b.pusher, park.tolist(), [0, 0, 0, 1])
         c.changeConstraint(b.pusher_constraint, park.tolist(), maxForce=bodies.PUSHER_MAX_FORCE)
+        if cfg.settle_after_push:
+            self._come_to_rest()
         self.num_pushes += 1
         truth = self.true_field()
         obs = truth if self.rgbd is None else self._perceive()
