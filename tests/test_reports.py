@@ -210,3 +210,20 @@ def test_by_push_legend_names_what_sets_each_row_apart(tmp_path):
         r["mean_success_by_push"], r["se_success_by_push"] = [0.2, 0.5], [0.01, 0.02]
     save_by_push_figure(rows, tmp_path / "f.png", policies)
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_pairs_across_a_scene_option_or_a_planner_match_the_same_seeds():
+    from nfd_taichi.evaluation.summary import paired_comparison
+
+    base = [_trial_record(t, s, 0.1) for t, s in ((0, 0.5), (1, 0.7))]
+    settled = [{**_trial_record(t, s, 0.1), "scene_label": "friction=0.2,settle_after_push=True"}
+               for t, s in ((0, 0.6), (1, 0.6))]  # fmt: skip
+    assert paired_comparison(settled, base) == []  # another scene: no trial of its own
+    (row,) = paired_comparison(settled, base, across=["scene"])
+    assert row["trials"] == 2 and row["difference"] == pytest.approx(0.0)
+    assert (row["success_before"], row["success_after"]) == pytest.approx((0.6, 0.6))
+    expert = [{**r, "planner_name": "expert", "model": "none"} for r in base[:1]]
+    (row,) = paired_comparison(settled, expert, across=["scene", "planner"])
+    assert row["trials"] == 1 and row["difference"] == pytest.approx(0.1)  # 0.6 against 0.5
+    with pytest.raises(ValueError, match="cannot pair across"):
+        paired_comparison(settled, base, across=["budget"])

@@ -176,7 +176,7 @@ def _summarize(args, command: str) -> int:
         policies = policy_costs(args.policies)
     rows = None
     if base is not None:  # refused before anything is written
-        rows = paired_comparison(records, base)
+        rows = paired_comparison(records, base, args.pair_across)
         if not rows:
             raise ValueError("--paired: no trial of the base folders matches these trials")
     write_rollout_report(args.report, records, command, worst_figures=args.worst_figures,
@@ -188,13 +188,18 @@ def _summarize(args, command: str) -> int:
         stem = f"{args.report}_paired"
         body = paired_table(rows) + (
             "\nPer-trial difference in final success against the base folders' trial of the "
-            "same split, setting, scene, planner and number (and model, where the base holds "
-            "several); ± is its standard error.\n"
+            f"same {_pairing_fields(args.pair_across)} and number (and model, where the base "
+            "holds several); ± is its standard error.\n"
         )
         write_report(stem, "Paired comparison", body, {"rows": rows},
                      provenance(command, seeds_of(records)))  # fmt: skip
         print(body)
     return 0
+
+
+def _pairing_fields(across: list[str]) -> str:
+    kept = [f for f in ("split", "setting", "scene", "planner") if f not in across]
+    return ", ".join(kept)
 
 
 def _sweep(args, command: str) -> int:

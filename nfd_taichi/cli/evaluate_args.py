@@ -7,6 +7,7 @@ import argparse
 
 from ..evaluation.rollout_config import PRESETS, SETTINGS, RolloutConfig
 from ..evaluation.seeds import SPLITS
+from ..evaluation.summary import PAIR_FIELDS
 from ..models import MODELS
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
 from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
@@ -144,6 +145,10 @@ def add_summarize_parser(sub: argparse._SubParsersAction) -> None:
                    "commit=2d9b6cb4c364; repeatable, each one drops its own matches")  # fmt: skip
     s.add_argument("--base-where", action="append", default=[], metavar="FIELD=VALUE[|VALUE]",
                    help="the same for the --paired base records")  # fmt: skip
+    s.add_argument("--pair-across", action="append", default=[], choices=PAIR_FIELDS,
+                   help="pair a trial with the base's of the same seeds whatever its scene "
+                   "option (or its planner): e.g. --settle-after-push against the plain scene, "
+                   "a planner against the expert (narrowed by --base-where)")  # fmt: skip
     s.add_argument("--stay-at", type=number_list(non_negative_float), metavar="GAIN[,GAIN...]",
                    help="add every trial replayed as its loop would have run with --min-gain "
                    "GAIN: the stay changes no plan, so the loop is the recorded one up to the "

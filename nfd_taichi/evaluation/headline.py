@@ -51,6 +51,16 @@ LABEL = FromRow()
 
 
 @dataclass(frozen=True)
+class Beside:
+    """A column read from another record of the row's report: the one with the row's own
+    values of ``same`` and ``where``'s values besides (the expert's trials beside a planner's)."""
+
+    cell: Cell
+    where: Mapping[str, Any]
+    same: tuple[str, ...] = ("split", "setting", "scene")
+
+
+@dataclass(frozen=True)
 class Row:
     label: str  # in words: what the README tells a reader the row is
     report: str  # the report's name in docs/results
@@ -67,7 +77,7 @@ def row(label: str, report: str, /, *cells: Cell, **where: Any) -> Row:
 class Table:
     title: str  # the caption's head
     caption: Callable[[Reports, Sequence[Record]], str]  # the rest, from the selected records
-    columns: tuple[tuple[str, Cell | FromRow], ...]  # header and cell; a link column follows
+    columns: tuple[tuple[str, Cell | FromRow | Beside], ...]  # header, cell; a link follows
     rows: tuple[Row, ...]
 
 
@@ -278,11 +288,15 @@ def load_reports(folder: str | Path, names: Sequence[str]) -> dict[str, Mapping]
     return reports
 
 
-def _text(cell: Cell | FromRow, r: Row, record: Record) -> str:
+def _text(cell: Cell | FromRow | Beside, r: Row, record: Record, reports: Reports) -> str:
     if isinstance(cell, FromRow):
         if cell.index is None:
             return r.label
         cell = r.cells[cell.index]
+    if isinstance(cell, Beside):
+        where = {**{k: record[k] for k in cell.same}, **cell.where}
+        (record,) = select(r.report, reports[r.report], where)
+        cell = cell.cell
     return cell if isinstance(cell, str) else cell(record)
 
 
@@ -297,7 +311,7 @@ def render(table: Table, reports: Reports) -> list[str]:
         cells = []
         for header, cell in table.columns:
             try:
-                texts = [_text(cell, r, record) for record in records]
+                texts = [_text(cell, r, record, reports) for record in records]
             except KeyError as e:
                 raise ValueError(
                     f"report {r.report}: the record with {describe(r.where)} has no field {e}"

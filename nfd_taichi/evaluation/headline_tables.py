@@ -11,6 +11,7 @@ from .headline import (
     DASH,
     LABEL,
     LINK,
+    Beside,
     FromRow,
     Record,
     Reports,
@@ -79,8 +80,9 @@ def closed_loop_caption(reports: Reports, records: Sequence[Record]) -> str:
 def zero_shot_caption(reports: Reports, records: Sequence[Record]) -> str:
     planner = _only({r["planner"] for r in records}, "planner")
     return (
-        f"NFD-{planner.capitalize()}, the U-Net, {_split_and_trials(records)}, one"
-        f" training-scene property changed; camera: {_link('rollout_camera')}"
+        f"NFD-{planner.capitalize()}, the default model, {_split_and_trials(records)}, one"
+        " training-scene property changed (friction: each body's, pybullet multiplies them);"
+        f" the U-Net: {_link('generalization')}; camera: {_link('rollout_camera')}"
     )
 
 
@@ -156,10 +158,13 @@ CLOSED_LOOP_ROWS = (
 )  # fmt: skip
 
 ZERO_SHOT_ROWS = (
-    row("200 small octahedra", "generalization", scene="num_objects=200,objects=octahedra", planner="curve"),
-    row("pusher 7.5 / 4 cm", "generalization", scene=("pusher_length=0.075", "pusher_length=0.04"), planner="curve"),
-    row("friction 0.2 / 1", "generalization", scene=("friction=0.2", "friction=1"), planner="curve"),
-    row("table 0.6 × 0.6 / 0.5 × 1 m", "generalization", scene=("workspace=0.6x0.6", "workspace=0.5x1"), planner="curve"),
+    row("200 octahedra / 300 beans / cubes of 0.6–1.5 cm", "generalization_transport", planner="curve", scene=(
+        "num_objects=200,objects=octahedra", "num_objects=300,objects=beans,size_range=0.006-0.01", "size_range=0.006-0.015")),
+    row("pusher 7.5 / 4 cm", "generalization_transport", scene=("pusher_length=0.075", "pusher_length=0.04"), planner="curve"),
+    row("friction 0.1 / 0.2 / 1", "generalization_transport", scene=("friction=0.1", "friction=0.2", "friction=1"), planner="curve"),
+    row("mass ×0.1 / ×10 / ×0.1 at friction 0.2", "generalization_transport", planner="curve",
+        scene=("mass=0.001", "mass=0.1", "friction=0.2,mass=0.001")),
+    row("25 / 100 / 150 cubes", "generalization_transport", scene=("num_objects=25", "num_objects=100", "num_objects=150"), planner="curve"),
 )  # fmt: skip
 
 PREDICTION_ROWS = (
@@ -210,8 +215,7 @@ TABLES = (
         (
             ("scene", LABEL),
             ("success ± s.e.", SUCCESS),
-            ("norm. cost ± s.e.", COST),
-            ("paper cost", value_of("paper_cost", "{:.4g}")),
+            ("scripted expert, same scenes", Beside(SUCCESS, {"planner": "expert"})),
         ),
         ZERO_SHOT_ROWS,
     ),

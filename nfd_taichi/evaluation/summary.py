@@ -4,6 +4,7 @@ and standard errors over trials, and paired differences against a base run."""
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -258,17 +259,26 @@ def _outside(records: list[dict]) -> int | None:
     return None if None in counts else sum(c["outside"] for c in counts)
 
 
-def paired_comparison(records: list[dict], base: list[dict]) -> list[dict]:
+PAIR_FIELDS = ("scene", "planner")  # what a pairing may look across (``paired_comparison``)
+
+
+def paired_comparison(records: list[dict], base: list[dict], across: Sequence[str] = ()) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
     setting, scene, planner and trial number (any budget), over the trials both have — the mean of
-    each, the mean difference and its standard error, and the objects left outside. The base
+    each, the mean difference and its standard error, and the objects left outside. ``across``
+    (of ``PAIR_FIELDS``) drops the scene or the planner from that match: a scene option against
+    the plain scene's trials of the same seeds, a planner against another's. The base
     trial of the same model is taken where the base has one (a base of several models pairs
     each model with itself), else the base's only trial of that number (one model against
     another); ``ValueError`` where several base models hold it and none is the record's."""
+    bad = sorted(set(across) - set(PAIR_FIELDS))
+    if bad:
+        raise ValueError(f"cannot pair across {bad}: choose from {list(PAIR_FIELDS)}")
 
     def trial_of(r: dict) -> tuple:
-        return (r.get("split", "dev"), r["setting"], r.get("scene_label", ""), r["planner_name"],
-                r["trial"])  # fmt: skip
+        return (r.get("split", "dev"), r["setting"],
+                "" if "scene" in across else r.get("scene_label", ""),
+                "" if "planner" in across else r["planner_name"], r["trial"])  # fmt: skip
 
     by_trial: dict[tuple, dict[str, dict]] = {}
     for r in base:
