@@ -80,9 +80,8 @@ def closed_loop_caption(reports: Reports, records: Sequence[Record]) -> str:
 def zero_shot_caption(reports: Reports, records: Sequence[Record]) -> str:
     planner = _only({r["planner"] for r in records}, "planner")
     return (
-        f"NFD-{planner.capitalize()}, the default model, {_split_and_trials(records)}, one"
-        " training-scene property changed (friction: each body's, pybullet multiplies them);"
-        f" the U-Net: {_link('generalization')}; camera: {_link('rollout_camera')}"
+        f"NFD-{planner.capitalize()}, default model, {_split_and_trials(records)}; friction per"
+        f" body (a contact: the product); camera: {_link('rollout_camera')}"
     )
 
 
@@ -158,7 +157,7 @@ CLOSED_LOOP_ROWS = (
 )  # fmt: skip
 
 ZERO_SHOT_ROWS = (
-    row("200 octahedra / 300 beans / cubes of 0.6–1.5 cm", "generalization_transport", planner="curve", scene=(
+    row("200 octahedra / 300 beans / mixed cubes", "generalization_transport", planner="curve", scene=(
         "num_objects=200,objects=octahedra", "num_objects=300,objects=beans,size_range=0.006-0.01", "size_range=0.006-0.015")),
     row("pusher 7.5 / 4 cm", "generalization_transport", scene=("pusher_length=0.075", "pusher_length=0.04"), planner="curve"),
     row("friction 0.1 / 0.2 / 1", "generalization_transport", scene=("friction=0.1", "friction=0.2", "friction=1"), planner="curve"),
