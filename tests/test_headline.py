@@ -94,9 +94,13 @@ def test_a_missing_record_names_the_report_and_the_selector(results):
 
 
 def test_an_ambiguous_selector_fails_as_loudly(results):
-    _edit(results, "generalization", lambda report: report["rows"].append(report["rows"][-1]))
+    def twice(report: dict) -> None:
+        (row,) = [r for r in report["rows"] if r["scene"] == "friction=1" and r["planner"] == "curve"]
+        report["rows"].append(row)
+
+    _edit(results, "generalization_transport", twice)
     with pytest.raises(
-        ValueError, match=r"generalization: 2 records with scene='workspace=0.6x0.6'"
+        ValueError, match=r"generalization_transport: 2 records with .*scene='friction=1'"
     ):
         build(results)
 
