@@ -136,7 +136,7 @@ def _summarize(args, command: str) -> int:
     from ..evaluation.render import paired_table
     from ..evaluation.report import seeds_of, write_rollout_report
     from ..evaluation.store import record_filter, records_of, unique_records, write_archive
-    from ..evaluation.summary import paired_comparison
+    from ..evaluation.summary import paired_comparison, paired_on
     from ..reports import provenance, write_report
 
     keep, keep_base = record_filter(args.where), record_filter(args.base_where)
@@ -188,18 +188,13 @@ def _summarize(args, command: str) -> int:
         stem = f"{args.report}_paired"
         body = paired_table(rows) + (
             "\nPer-trial difference in final success against the base folders' trial of the "
-            f"same {_pairing_fields(args.pair_across)} and number (and model, where the base "
+            f"same {paired_on(args.pair_across)} and number (and model, where the base "
             "holds several); ± is its standard error.\n"
         )
         write_report(stem, "Paired comparison", body, {"rows": rows},
                      provenance(command, seeds_of(records)))  # fmt: skip
         print(body)
     return 0
-
-
-def _pairing_fields(across: list[str]) -> str:
-    kept = [f for f in ("split", "setting", "scene", "planner") if f not in across]
-    return ", ".join(kept)
 
 
 def _sweep(args, command: str) -> int:

@@ -136,8 +136,9 @@ def _main(args, command: str) -> int:
     from ..data.physics import PhysicsRanges
 
     if args.draw_physics:
+        default = EnvConfig()
         fixed = [f"--{k.replace('_', '-')}" for k in ("size_range", "mass", "friction")
-                 if getattr(args, k) != getattr(EnvConfig(), k)]  # fmt: skip
+                 if getattr(args, k) != getattr(default, k)]  # fmt: skip
         if fixed:
             raise ValueError(f"--draw-physics draws the physics: drop {', '.join(fixed)}")
     env_cfg = EnvConfig(

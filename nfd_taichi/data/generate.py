@@ -224,9 +224,9 @@ def push_fault(info: dict, waypoints: np.ndarray, env: PileEnv, push_cfg: PushCo
     # an object crossing a workspace side adds or takes mass the field cannot explain; one
     # that lay outside throughout (a slippery drop scatters some) changes nothing in it
     states = info["object_states"]
-    inside = [env.grid.contains(p[:, :2]) for p in poses]
-    inside.append(env.grid.contains(states[:, :2]) & (states[:, 2] >= -0.005))
-    if any((now != inside[0]).any() for now in inside[1:]):
+    inside = env.grid.contains(poses[..., :2])  # [T, K], at every waypoint
+    after = env.grid.contains(states[:, :2]) & (states[:, 2] >= -0.005)
+    if (inside != inside[0]).any() or (after != inside[0]).any():
         return "left_workspace"
     if info["blocked"]:
         dev = np.hypot(*(info["reached"][:, :2] - waypoints[:, :2]).T).max()

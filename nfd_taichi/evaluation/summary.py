@@ -262,6 +262,11 @@ def _outside(records: list[dict]) -> int | None:
 PAIR_FIELDS = ("scene", "planner")  # what a pairing may look across (``paired_comparison``)
 
 
+def paired_on(across: Sequence[str] = ()) -> str:
+    """The fields a paired trial matches its base on, in words, ``across`` left out."""
+    return ", ".join(f for f in ("split", "setting", "scene", "planner") if f not in across)
+
+
 def paired_comparison(records: list[dict], base: list[dict], across: Sequence[str] = ()) -> list[dict]:
     """Per group of ``records``: final success against ``base``'s trial of the same split,
     setting, scene, planner and trial number (any budget), over the trials both have — the mean of
