@@ -89,6 +89,21 @@ def test_scene_options_reach_the_env_and_the_model_render():
         RolloutConfig(scene={"objects": "spheres"})
 
 
+def test_a_drop_friction_joins_each_preset_scene_whose_friction_differs():
+    from nfd_taichi.evaluation.rollout_config import PRESETS, RolloutConfig, rollout_scenes
+
+    scenes = rollout_scenes({"drop_friction": 0.5}, "physics")
+    assert len(scenes) == len(PRESETS["physics"])
+    for sc, plain in zip(scenes, PRESETS["physics"].values(), strict=True):
+        slippery = plain.get("friction", 0.5) != 0.5
+        assert sc == ({**plain, "drop_friction": 0.5} if slippery else plain)
+        RolloutConfig(scene=sc)
+    assert rollout_scenes({"friction": 0.2, "drop_friction": 0.2}) == [{"friction": 0.2}]
+    assert rollout_scenes({"drop_friction": 0.5}) == [{}]  # the training scene, unlabelled
+    with pytest.raises(ValueError, match="sets the scene; drop \\['friction'\\]"):
+        rollout_scenes({"friction": 0.2}, "physics")
+
+
 def test_success_counts_centres_for_every_object_kind():
     from nfd_taichi import Grid, metrics
 

@@ -364,3 +364,26 @@ def test_a_slippery_push_is_observed_at_rest_once_told_to_settle():
     # the waypoints' fields are the same either way: only the observation after waits
     np.testing.assert_array_equal(rested["fields"], moving["fields"])
     assert rested["object_poses"][:, 0].max() > moving["object_poses"][:, 0].max()  # slid on
+
+
+def test_a_pile_dropped_at_another_friction_forms_as_there_then_takes_the_tables():
+    def drop(friction: float, drop_friction: float | None) -> tuple[np.ndarray, list[float]]:
+        env = PileEnv(EnvConfig(num_objects=20, friction=friction, drop_friction=drop_friction))
+        try:
+            env.reset(seed=3)
+            b = env.bodies
+            held = [env.client.getDynamicsInfo(i, -1)[1] for i in (b.table, b.pusher, *b.objects)]
+            return env.object_poses()[:, :2], held
+        finally:
+            env.close()
+
+    def spread(xy: np.ndarray) -> float:
+        return float(np.percentile(np.hypot(*(xy - np.median(xy, 0)).T), 95))
+
+    plain, held = drop(0.1, None)
+    formed, held_formed = drop(0.1, 0.5)
+    assert held == held_formed == [0.1] * len(held)  # the table's friction for the pushes
+    # at 0.1 the towers of the drop slide apart; dropped at 0.5 the pile stays a pile
+    assert spread(formed) < 0.5 * spread(plain)
+    # dropped at its own friction, the scene is the plain one
+    np.testing.assert_array_equal(drop(0.5, 0.5)[0], drop(0.5, None)[0])

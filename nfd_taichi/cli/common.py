@@ -44,6 +44,10 @@ FRICTION_HELP = (
     "each body's lateral friction (table, objects, pusher); a contact's coefficient is the "
     "product of its two bodies', so the training 0.5 is 0.25 and 0.2 is 0.04"
 )
+DROP_FRICTION_HELP = (
+    "every body's lateral friction while the pile is dropped and settles, --friction from "
+    "then on (None: --friction): the pile is formed alike on any table"
+)
 
 
 def non_negative_float(text: str) -> float:

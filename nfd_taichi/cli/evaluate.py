@@ -22,7 +22,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from ..evaluation.rollout_config import PRESETS, SCENE_OPTIONS, WORKSPACE, RolloutConfig
+from ..evaluation.rollout_config import SCENE_OPTIONS, WORKSPACE, RolloutConfig, rollout_scenes
 from ..evaluation.seeds import describe
 from ..planning.config import LEARNED_POLICIES
 from ..sim.env import EnvConfig
@@ -78,9 +78,7 @@ def _rollout(args, command: str) -> int:
     scene = {k: v for k, v in given.items() if v != getattr(base, k)}
     if args.workspace is not None:
         scene[WORKSPACE] = list(workspace_sides(args.workspace))
-    scenes = list(PRESETS[args.preset].values()) if args.preset else [scene]
-    if args.preset and scene:
-        raise ValueError(f"--preset {args.preset} sets the scene; drop {sorted(scene)}")
+    scenes = rollout_scenes(scene, args.preset)
     if set(LEARNED_POLICIES) & {*args.planners, *args.other_planners} or args.init != "none":
         check_checkpoint_file(args.policy_checkpoint, "--policy-checkpoint")
     configs = [

@@ -12,6 +12,7 @@ from ..models import MODELS
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig
 from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
+    DROP_FRICTION_HELP,
     FRICTION_HELP,
     HelpFormatter,
     add_backend_arguments,
@@ -95,6 +96,8 @@ def add_rollout_parser(sub: argparse._SubParsersAction) -> None:
                    help="blade length, m (the model renders the same blade)")  # fmt: skip
     g.add_argument("--mass", type=float, default=e.mass, help="object mass, kg")
     g.add_argument("--friction", type=float, default=e.friction, help=FRICTION_HELP)
+    g.add_argument("--drop-friction", type=non_negative_float, metavar="FRICTION",
+                   help=DROP_FRICTION_HELP + "; with --preset, in each of its scenes")
     g.add_argument("--settle-after-push", action="store_true",
                    help="after each push's lift, wait until every object rests before the "
                    "field is observed (a slippery table's cubes slide on)")  # fmt: skip

@@ -34,6 +34,7 @@ from ..planning.config import LEARNED_POLICIES
 from ..scene import DEFAULT_FRICTION, DEFAULT_MASS, DEFAULT_SIZES, GOAL_HALF_SIZE, TASKS
 from .common import (
     ALL_PLANNERS,
+    DROP_FRICTION_HELP,
     FRICTION_HELP,
     add_device_argument,
     add_planner_arguments,
@@ -98,6 +99,8 @@ def build_parser():
     )
     p.add_argument("--mass", type=positive_float, default=DEFAULT_MASS, help="object mass, kg")
     p.add_argument("--friction", type=non_negative_float, default=DEFAULT_FRICTION, help=FRICTION_HELP)
+    p.add_argument("--drop-friction", type=non_negative_float, metavar="FRICTION",
+                   help=DROP_FRICTION_HELP)  # fmt: skip
     p.add_argument(
         "--goal",
         type=float,
@@ -230,7 +233,8 @@ def _main(args, command: str) -> int:
 
     env = env_for_model(
         model, objects=args.objects, num_objects=num_objects, size_range=args.size_range,
-        mass=args.mass, friction=args.friction, observation=args.observation
+        mass=args.mass, friction=args.friction, drop_friction=args.drop_friction,
+        observation=args.observation,
     )
 
     # a given pile poses the whole scene (check_scene); else goals, if given, join a sampled one

@@ -16,7 +16,7 @@ from . import seeds
 # the EnvConfig fields a rollout may change: objects, pusher, physics and what is observed
 SCENE_OPTIONS = (
     "objects", "num_objects", "object_size", "size_range", "pusher_length", "mass", "friction",
-    "observation", "settle_after_push",
+    "observation", "settle_after_push", "drop_friction",
 )  # fmt: skip
 # and the workspace: [size_x, size_y] metres at the model's resolution and centre (absent:
 # the model's own grid), a scene option that is not an EnvConfig field
@@ -63,6 +63,25 @@ SETTINGS = {
 }
 # the paper's table: what a rollout evaluation runs unless told
 DEFAULT_SETTINGS = ("gather", "gather+obstacle", "split", "spread")
+
+
+def rollout_scenes(scene: dict, preset: str | None = None) -> list[dict]:
+    """The scenes a rollout runs: ``scene`` (options that differ from ``EnvConfig``'s), or
+    with ``preset`` each of its scenes, which ``scene`` may then only add a ``drop_friction``
+    to. A pile dropped at its scene's own friction is the plain scene: no option is added."""
+    scene = dict(scene)
+    formed = {"drop_friction": scene.pop("drop_friction")} if "drop_friction" in scene else {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}: expected one of {sorted(PRESETS)}")
+        if scene:
+            raise ValueError(f"--preset {preset} sets the scene; drop {sorted(scene)}")
+    scenes = [dict(sc) for sc in PRESETS[preset].values()] if preset is not None else [scene]
+    if formed:
+        base = EnvConfig().friction
+        scenes = [sc if formed["drop_friction"] == sc.get("friction", base)
+                  else {**sc, **formed} for sc in scenes]  # fmt: skip
+    return scenes
 
 
 def setting_task(setting: str) -> tuple[str, bool, float]:

@@ -58,6 +58,9 @@ class EnvConfig:
     # after each push's lift, step on until every object rests (at most settle_time), so the
     # field observed is of a scene at rest, as a camera sees it once the arm is out of view
     settle_after_push: bool = False
+    # the lateral friction of every body while the pile is dropped and settles (None:
+    # ``friction``); ``friction`` applies from then on, so a pile is formed alike on any table
+    drop_friction: float | None = None
     supersample: int = 4
     block_tolerance: float = 0.003  # pusher this far (m) behind its target = blocked
     # "segmentation": the top-down render (ground truth); "camera": the field perceived in
@@ -89,6 +92,8 @@ class EnvConfig:
             raise ValueError(f"num_objects must be a positive integer, got {self.num_objects}")
         if not (self.friction >= 0 and self.pile_spread >= 0):
             raise ValueError("friction and pile_spread must be non-negative")
+        if self.drop_friction is not None and not self.drop_friction >= 0:
+            raise ValueError(f"drop_friction must be non-negative, got {self.drop_friction}")
         self.pile_center = (float(self.pile_center[0]), float(self.pile_center[1]))
 
     def to_dict(self) -> dict:
@@ -160,10 +165,12 @@ class PileEnv:
             self.rng = np.random.default_rng(seed)
         self.goals = [scene.check_goal(g, self.grid) for g in options.get("goals", cfg.goals)]
         self.obstacles = [dict(o) for o in options.get("obstacles", cfg.obstacles)]
+        states = options.get("object_states")
         c = self.client
         bodies.configure_world(c, cfg.time_step, cfg.solver_iterations)
-        table = bodies.add_table(c, cfg.friction, self.grid.center, self.grid.sides)
-        states = options.get("object_states")
+        dropping = states is None and cfg.drop_friction is not None
+        friction = cfg.drop_friction if dropping else cfg.friction
+        table = bodies.add_table(c, friction, self.grid.center, self.grid.sides)
         if states is not None:
             states = np.asarray(states, dtype=np.float64)
             if states.ndim != 2 or states.shape[1] != 7 or not np.isfinite(states).all():
@@ -186,7 +193,7 @@ class PileEnv:
             pos, orn = self._drop_positions(np.asarray(center, dtype=np.float64), sizes)
         self.object_sizes = sizes
         masses = cfg.mass * (sizes / cfg.object_size) ** 3
-        objects = bodies.add_objects(c, cfg.objects, sizes, masses, cfg.friction, pos, orn)
+        objects = bodies.add_objects(c, cfg.objects, sizes, masses, friction, pos, orn)
         obstacles = [bodies.add_obstacle(c, o) for o in self.obstacles]
         for g in self.goals:
             bodies.add_goal_marker(c, g)
@@ -201,6 +208,10 @@ class PileEnv:
         self.bodies = bodies.SceneBodies(table, objects, pusher, cid, obstacles)
         self.sim_steps = 0
         if states is None:
+            self._settle()
+        if dropping and cfg.drop_friction != cfg.friction:  # the table's own friction from here
+            for body in (table, pusher, *objects):
+                c.changeDynamics(body, -1, lateralFriction=cfg.friction)
             self._settle()
         self.num_pushes = 0
         self._masks()
