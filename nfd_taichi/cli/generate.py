@@ -20,6 +20,7 @@ import sys
 from ..data.generate import PushConfig
 from ..sim.env import DEFAULT_SIZES, EnvConfig
 from .common import (
+    DROP_FRICTION_HELP,
     FRICTION_HELP,
     add_backend_arguments,
     backend_from_args,
@@ -52,6 +53,8 @@ def build_parser():
                    help="draw each object's size in LO-HI m, e.g. 0.006-0.015")  # fmt: skip
     p.add_argument("--mass", type=positive_float, default=e.mass, help="object mass, kg")
     p.add_argument("--friction", type=non_negative_float, default=e.friction, help=FRICTION_HELP)
+    p.add_argument("--drop-friction", type=non_negative_float, metavar="FRICTION",
+                   help=DROP_FRICTION_HELP + "; with --draw-physics, the drawn friction")  # fmt: skip
     p.add_argument("--pushes-per-episode", type=positive_int, default=p_.pushes_per_episode,
                    help="pushes between scene resets")  # fmt: skip
     p.add_argument("--spacing", type=float, default=p_.waypoint_spacing,
@@ -149,6 +152,7 @@ def _main(args, command: str) -> int:
         size_range=args.size_range,
         mass=args.mass,
         friction=args.friction,
+        drop_friction=args.drop_friction,
     )
     push_cfg = PushConfig(waypoint_spacing=args.spacing, pushes_per_episode=args.pushes_per_episode,
                           endgame=args.endgame, obstacle_fraction=args.obstacles)  # fmt: skip

@@ -387,6 +387,8 @@ def _meta(env_cfg: EnvConfig, push_cfg: PushConfig, seed: int) -> dict:
             **({"size_range": list(env_cfg.size_range)} if env_cfg.size_range else {}),
             "mass": env_cfg.mass,
             "friction": env_cfg.friction,
+            # the pile's friction while it forms, where it is not the table's
+            **({"drop_friction": env_cfg.drop_friction} if env_cfg.drop_friction is not None else {}),
         },
         "sim": {
             "engine": "pybullet",
