@@ -102,6 +102,15 @@ def test_a_drop_friction_joins_each_preset_scene_whose_friction_differs():
     assert rollout_scenes({"drop_friction": 0.5}) == [{}]  # the training scene, unlabelled
     with pytest.raises(ValueError, match="sets the scene; drop \\['friction'\\]"):
         rollout_scenes({"friction": 0.2}, "physics")
+    from nfd_taichi.evaluation.rollout import scene_model_and_env
+    from nfd_taichi.models import load_model
+
+    scene = {"friction": 0.1, "drop_friction": 0.5, "push_speed": 0.03}
+    _, env = scene_model_and_env(load_model(), scene)
+    try:
+        assert (env.config.friction, env.config.drop_friction, env.config.push_speed) == (0.1, 0.5, 0.03)
+    finally:
+        env.close()
 
 
 def test_success_counts_centres_for_every_object_kind():

@@ -24,6 +24,7 @@ from .common import (
     comma_list,
     non_negative_float,
     number_list,
+    positive_float,
     positive_int,
     size_range,
 )
@@ -98,6 +99,9 @@ def add_rollout_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--friction", type=float, default=e.friction, help=FRICTION_HELP)
     g.add_argument("--drop-friction", type=non_negative_float, metavar="FRICTION",
                    help=DROP_FRICTION_HELP + "; with --preset, in each of its scenes")
+    g.add_argument("--push-speed", type=positive_float, default=e.push_speed,
+                   help="the blade's speed along a push, m/s (slower: closer to the "
+                   "quasi-static pushes of the training data on a slippery table)")  # fmt: skip
     g.add_argument("--settle-after-push", action="store_true",
                    help="after each push's lift, wait until every object rests before the "
                    "field is observed (a slippery table's cubes slide on)")  # fmt: skip

@@ -16,7 +16,7 @@ from . import seeds
 # the EnvConfig fields a rollout may change: objects, pusher, physics and what is observed
 SCENE_OPTIONS = (
     "objects", "num_objects", "object_size", "size_range", "pusher_length", "mass", "friction",
-    "observation", "settle_after_push", "drop_friction",
+    "observation", "settle_after_push", "drop_friction", "push_speed",
 )  # fmt: skip
 # and the workspace: [size_x, size_y] metres at the model's resolution and centre (absent:
 # the model's own grid), a scene option that is not an EnvConfig field
