@@ -44,6 +44,10 @@ FRICTION_HELP = (
     "each body's lateral friction (table, objects, pusher); a contact's coefficient is the "
     "product of its two bodies', so the training 0.5 is 0.25 and 0.2 is 0.04"
 )
+PUSH_SPEED_HELP = (
+    "the blade's speed along a push, m/s; 0.1 × friction / 0.5 keeps the slide of a cube "
+    "once the blade stops (v²/2μg, μ = friction²) the training scene's 2 mm on a slippery table"
+)
 DROP_FRICTION_HELP = (
     "every body's lateral friction while the pile is dropped and settles, --friction from "
     "then on (None: --friction): the pile is formed alike on any table"

@@ -14,6 +14,7 @@ from ..sim.env import DEFAULT_SIZES, OBSERVATIONS, EnvConfig
 from .common import (
     DROP_FRICTION_HELP,
     FRICTION_HELP,
+    PUSH_SPEED_HELP,
     HelpFormatter,
     add_backend_arguments,
     add_device_argument,
@@ -100,8 +101,7 @@ def add_rollout_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--drop-friction", type=non_negative_float, metavar="FRICTION",
                    help=DROP_FRICTION_HELP + "; with --preset, in each of its scenes")
     g.add_argument("--push-speed", type=positive_float, default=e.push_speed,
-                   help="the blade's speed along a push, m/s (slower: closer to the "
-                   "quasi-static pushes of the training data on a slippery table)")  # fmt: skip
+                   help=PUSH_SPEED_HELP)
     g.add_argument("--settle-after-push", action="store_true",
                    help="after each push's lift, wait until every object rests before the "
                    "field is observed (a slippery table's cubes slide on)")  # fmt: skip

@@ -28,6 +28,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from ..evaluation.seeds import SPLITS, scene_seed
+from ..execution import PUSH_SPEED
 from ..perception import MIN_HEIGHT, OBJECT_HSV
 from ..planning import PLANNERS, PlannerConfig
 from ..planning.config import LEARNED_POLICIES
@@ -36,6 +37,7 @@ from .common import (
     ALL_PLANNERS,
     DROP_FRICTION_HELP,
     FRICTION_HELP,
+    PUSH_SPEED_HELP,
     add_device_argument,
     add_planner_arguments,
     add_threads_argument,
@@ -101,6 +103,7 @@ def build_parser():
     p.add_argument("--friction", type=non_negative_float, default=DEFAULT_FRICTION, help=FRICTION_HELP)
     p.add_argument("--drop-friction", type=non_negative_float, metavar="FRICTION",
                    help=DROP_FRICTION_HELP)  # fmt: skip
+    p.add_argument("--push-speed", type=positive_float, default=PUSH_SPEED, help=PUSH_SPEED_HELP)
     p.add_argument(
         "--goal",
         type=float,
@@ -234,7 +237,7 @@ def _main(args, command: str) -> int:
     env = env_for_model(
         model, objects=args.objects, num_objects=num_objects, size_range=args.size_range,
         mass=args.mass, friction=args.friction, drop_friction=args.drop_friction,
-        observation=args.observation,
+        push_speed=args.push_speed, observation=args.observation,
     )
 
     # a given pile poses the whole scene (check_scene); else goals, if given, join a sampled one
@@ -373,6 +376,7 @@ def _plan_from_image(
         model.grid,
         pusher_length=model.pusher_length,
         pusher_thickness=model.pusher_thickness,
+        push_speed=args.push_speed,
         command=command,
         image=str(args.image),
         calibration=str(args.calibration),
