@@ -168,7 +168,8 @@ class PileEnv:
         states = options.get("object_states")
         c = self.client
         bodies.configure_world(c, cfg.time_step, cfg.solver_iterations)
-        dropping = states is None and cfg.drop_friction is not None
+        # a pile dropped at another friction than the table's (a restored one is not dropped)
+        dropping = states is None and cfg.drop_friction not in (None, cfg.friction)
         friction = cfg.drop_friction if dropping else cfg.friction
         table = bodies.add_table(c, friction, self.grid.center, self.grid.sides)
         if states is not None:
@@ -209,8 +210,8 @@ class PileEnv:
         self.sim_steps = 0
         if states is None:
             self._settle()
-        if dropping and cfg.drop_friction != cfg.friction:  # the table's own friction from here
-            for body in (table, pusher, *objects):
+        if dropping:  # the table's own friction from here (the pusher has it already)
+            for body in (table, *objects):
                 c.changeDynamics(body, -1, lateralFriction=cfg.friction)
             self._settle()
         self.num_pushes = 0
