@@ -27,6 +27,11 @@ def test_planner_benchmark_quick_run():
     assert new["speedup_vs_reference"] == pytest.approx(ref["median_s"] / new["median_s"])
     assert ref["speedup_vs_reference"] == pytest.approx(1.0)
     assert "| reference |" in planner.report_body(result)
+    # the network alone: part of the push's work, every call of the push replayed
+    floor = result["network_floor"]["opt"]
+    for run in floor["runs"]:
+        assert run["calls"] > 0 and 0 < run["gflop"] <= new["gflop_per_push"] * (1 + 1e-9)
+    assert floor["median_s"] > 0 and "network alone" in planner.report_body(result)
     # the closed loop: recorded pushes replayed in fresh processes by this code and by a
     # git revision (HEAD: the same code on a clean checkout) plan the same pushes
     loop = result["loop"]

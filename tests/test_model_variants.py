@@ -312,3 +312,34 @@ def test_the_planner_hands_the_obstacle_to_a_model_that_sees_it():
         assert ("blocked" in scene.walls) == walled
         if walled:
             assert torch.equal(scene.walls["blocked"], obstacle.float())
+
+
+@pytest.mark.parametrize("stay_gate", [False, True])
+def test_the_transport_head_is_its_textbook_map_in_float64(stay_gate):
+    """Sub-pixel (i, j) of block (y, x) reads channels (i·k + j)·n + a: its shift
+    max_shift·tanh along each axis, then its gate σ; the head moves the gated mass by the
+    reference transport and leaves the rest in place. Gradients by finite differences."""
+    from nfd_taichi.fields.transport import transport_reference
+    from nfd_taichi.models.nfd_heads import apply_head
+
+    config = ModelConfig(head="transport", stay_gate=stay_gate)
+    b, h, w, k, n = 2, 8, 8, config.stem, 3 if stay_gate else 2
+    g = torch.Generator().manual_seed(3)
+    s = torch.rand(b, h, w, generator=g, dtype=torch.float64)
+    z = torch.randn(b, k * k * n, h // k, w // k, generator=g, dtype=torch.float64)
+    wall = torch.zeros(h, w, dtype=torch.float64)
+    wall[0] = 1.0
+    maps = torch.empty(b, n, h, w, dtype=torch.float64)
+    for i in range(k):
+        for j in range(k):
+            for a in range(n):
+                maps[:, a, i::k, j::k] = z[:, (i * k + j) * n + a]
+    shift = config.max_shift * torch.tanh(maps[:, :2])
+    moving = torch.sigmoid(maps[:, 2]) * s if stay_gate else s
+    want = (s - moving) + transport_reference(moving, shift, wall)
+    got = apply_head(config, s, z, wall, h, w)
+    assert torch.allclose(got, want, rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(
+        lambda s_, z_: apply_head(config, s_, z_, wall, h, w),
+        (s.clone().requires_grad_(True), (0.3 * z).requires_grad_(True)),
+    )

@@ -139,6 +139,44 @@ def time_pushes(model, cases, cfg: PlannerConfig) -> list[float]:
     return times
 
 
+def network_floor(model, field: np.ndarray, task: Task, cfg: PlannerConfig) -> dict:
+    """The model's network alone at every call one ``plan_push`` makes: its convolutions
+    (``NFDModel.output_maps``) forward, and where the search took a gradient backward to
+    its three inputs, on inputs of each call's shape. No head, rollout bookkeeping or
+    search: the least any implementation that keeps this network and torch's
+    convolutions spends on the push. Returns its seconds, calls and GFLOP."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    calls = []
+
+    def record(module, args, kwargs):
+        calls.append((tuple(args[0].shape), torch.is_grad_enabled()))
+
+    handle = model.register_forward_pre_hook(record, with_kwargs=True)
+    try:
+        plan_push(model, field, task, cfg, seed=0)
+    finally:
+        handle.remove()
+    g = torch.Generator().manual_seed(0)
+    inputs = {shape: [torch.rand(shape, generator=g) for _ in range(3)] for shape, _ in calls}
+
+    def replay() -> None:
+        for shape, grad in calls:
+            xs = [x.requires_grad_(grad) for x in inputs[shape]]
+            with torch.set_grad_enabled(grad):
+                z = model.output_maps(*xs)[1]
+                if grad:
+                    torch.autograd.grad(z, xs, torch.ones_like(z))
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        replay()
+    t0 = time.perf_counter()
+    replay()
+    return {"seconds": time.perf_counter() - t0, "calls": len(calls),
+            "gflop": counter.get_total_flops() / 1e9}  # fmt: skip
+
+
 def _row(model, cases, cfg: PlannerConfig, peak: float, flops: int | None) -> dict:
     times = time_pushes(model, cases, cfg)
     median = statistics.median(times)
@@ -202,6 +240,16 @@ def run(quick: bool = False, baseline_rev: str | None = None, rounds: int = 1) -
         results["rows"].append(row)
         print(f"{name} ({model.label}) {budget} {planner} on {device}: median "
               f"{row['median_s']:.2f} s (p90 {row['p90_s']:.2f} s)", flush=True)  # fmt: skip
+    floor = {}
+    for planner in ("opt", "curve"):
+        cfg = config("default", budgets["quick" if quick else "paper"], planner)
+        runs = [network_floor(models["default"], *case, cfg) for case in cases]
+        median = statistics.median(r["seconds"] for r in runs)
+        floor[planner] = {"median_s": median, "runs": runs,
+                          "fraction_of_peak": statistics.median(r["gflop"] for r in runs)
+                          / median / peak}  # fmt: skip
+        print(f"default network alone, {planner}: median {median:.2f} s a push", flush=True)
+    results["network_floor"] = floor
     reference = {(r["budget"], r["planner"]): r["median_s"] for r in results["rows"]
                  if r["implementation"] == "reference"}  # fmt: skip
     for r in results["rows"]:
@@ -240,6 +288,14 @@ def report_body(results: dict) -> str:
             "lever on its own. CUDA rows: "
             + (f"on {results['cuda']} (speed-up against the CPU reference)"
                if results.get("cuda") else "skipped, torch sees no CUDA device") + ".\n")  # fmt: skip
+    floor = results.get("network_floor")
+    if floor:
+        note += ("\nThe default model's network alone (its convolutions forward, and backward to "
+                 "its inputs where the search takes a gradient, at every call one push makes on "
+                 "the same scenes; no head, rollout bookkeeping or search): "
+                 + ", ".join(f"{p} {f['median_s']:.2f} s a push ({f['fraction_of_peak']:.1%} of "
+                             "the matmul peak)" for p, f in floor.items())
+                 + ", the least a push costs while the network and torch's convolutions stay.\n")  # fmt: skip
     text = markdown_table(headers, body) + note
     return text + ("\n" + loop_body(results["loop"]) if "loop" in results else "")
 

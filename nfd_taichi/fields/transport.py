@@ -86,13 +86,19 @@ class _Transport(torch.autograd.Function):
 
 
 def transport(
-    s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None = None
+    s: torch.Tensor,
+    shift: torch.Tensor,
+    blocked: torch.Tensor | None = None,
+    bounded: bool = False,
 ) -> torch.Tensor:
     """``s [B, H, W]`` with each pixel's mass moved by ``shift [B, 2, H, W]`` (pixels);
     ``blocked`` ``[H, W]``, ``[1, H, W]`` or ``[B, H, W]`` in [0, 1] (None: nothing blocked).
-    Differentiable w.r.t. ``s`` and ``shift``; ``blocked`` is a constant."""
+    Differentiable w.r.t. ``s`` and ``shift``; ``blocked`` is a constant. ``bounded``: the
+    caller bounds ``shift`` by construction (a squashed network output), so the scan for
+    NaN and inf, a pass over every shift, is skipped; a NaN shift still lands no mass
+    anywhere but its own pixel, as NaN."""
     b = _check(s, shift, blocked)
-    if not (torch.isfinite(shift).all()):
+    if not bounded and not (torch.isfinite(shift).all()):
         raise ValueError("shift contains NaN or inf")
     ensure_taichi()
     return _Transport.apply(s, shift, b)

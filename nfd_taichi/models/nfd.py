@@ -128,7 +128,21 @@ class NFDModel(nn.Module):
                 f"{tuple(s.shape)}, {tuple(r_t.shape)}, {tuple(r_t1.shape)}"
             )
         h, w = s.shape[-2:]
+        padded, z = self.output_maps(s, r_t, r_t1, obstacle)
+        return apply_head(self.config, padded, z, blocked, h, w)
+
+    def output_maps(
+        self,
+        s: torch.Tensor,
+        r_t: torch.Tensor,
+        r_t1: torch.Tensor,
+        obstacle: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The convolutional part of ``forward``: the field padded to the alignment
+        ``[B, hp, wp]`` and the output convolution's maps ``[B, heads·k², hp/k, wp/k]``,
+        which the head turns into ``s_{t+1}`` (the planner benchmark times it alone)."""
         k, n = self.config.stem, self.inputs
+        h, w = s.shape[-2:]
         inputs = [s, r_t, r_t1]
         if n == 4:
             o = s.new_zeros(()) if obstacle is None else obstacle.to(s.dtype)
@@ -156,7 +170,7 @@ class NFDModel(nn.Module):
             else:
                 up = F.interpolate(getattr(self, f"up{level}")(d), scale_factor=2.0, mode="nearest")
                 d = getattr(self, f"dec{level}")(skips[level] + up)
-        return apply_head(self.config, s, self.out(d), blocked, h, w)
+        return s, self.out(d)
 
     @property
     def label(self) -> str:

@@ -69,14 +69,16 @@ def transport_head(
     k, n = config.stem, z.shape[1] // config.stem**2
     z = z.reshape(b, k, k, n, hp // k, wp // k).permute(0, 3, 4, 1, 5, 2)
     z = z.reshape(b, n, hp, wp)
-    shift = config.max_shift * torch.tanh(z[:, :2])
+    # max_shift·tanh(z) as 2·max_shift·σ(2z) − max_shift: the same map to float rounding,
+    # and torch's CPU sigmoid is several times faster than its tanh
+    shift = torch.sigmoid(2.0 * z[:, :2]) * (2.0 * config.max_shift) - config.max_shift
     wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
     wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
     if config.stay_gate:
         moving = torch.sigmoid(z[:, 2]) * s
-        out = (s - moving) + transport(moving, shift, wall)
+        out = (s - moving) + transport(moving, shift, wall, bounded=True)
     else:
-        out = transport(s, shift, wall)
+        out = transport(s, shift, wall, bounded=True)
     if config.spill_steps:
         out = spill_overflow(out, wall, config.spill_steps)
     return out[:, :h, :w]
