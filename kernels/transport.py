@@ -148,3 +148,128 @@ def transport_backward(
             grad_s[p] = k * g_src + free * moved
             grad_shift[d0] = m * free * gi
             grad_shift[d0 + hw] = m * free * gj
+
+
+@ti.func
+def _map_base(b, i, j, H, W, k: ti.template(), n: ti.template()):
+    """Where pixel ``(i, j)`` of field ``b`` reads its ``n`` maps in the stem-block layout
+    ``[B, H/k, W/k, k, k, n]``: sub-pixel ``(i % k, j % k)`` of block ``(i // k, j // k)``."""
+    return (((b * (H // k) + i // k) * (W // k) + j // k) * k * k + (i % k) * k + j % k) * n
+
+
+@ti.kernel
+def transport_maps_forward(
+    s: ti.types.ndarray(ndim=1),
+    maps: ti.types.ndarray(ndim=1),
+    blocked: ti.types.ndarray(ndim=1),
+    out: ti.types.ndarray(ndim=1),
+    B: ti.i32,
+    H: ti.i32,
+    W: ti.i32,
+    max_shift: ti.f64,
+    spread: ti.i32,
+    k: ti.template(),
+    n: ti.template(),
+    fp: ti.template(),
+):
+    """``transport_forward`` with each pixel's shift and moving share read from the
+    transport head's squashed maps ``u`` in the stem-block layout (``_map_base``): shift
+    ``max_shift·(2u_a − 1)`` along axis ``a``, and with ``n = 3`` the share ``u_2`` of the
+    pixel's mass that moves (the rest stays in place). ``out`` pre-zeroed; the same serial
+    order a field as ``transport_forward``."""
+    hw = H * W
+    per_field = blocked.shape[0] > hw
+    reach = ti.cast(max_shift, fp)
+    for it in range(B * spread):
+        if it % spread == 0:
+            b = it // spread
+            q0 = b * hw if per_field else 0
+            for i in range(H):
+                for j in range(W):
+                    p = b * hw + i * W + j
+                    m = s[p]
+                    if m != 0:
+                        u0 = _map_base(b, i, j, H, W, k, n)
+                        moving = m
+                        if ti.static(n == 3):
+                            moving = m * maps[u0 + 2]
+                        stay = m - moving + moving * blocked[q0 + i * W + j]
+                        move = moving - moving * blocked[q0 + i * W + j]
+                        pi = ti.cast(i, fp) + (maps[u0] * (reach + reach) - reach)
+                        pj = ti.cast(j, fp) + (maps[u0 + 1] * (reach + reach) - reach)
+                        fi0 = ti.floor(pi)
+                        fj0 = ti.floor(pj)
+                        i0, j0 = ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32)
+                        fi, fj = pi - fi0, pj - fj0
+                        for a, c in ti.static(ti.ndrange(2, 2)):
+                            ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
+                            o = _open(blocked, q0, ti_, tj_, H, W, fp)
+                            if o > 0:
+                                t = b * hw + ti_ * W + tj_
+                                out[t] = out[t] + move * w * o  # this thread's field only
+                            stay += move * w * (ti.cast(1.0, fp) - o)
+                        out[p] = out[p] + stay
+
+
+@ti.kernel
+def transport_maps_backward(
+    s: ti.types.ndarray(ndim=1),
+    maps: ti.types.ndarray(ndim=1),
+    blocked: ti.types.ndarray(ndim=1),
+    grad_out: ti.types.ndarray(ndim=1),
+    grad_s: ti.types.ndarray(ndim=1),
+    grad_maps: ti.types.ndarray(ndim=1),
+    B: ti.i32,
+    H: ti.i32,
+    W: ti.i32,
+    max_shift: ti.f64,
+    k: ti.template(),
+    n: ti.template(),
+    fp: ti.template(),
+):
+    """Gradients of ``⟨grad_out, out⟩`` of ``transport_maps_forward`` w.r.t. ``s`` and the
+    maps, written (not accumulated): one image row a thread, each source pixel gathering
+    from its four corners and writing its own ``n`` map entries."""
+    hw = H * W
+    per_field = blocked.shape[0] > hw
+    reach = ti.cast(max_shift, fp)
+    one = ti.cast(1.0, fp)
+    for row in range(B * H):
+        b = row // H
+        i = row - b * H
+        q0 = b * hw if per_field else 0
+        for j in range(W):
+            p = b * hw + i * W + j
+            u0 = _map_base(b, i, j, H, W, k, n)
+            m = s[p]
+            gate = one
+            if ti.static(n == 3):
+                gate = maps[u0 + 2]
+            kb = blocked[q0 + i * W + j]
+            g_src = grad_out[p]
+            pi = ti.cast(i, fp) + (maps[u0] * (reach + reach) - reach)
+            pj = ti.cast(j, fp) + (maps[u0 + 1] * (reach + reach) - reach)
+            fi0 = ti.floor(pi)
+            fj0 = ti.floor(pj)
+            i0, j0 = ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32)
+            fi, fj = pi - fi0, pj - fj0
+            moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
+            gi = ti.cast(0.0, fp)
+            gj = ti.cast(0.0, fp)
+            for a, c in ti.static(ti.ndrange(2, 2)):
+                ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, fi, fj, fp)
+                o = _open(blocked, q0, ti_, tj_, H, W, fp)
+                g_t = g_src
+                if o > 0:
+                    g_t = o * grad_out[b * hw + ti_ * W + tj_] + (one - o) * g_src
+                moved += w * g_t
+                gi += dwi * g_t
+                gj += dwj * g_t
+            free = one - kb
+            g_moving = kb * g_src + free * moved  # d out / d (the pixel's moving mass)
+            grad_s[p] = g_src * (one - gate) + g_moving * gate
+            mv = m * gate * free * (reach + reach)
+            grad_maps[u0] = mv * gi
+            grad_maps[u0 + 1] = mv * gj
+            if ti.static(n == 3):
+                grad_maps[u0 + 2] = m * (g_moving - g_src)

@@ -73,6 +73,67 @@ def test_kernel_matches_numpy_and_torch_references(seed, b, h, w, reach):
     assert torch.equal(out[full], s[full])
 
 
+def maps_case(seed: int, b: int, hb: int, wb: int, stem: int, n: int, max_shift: float):
+    """A field, its maps in the stem-block layout and the same move as pixel-order shifts."""
+    gen = torch.Generator().manual_seed(seed)
+    h, w = hb * stem, wb * stem
+    s = torch.rand(b, h, w, generator=gen, dtype=torch.float64)
+    s = s * (torch.rand(b, h, w, generator=gen) > 0.3)
+    maps = torch.rand(b, hb, wb, stem * stem * n, generator=gen, dtype=torch.float64)
+    per_pixel = torch.empty(b, n, h, w, dtype=torch.float64)
+    for i in range(stem):
+        for j in range(stem):
+            for a in range(n):
+                per_pixel[:, a, i::stem, j::stem] = maps[..., (i * stem + j) * n + a]
+    shift = max_shift * (2 * per_pixel[:, :2] - 1)
+    share = per_pixel[:, 2] if n == 3 else torch.ones_like(s)
+    return s, maps, shift, share
+
+
+@pytest.mark.parametrize("stem, n", [(1, 2), (2, 2), (2, 3), (3, 3)])
+def test_the_maps_kernel_is_the_gated_transport_of_its_shifts(stem, n):
+    from nfd_taichi.fields.transport import transport_maps
+
+    for seed in range(3):
+        s, maps, shift, share = maps_case(seed, 2, 3, 4, stem, n, 5.0)
+        blocked = torch.rand(s.shape[1:], dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+        blocked = torch.where(blocked > 0.7, blocked, torch.zeros_like(blocked))
+        out = transport_maps(s, maps, blocked, stem, 5.0)
+        moving = (share * s).numpy()
+        want = (s.numpy() - moving) + transport_numpy(
+            moving, shift.numpy(), np.broadcast_to(blocked.numpy(), s.shape)
+        )
+        np.testing.assert_allclose(out.numpy(), want, rtol=0, atol=1e-12)
+        torch.testing.assert_close(out.sum((1, 2)), s.sum((1, 2)), rtol=1e-12, atol=1e-12)
+        assert out.min() >= 0
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_the_maps_kernel_gradcheck_float64(n):
+    from nfd_taichi.fields.transport import transport_maps
+
+    s, maps, _, _ = maps_case(5, 2, 3, 3, 2, n, 3.0)
+    blocked = torch.zeros(s.shape[1:], dtype=torch.float64)
+    blocked[0, :] = 1.0
+    blocked[2, 3] = 0.4
+    assert torch.autograd.gradcheck(
+        lambda a, u: transport_maps(a, u, blocked, 2, 3.0),
+        (s.requires_grad_(True), maps.requires_grad_(True)),
+    )
+
+
+def test_the_maps_kernel_refuses_maps_that_do_not_fit():
+    from nfd_taichi.fields.transport import transport_maps
+
+    s = torch.rand(2, 4, 4)
+    with pytest.raises(ValueError, match="maps must be"):
+        transport_maps(s, torch.rand(2, 2, 2, 5), None, 2, 8.0)
+    with pytest.raises(ValueError, match="maps must be"):
+        transport_maps(s, torch.rand(2, 4, 4, 12), None, 2, 8.0)
+    with pytest.raises(ValueError, match="dtype"):
+        transport_maps(s, torch.rand(2, 2, 2, 12, dtype=torch.float64), None, 2, 8.0)
+
+
 def test_gradcheck_float64_against_finite_differences():
     s, shift, blocked = random_case(3, 2, 7, 8, 3.0)
     s.requires_grad_(True)

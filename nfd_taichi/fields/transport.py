@@ -36,6 +36,11 @@ def _check(s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None) -
         raise ValueError(
             f"s and shift must share a float32/float64 dtype, got {s.dtype}, {shift.dtype}"
         )
+    return _blocked_map(s, blocked)
+
+
+def _blocked_map(s: torch.Tensor, blocked: torch.Tensor | None) -> torch.Tensor:
+    """``blocked`` as the kernels read it: ``[1 or B, H, W]`` in [0, 1], contiguous."""
     if blocked is None:
         return s.new_zeros(1, *s.shape[1:])
     if blocked.dim() == 2:
@@ -86,22 +91,88 @@ class _Transport(torch.autograd.Function):
 
 
 def transport(
-    s: torch.Tensor,
-    shift: torch.Tensor,
-    blocked: torch.Tensor | None = None,
-    bounded: bool = False,
+    s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None = None
 ) -> torch.Tensor:
     """``s [B, H, W]`` with each pixel's mass moved by ``shift [B, 2, H, W]`` (pixels);
     ``blocked`` ``[H, W]``, ``[1, H, W]`` or ``[B, H, W]`` in [0, 1] (None: nothing blocked).
-    Differentiable w.r.t. ``s`` and ``shift``; ``blocked`` is a constant. ``bounded``: the
-    caller bounds ``shift`` by construction (a squashed network output), so the scan for
-    NaN and inf, a pass over every shift, is skipped; a NaN shift still lands no mass
-    anywhere but its own pixel, as NaN."""
+    Differentiable w.r.t. ``s`` and ``shift``; ``blocked`` is a constant."""
     b = _check(s, shift, blocked)
-    if not bounded and not (torch.isfinite(shift).all()):
+    if not (torch.isfinite(shift).all()):
         raise ValueError("shift contains NaN or inf")
     ensure_taichi()
     return _Transport.apply(s, shift, b)
+
+
+class _TransportMaps(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, s, maps, blocked, stem: int, max_shift: float) -> torch.Tensor:
+        from nfd_taichi.kernels import transport as kernel
+
+        s_, u_ = s.detach().contiguous(), maps.detach().contiguous()
+        out = torch.zeros_like(s_)
+        b, h, w = s_.shape
+        n = u_.shape[-1] // stem**2
+        if s_.numel():
+            kernel.transport_maps_forward(
+                s_.view(-1), u_.view(-1), blocked.view(-1), out.view(-1), b, h, w,
+                float(max_shift), kernel.forward_spread(b, cpu_threads()), stem, n,
+                taichi_float(s_.dtype),
+            )  # fmt: skip
+        ctx.save_for_backward(s_, u_, blocked)
+        ctx.stem, ctx.max_shift = stem, float(max_shift)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: torch.Tensor):
+        from nfd_taichi.kernels import transport as kernel
+
+        s_, u_, blocked = ctx.saved_tensors
+        grad_s, grad_u = torch.empty_like(s_), torch.empty_like(u_)
+        if s_.numel():
+            g = grad_out.detach().to(s_.dtype).contiguous()
+            b, h, w = s_.shape
+            kernel.transport_maps_backward(
+                s_.view(-1), u_.view(-1), blocked.view(-1), g.view(-1), grad_s.view(-1),
+                grad_u.view(-1), b, h, w, ctx.max_shift, ctx.stem, u_.shape[-1] // ctx.stem**2,
+                taichi_float(s_.dtype),
+            )  # fmt: skip
+        return grad_s, grad_u, None, None, None
+
+
+def transport_maps(
+    s: torch.Tensor,
+    maps: torch.Tensor,
+    blocked: torch.Tensor | None,
+    stem: int,
+    max_shift: float,
+) -> torch.Tensor:
+    """The transport head's move in one kernel: ``s [B, H, W]`` moved by the head's squashed
+    maps ``maps [B, H/k, W/k, k²·n]`` (``k = stem``; values in [0, 1]), sub-pixel ``(i, j)``
+    of each ``k × k`` block reading channels ``(i·k + j)·n + a``: ``u_0``, ``u_1`` give the
+    shift ``max_shift·(2u − 1)`` along each axis and, with ``n = 3``, ``u_2`` the share of
+    the pixel's mass that moves (the rest stays in place). The same map as ``(s − u_2·s) +
+    transport(u_2·s, shift, blocked)`` without the maps' copy to pixel order or a pass a
+    term; differentiable w.r.t. ``s`` and ``maps``."""
+    if s.dim() != 3 or maps.dim() != 4:
+        raise ValueError(f"s must be [B, H, W] and maps [B, H/k, W/k, k²·n], got "
+                         f"{tuple(s.shape)}, {tuple(maps.shape)}")  # fmt: skip
+    b, h, w = s.shape
+    k = int(stem)
+    if k < 1 or h % k or w % k or maps.shape[:3] != (b, h // k, w // k) or (
+        maps.shape[3] not in (2 * k * k, 3 * k * k)
+    ):
+        raise ValueError(
+            f"maps must be [B, H/k, W/k, k²·n] with n 2 or 3 for s {tuple(s.shape)} and "
+            f"stem {stem}, got {tuple(maps.shape)}"
+        )
+    if s.dtype not in (torch.float32, torch.float64) or maps.dtype != s.dtype:
+        raise ValueError(
+            f"s and maps must share a float32/float64 dtype, got {s.dtype}, {maps.dtype}"
+        )
+    fixed = _blocked_map(s, blocked)
+    ensure_taichi()
+    return _TransportMaps.apply(s, maps, fixed, k, float(max_shift))
 
 
 def transport_reference(
@@ -158,4 +229,4 @@ def spill_overflow(
     return s
 
 
-__all__ = ["spill_overflow", "transport", "transport_reference"]
+__all__ = ["spill_overflow", "transport", "transport_maps", "transport_reference"]

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..fields.transport import spill_overflow, transport
+from ..fields.transport import spill_overflow, transport_maps
 from .nfd_config import ModelConfig
 
 
@@ -67,18 +67,14 @@ def transport_head(
     field."""
     b, hp, wp = s.shape
     k, n = config.stem, z.shape[1] // config.stem**2
-    z = z.reshape(b, k, k, n, hp // k, wp // k).permute(0, 3, 4, 1, 5, 2)
-    z = z.reshape(b, n, hp, wp)
-    # max_shift·tanh(z) as 2·max_shift·σ(2z) − max_shift: the same map to float rounding,
-    # and torch's CPU sigmoid is several times faster than its tanh
-    shift = torch.sigmoid(2.0 * z[:, :2]) * (2.0 * config.max_shift) - config.max_shift
+    # shift max_shift·tanh(z) as max_shift·(2σ(2z) − 1), the same map to float rounding
+    # (torch's CPU sigmoid is several times faster than its tanh), and the gate σ(z): one
+    # sigmoid over the maps in their own block layout, read there by the transport kernel
+    scale = z.new_tensor([2.0, 2.0, 1.0][:n]).repeat(k * k)
+    maps = torch.sigmoid(z * scale[:, None, None]).permute(0, 2, 3, 1)
     wall = s.new_zeros(1, h, w) if blocked is None else blocked.to(s.dtype)
     wall = F.pad(wall.reshape(-1, h, w), (0, wp - w, 0, hp - h), value=1.0)
-    if config.stay_gate:
-        moving = torch.sigmoid(z[:, 2]) * s
-        out = (s - moving) + transport(moving, shift, wall, bounded=True)
-    else:
-        out = transport(s, shift, wall, bounded=True)
+    out = transport_maps(s, maps, wall, k, config.max_shift)
     if config.spill_steps:
         out = spill_overflow(out, wall, config.spill_steps)
     return out[:, :h, :w]
