@@ -98,6 +98,9 @@ def test_a_drop_friction_joins_each_preset_scene_whose_friction_differs():
         slippery = plain.get("friction", 0.5) != 0.5
         assert sc == ({**plain, "drop_friction": 0.5} if slippery else plain)
         RolloutConfig(scene=sc)
+    for plain in PRESETS["physics"].values():  # a slippery table's blade at the rule's speed
+        if plain.get("friction", 0.5) < 0.5:
+            assert plain["push_speed"] == pytest.approx(0.1 * plain["friction"] / 0.5)
     assert rollout_scenes({"friction": 0.2, "drop_friction": 0.2}) == [{"friction": 0.2}]
     assert rollout_scenes({"drop_friction": 0.5}) == [{}]  # the training scene, unlabelled
     with pytest.raises(ValueError, match="sets the scene; drop \\['friction'\\]"):

@@ -160,7 +160,9 @@ ZERO_SHOT_ROWS = (
     row("200 octahedra / 300 beans / mixed cubes", "generalization_transport", planner="curve", scene=(
         "num_objects=200,objects=octahedra", "num_objects=300,objects=beans,size_range=0.006-0.01", "size_range=0.006-0.015")),
     row("pusher 7.5 / 4 cm", "generalization_transport", scene=("pusher_length=0.075", "pusher_length=0.04"), planner="curve"),
-    row("friction 0.1 / 0.2 / 1", "generalization_transport", scene=("friction=0.1", "friction=0.2", "friction=1"), planner="curve"),
+    row("friction 0.1 / 0.2 / 1 at 10 cm/s", "generalization_transport", scene=("friction=0.1", "friction=0.2", "friction=1"), planner="curve"),
+    row("friction 0.1 / 0.2, blade at 2 / 4 cm/s", "generalization_transport", planner="curve",
+        scene=("friction=0.1,push_speed=0.02", "friction=0.2,push_speed=0.04")),
     row("friction 0.1 / 0.2, the pile formed at 0.5, blade at 2 / 4 cm/s", "generalization_transport", planner="curve",
         scene=("drop_friction=0.5,friction=0.1,push_speed=0.02", "drop_friction=0.5,friction=0.2,push_speed=0.04")),
     row("mass ×0.1 / ×10 / ×0.1 at friction 0.2", "generalization_transport", planner="curve",

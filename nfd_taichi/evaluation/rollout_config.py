@@ -30,15 +30,18 @@ PRESETS = {
         "pusher x1.5": {"pusher_length": 0.075},
         "pusher x0.8": {"pusher_length": 0.04},
     },
+    # a table slipperier than the training 0.5 is pushed at 0.1 × friction / 0.5 m/s, so a
+    # released cube slides (v²/2μg) as far as on the training table (docs/design.md,
+    # "Slippery tables"); `--friction F` alone runs one at the training 10 cm/s
     "physics": {
-        "friction 0.2": {"friction": 0.2},
+        "friction 0.2, blade 4 cm/s": {"friction": 0.2, "push_speed": 0.04},
         "friction 1.0": {"friction": 1.0},
         "mass x0.1": {"mass": 0.001},
         "mass x10": {"mass": 0.1},
         "25 cubes": {"num_objects": 25},
         "100 cubes": {"num_objects": 100},
-        "friction 0.1": {"friction": 0.1},
-        "mass x0.1, friction 0.2": {"mass": 0.001, "friction": 0.2},
+        "friction 0.1, blade 2 cm/s": {"friction": 0.1, "push_speed": 0.02},
+        "mass x0.1, friction 0.2, blade 4 cm/s": {"mass": 0.001, "friction": 0.2, "push_speed": 0.04},
         "150 cubes": {"num_objects": 150},
         "mixed sizes 0.6-1.5 cm": {"size_range": [0.006, 0.015]},
         "300 beans 6-10 mm": {"objects": "beans", "num_objects": 300, "size_range": [0.006, 0.01]},
