@@ -12,25 +12,18 @@ ends on some pixel: the total is conserved to float rounding, and no pixel goes 
 
 The forward runs one thread per field and serial over its pixels, so the sums are in a
 fixed order (the same bytes on any thread count); the backward gathers per source pixel,
-one thread per image row. Arrays are passed flat (``[B·H·W]``, ``shift`` as ``[B·2·H·W]``)
-with their sides as arguments: Taichi's CPU code indexes a 1-d array several times faster
-than a 3-d one, whose strides it reloads on every access.
+one thread per image row. Each pixel reads its shifts (and its moving share) from a maps
+array in a ``k × k`` block layout ``[B, H/k, W/k, k, k, n]`` (``_map_base``; ``k = 1``,
+``n = 2``: shifts in pixel order), a shift being ``span·u − offset`` of its map value ``u``:
+the transport head's squashed maps are read in place, and plain shifts with ``span = 1``,
+``offset = 0``. Arrays are passed flat with their sides as arguments: Taichi's CPU code
+indexes a 1-d array several times faster than a 3-d one, whose strides it reloads on every
+access.
 Arithmetic is in the storage dtype ``fp`` (f32 planning, f64 for the gradient checks):
 positions are pixel indices plus shifts, exact enough in f32 on any field this size.
 """
 
 import taichi as ti
-
-
-@ti.func
-def _target(shift: ti.template(), p0, i, j, hw, fp: ti.template()):
-    """Where the pixel ``(i, j)`` (its shifts at ``p0`` and ``p0 + hw``) sends its mass: the
-    stencil's first corner and the fractions."""
-    pi = ti.cast(i, fp) + shift[p0]
-    pj = ti.cast(j, fp) + shift[p0 + hw]
-    fi0 = ti.floor(pi)
-    fj0 = ti.floor(pj)
-    return ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32), pi - fi0, pj - fj0
 
 
 @ti.func
@@ -54,100 +47,10 @@ def _open(blocked: ti.template(), q0, ti_, tj_, H, W, fp: ti.template()):
     return o
 
 
-@ti.kernel
-def transport_forward(
-    s: ti.types.ndarray(ndim=1),
-    shift: ti.types.ndarray(ndim=1),
-    blocked: ti.types.ndarray(ndim=1),
-    out: ti.types.ndarray(ndim=1),
-    B: ti.i32,
-    H: ti.i32,
-    W: ti.i32,
-    spread: ti.i32,
-    fp: ti.template(),
-):
-    """``out[b]`` (pre-zeroed) ``=`` the mass of field ``b`` of ``s`` moved by its shifts;
-    ``blocked`` holds one map a field or one for all (``H·W`` long).
-
-    One thread a field, serial over its pixels: a fixed order of the sums. Field ``b`` is
-    iteration ``b·spread`` of the parallel loop (the others are empty): Taichi's CPU
-    backend hands a loop to its threads in blocks of 512 iterations, so a loop over a few
-    hundred fields would run on one thread (``forward_spread``)."""
-    hw = H * W
-    per_field = blocked.shape[0] > hw
-    for it in range(B * spread):
-        if it % spread == 0:
-            b = it // spread
-            q0 = b * hw if per_field else 0
-            for i in range(H):
-                for j in range(W):
-                    p = b * hw + i * W + j
-                    m = s[p]
-                    if m != 0.0:
-                        stay = m * blocked[q0 + i * W + j]
-                        move = m - stay
-                        i0, j0, fi, fj = _target(shift, 2 * b * hw + i * W + j, i, j, hw, fp)
-                        for a, c in ti.static(ti.ndrange(2, 2)):
-                            ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
-                            o = _open(blocked, q0, ti_, tj_, H, W, fp)
-                            if o > 0.0:
-                                t = b * hw + ti_ * W + tj_
-                                out[t] = out[t] + move * w * o  # this thread's field only
-                            stay += move * w * (ti.cast(1.0, fp) - o)
-                        out[p] = out[p] + stay
-
-
 def forward_spread(fields: int, threads: int) -> int:
-    """Empty iterations a field in ``transport_forward``'s loop so that ``fields`` fields
+    """Empty iterations a field in ``transport_maps_forward``'s loop so that ``fields`` fields
     fill two 512-iteration blocks a thread."""
     return max(1, -(-1024 * threads // max(fields, 1)))
-
-
-@ti.kernel
-def transport_backward(
-    s: ti.types.ndarray(ndim=1),
-    shift: ti.types.ndarray(ndim=1),
-    blocked: ti.types.ndarray(ndim=1),
-    grad_out: ti.types.ndarray(ndim=1),
-    grad_s: ti.types.ndarray(ndim=1),
-    grad_shift: ti.types.ndarray(ndim=1),
-    B: ti.i32,
-    H: ti.i32,
-    W: ti.i32,
-    fp: ti.template(),
-):
-    """Gradients of ``⟨grad_out, out⟩`` w.r.t. ``s`` and ``shift`` (``blocked`` is a
-    constant), written (not accumulated) into the outputs: one image row a thread, each
-    source pixel gathering from its four corners."""
-    hw = H * W
-    per_field = blocked.shape[0] > hw
-    for row in range(B * H):
-        b = row // H
-        i = row - b * H
-        q0 = b * hw if per_field else 0
-        for j in range(W):
-            p = b * hw + i * W + j
-            d0 = 2 * b * hw + i * W + j
-            m = s[p]
-            k = blocked[q0 + i * W + j]
-            g_src = grad_out[p]
-            i0, j0, fi, fj = _target(shift, d0, i, j, hw, fp)
-            moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
-            gi = ti.cast(0.0, fp)
-            gj = ti.cast(0.0, fp)
-            for a, c in ti.static(ti.ndrange(2, 2)):
-                ti_, tj_, w, dwi, dwj = _corner(i0, j0, a, c, fi, fj, fp)
-                o = _open(blocked, q0, ti_, tj_, H, W, fp)
-                g_t = g_src
-                if o > 0.0:
-                    g_t = o * grad_out[b * hw + ti_ * W + tj_] + (ti.cast(1.0, fp) - o) * g_src
-                moved += w * g_t
-                gi += dwi * g_t
-                gj += dwj * g_t
-            free = ti.cast(1.0, fp) - k
-            grad_s[p] = k * g_src + free * moved
-            grad_shift[d0] = m * free * gi
-            grad_shift[d0 + hw] = m * free * gj
 
 
 @ti.func
@@ -166,20 +69,26 @@ def transport_maps_forward(
     B: ti.i32,
     H: ti.i32,
     W: ti.i32,
-    max_shift: ti.f64,
+    span: ti.f64,
+    offset: ti.f64,
     spread: ti.i32,
     k: ti.template(),
     n: ti.template(),
     fp: ti.template(),
 ):
-    """``transport_forward`` with each pixel's shift and moving share read from the
-    transport head's squashed maps ``u`` in the stem-block layout (``_map_base``): shift
-    ``max_shift·(2u_a − 1)`` along axis ``a``, and with ``n = 3`` the share ``u_2`` of the
-    pixel's mass that moves (the rest stays in place). ``out`` pre-zeroed; the same serial
-    order a field as ``transport_forward``."""
+    """``out[b]`` (pre-zeroed) ``=`` field ``b`` of ``s`` with each pixel's mass moved by its
+    shift ``span·u_a − offset`` along axis ``a``, and with ``n = 3`` only the share ``u_2`` of
+    it moving (the rest stays in place); ``blocked`` holds one map a field or one for all
+    (``H·W`` long).
+
+    One thread a field, serial over its pixels: a fixed order of the sums. Field ``b`` is
+    iteration ``b·spread`` of the parallel loop (the others are empty): Taichi's CPU
+    backend hands a loop to its threads in blocks of 512 iterations, so a loop over a few
+    hundred fields would run on one thread (``forward_spread``)."""
     hw = H * W
     per_field = blocked.shape[0] > hw
-    reach = ti.cast(max_shift, fp)
+    a_ = ti.cast(span, fp)
+    c_ = ti.cast(offset, fp)
     for it in range(B * spread):
         if it % spread == 0:
             b = it // spread
@@ -195,8 +104,8 @@ def transport_maps_forward(
                             moving = m * maps[u0 + 2]
                         stay = m - moving + moving * blocked[q0 + i * W + j]
                         move = moving - moving * blocked[q0 + i * W + j]
-                        pi = ti.cast(i, fp) + (maps[u0] * (reach + reach) - reach)
-                        pj = ti.cast(j, fp) + (maps[u0 + 1] * (reach + reach) - reach)
+                        pi = ti.cast(i, fp) + (maps[u0] * a_ - c_)
+                        pj = ti.cast(j, fp) + (maps[u0 + 1] * a_ - c_)
                         fi0 = ti.floor(pi)
                         fj0 = ti.floor(pj)
                         i0, j0 = ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32)
@@ -222,17 +131,19 @@ def transport_maps_backward(
     B: ti.i32,
     H: ti.i32,
     W: ti.i32,
-    max_shift: ti.f64,
+    span: ti.f64,
+    offset: ti.f64,
     k: ti.template(),
     n: ti.template(),
     fp: ti.template(),
 ):
     """Gradients of ``⟨grad_out, out⟩`` of ``transport_maps_forward`` w.r.t. ``s`` and the
-    maps, written (not accumulated): one image row a thread, each source pixel gathering
+    maps (``blocked`` is a constant), written (not accumulated): one image row a thread, each source pixel gathering
     from its four corners and writing its own ``n`` map entries."""
     hw = H * W
     per_field = blocked.shape[0] > hw
-    reach = ti.cast(max_shift, fp)
+    a_ = ti.cast(span, fp)
+    c_ = ti.cast(offset, fp)
     one = ti.cast(1.0, fp)
     for row in range(B * H):
         b = row // H
@@ -247,8 +158,8 @@ def transport_maps_backward(
                 gate = maps[u0 + 2]
             kb = blocked[q0 + i * W + j]
             g_src = grad_out[p]
-            pi = ti.cast(i, fp) + (maps[u0] * (reach + reach) - reach)
-            pj = ti.cast(j, fp) + (maps[u0 + 1] * (reach + reach) - reach)
+            pi = ti.cast(i, fp) + (maps[u0] * a_ - c_)
+            pj = ti.cast(j, fp) + (maps[u0 + 1] * a_ - c_)
             fi0 = ti.floor(pi)
             fj0 = ti.floor(pj)
             i0, j0 = ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32)
@@ -268,7 +179,7 @@ def transport_maps_backward(
             free = one - kb
             g_moving = kb * g_src + free * moved  # d out / d (the pixel's moving mass)
             grad_s[p] = g_src * (one - gate) + g_moving * gate
-            mv = m * gate * free * (reach + reach)
+            mv = m * gate * free * a_
             grad_maps[u0] = mv * gi
             grad_maps[u0 + 1] = mv * gj
             if ti.static(n == 3):

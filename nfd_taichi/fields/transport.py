@@ -56,40 +56,6 @@ def _blocked_map(s: torch.Tensor, blocked: torch.Tensor | None) -> torch.Tensor:
     return blocked.detach().to(s.dtype).clamp(0.0, 1.0).contiguous()
 
 
-class _Transport(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor) -> torch.Tensor:
-        from nfd_taichi.kernels import transport as kernel
-
-        s_, d_ = s.detach().contiguous(), shift.detach().contiguous()
-        out = torch.zeros_like(s_)
-        if s_.numel():
-            b, h, w = s_.shape
-            spread = kernel.forward_spread(b, cpu_threads())
-            kernel.transport_forward(
-                s_.view(-1), d_.view(-1), blocked.view(-1), out.view(-1), b, h, w, spread,
-                taichi_float(s_.dtype),
-            )  # fmt: skip
-        ctx.save_for_backward(s_, d_, blocked)
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out: torch.Tensor):
-        from nfd_taichi.kernels import transport as kernel
-
-        s_, d_, blocked = ctx.saved_tensors
-        grad_s, grad_d = torch.empty_like(s_), torch.empty_like(d_)
-        if s_.numel():
-            g = grad_out.detach().to(s_.dtype).contiguous()
-            b, h, w = s_.shape
-            kernel.transport_backward(
-                s_.view(-1), d_.view(-1), blocked.view(-1), g.view(-1), grad_s.view(-1),
-                grad_d.view(-1), b, h, w, taichi_float(s_.dtype),
-            )  # fmt: skip
-        return grad_s, grad_d, None
-
-
 def transport(
     s: torch.Tensor, shift: torch.Tensor, blocked: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -100,12 +66,13 @@ def transport(
     if not (torch.isfinite(shift).all()):
         raise ValueError("shift contains NaN or inf")
     ensure_taichi()
-    return _Transport.apply(s, shift, b)
+    # the shifts as maps of one-pixel blocks [B, H, W, 2], read as they are (span 1, offset 0)
+    return _TransportMaps.apply(s, shift.permute(0, 2, 3, 1), b, 1, 1.0, 0.0)
 
 
 class _TransportMaps(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, s, maps, blocked, stem: int, max_shift: float) -> torch.Tensor:
+    def forward(ctx, s, maps, blocked, stem: int, span: float, offset: float) -> torch.Tensor:
         from nfd_taichi.kernels import transport as kernel
 
         s_, u_ = s.detach().contiguous(), maps.detach().contiguous()
@@ -115,11 +82,11 @@ class _TransportMaps(torch.autograd.Function):
         if s_.numel():
             kernel.transport_maps_forward(
                 s_.view(-1), u_.view(-1), blocked.view(-1), out.view(-1), b, h, w,
-                float(max_shift), kernel.forward_spread(b, cpu_threads()), stem, n,
+                span, offset, kernel.forward_spread(b, cpu_threads()), stem, n,
                 taichi_float(s_.dtype),
             )  # fmt: skip
         ctx.save_for_backward(s_, u_, blocked)
-        ctx.stem, ctx.max_shift = stem, float(max_shift)
+        ctx.stem, ctx.span, ctx.offset = stem, span, offset
         return out
 
     @staticmethod
@@ -134,10 +101,10 @@ class _TransportMaps(torch.autograd.Function):
             b, h, w = s_.shape
             kernel.transport_maps_backward(
                 s_.view(-1), u_.view(-1), blocked.view(-1), g.view(-1), grad_s.view(-1),
-                grad_u.view(-1), b, h, w, ctx.max_shift, ctx.stem, u_.shape[-1] // ctx.stem**2,
+                grad_u.view(-1), b, h, w, ctx.span, ctx.offset, ctx.stem, u_.shape[-1] // ctx.stem**2,
                 taichi_float(s_.dtype),
             )  # fmt: skip
-        return grad_s, grad_u, None, None, None
+        return grad_s, grad_u, None, None, None, None
 
 
 def transport_maps(
@@ -172,7 +139,7 @@ def transport_maps(
         )
     fixed = _blocked_map(s, blocked)
     ensure_taichi()
-    return _TransportMaps.apply(s, maps, fixed, k, float(max_shift))
+    return _TransportMaps.apply(s, maps, fixed, k, 2.0 * float(max_shift), float(max_shift))
 
 
 def transport_reference(
