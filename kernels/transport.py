@@ -60,6 +60,17 @@ def _map_base(b, i, j, H, W, k: ti.template(), n: ti.template()):
     return (((b * (H // k) + i // k) * (W // k) + j // k) * k * k + (i % k) * k + j % k) * n
 
 
+@ti.func
+def _target(maps: ti.template(), u0, i, j, span, offset, fp: ti.template()):
+    """Where pixel ``(i, j)``, its maps at ``u0``, sends its mass: the bilinear stencil's
+    first corner and the fractions, the shift ``span·u − offset`` along each axis."""
+    pi = ti.cast(i, fp) + (maps[u0] * span - offset)
+    pj = ti.cast(j, fp) + (maps[u0 + 1] * span - offset)
+    fi0 = ti.floor(pi)
+    fj0 = ti.floor(pj)
+    return ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32), pi - fi0, pj - fj0
+
+
 @ti.kernel
 def transport_maps_forward(
     s: ti.types.ndarray(ndim=1),
@@ -104,12 +115,7 @@ def transport_maps_forward(
                             moving = m * maps[u0 + 2]
                         stay = m - moving + moving * blocked[q0 + i * W + j]
                         move = moving - moving * blocked[q0 + i * W + j]
-                        pi = ti.cast(i, fp) + (maps[u0] * a_ - c_)
-                        pj = ti.cast(j, fp) + (maps[u0 + 1] * a_ - c_)
-                        fi0 = ti.floor(pi)
-                        fj0 = ti.floor(pj)
-                        i0, j0 = ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32)
-                        fi, fj = pi - fi0, pj - fj0
+                        i0, j0, fi, fj = _target(maps, u0, i, j, a_, c_, fp)
                         for a, c in ti.static(ti.ndrange(2, 2)):
                             ti_, tj_, w, _, _ = _corner(i0, j0, a, c, fi, fj, fp)
                             o = _open(blocked, q0, ti_, tj_, H, W, fp)
@@ -158,12 +164,7 @@ def transport_maps_backward(
                 gate = maps[u0 + 2]
             kb = blocked[q0 + i * W + j]
             g_src = grad_out[p]
-            pi = ti.cast(i, fp) + (maps[u0] * a_ - c_)
-            pj = ti.cast(j, fp) + (maps[u0 + 1] * a_ - c_)
-            fi0 = ti.floor(pi)
-            fj0 = ti.floor(pj)
-            i0, j0 = ti.cast(fi0, ti.i32), ti.cast(fj0, ti.i32)
-            fi, fj = pi - fi0, pj - fj0
+            i0, j0, fi, fj = _target(maps, u0, i, j, a_, c_, fp)
             moved = ti.cast(0.0, fp)  # d out / d (moved mass), projected on grad_out
             gi = ti.cast(0.0, fp)
             gj = ti.cast(0.0, fp)
