@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -153,6 +154,22 @@ def _trial_record(trial: int, success: float, cost: float) -> dict:
             "grid": Grid().to_dict(), "goals": [goal], "pushes": [push],
             "initial": {"object_poses": [[0.4, 0.0, 0.0], [0.42, 0.01, 0.0]]},
             "final_object_poses": [[0.55, 0.0, 0.0], [0.45, 0.12, 0.0]]}  # fmt: skip
+
+
+def test_a_row_gives_the_share_of_objects_on_the_workspace_at_reset(tmp_path):
+    from nfd_taichi.evaluation.report import write_rollout_report
+    from nfd_taichi.evaluation.summary import summarize
+
+    records = [_trial_record(k, 0.5, 0.01) for k in range(3)]
+    # trial 1: one object of two dropped 1 cm beyond the side x = 0.7, where no field shows it
+    records[1]["initial"]["object_poses"][1] = [0.71, 0.05, 0.0]
+    (row,) = summarize(records)
+    assert row["mean_on_workspace_at_start"] == pytest.approx(5 / 6)
+    assert row["se_on_workspace_at_start"] == pytest.approx(np.std([1, 0.5, 1], ddof=1) / np.sqrt(3))
+    write_rollout_report(tmp_path / "r", records, "cmd")
+    assert "0.833 ± 0.167" in (tmp_path / "r.md").read_text()
+    del records[2]["initial"]  # a record without its reset poses: the row does not guess
+    assert summarize(records)[0]["mean_on_workspace_at_start"] is None
 
 
 def test_worst_trial_is_the_lowest_success_with_its_episode_figure(tmp_path):

@@ -22,6 +22,11 @@ def _pm(mean: float, se: float, digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {se:.{digits}f}" if np.isfinite(se) else f"{mean:.{digits}f}"
 
 
+def _on_workspace(r: dict) -> str:
+    mean = r.get("mean_on_workspace_at_start")
+    return "–" if mean is None else _pm(mean, r["se_on_workspace_at_start"])
+
+
 def rollout_table(rows: list[dict]) -> str:
     """One row per (split, setting, planner, budget) of ``summary.summarize``."""
     headers = [
@@ -34,6 +39,7 @@ def rollout_table(rows: list[dict]) -> str:
         "trials",
         "norm. cost ± s.e.",
         "success ± s.e.",
+        "objects on the workspace at reset ± s.e.",
         "plan time / push: median / p90 / max (s)",
         "loop time / push with a robot, median (s)",
         "objects left outside (≤2 cm of goal, ≤3.5 cm of side)",
@@ -56,6 +62,7 @@ def rollout_table(rows: list[dict]) -> str:
                 *_group_cells(r),
                 _pm(r["mean_normalized_cost"], r["se_normalized_cost"], 4),
                 _pm(r["mean_success"], r["se_success"]),
+                _on_workspace(r),
                 times,
                 "–" if r.get("median_loop_time") is None else f"{r['median_loop_time']:.2f}",
                 left,

@@ -93,6 +93,18 @@ def record_leftovers(record: dict) -> dict[str, int] | None:
     return metrics.leftover_counts(xy, record["goals"], grid)
 
 
+def record_on_workspace(record: dict) -> float | None:
+    """The share of a trial's objects whose centres lie on the workspace at reset
+    (``metrics.on_workspace``): what the field shows the planner, so the most a planner that
+    pushes on the workspace gathers, but for an object swept in by the blade's ends or the
+    pile. None where the record keeps no initial poses."""
+    poses = (record.get("initial") or {}).get("object_poses")
+    if not poses:
+        return None
+    grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
+    return float(metrics.on_workspace(np.asarray(poses, dtype=np.float64)[:, :2], grid).mean())
+
+
 GROUP_FIELDS = ("split", "setting", "scene", "model", "planner", "budget")  # what makes a row
 
 
@@ -151,6 +163,8 @@ def summarize(records: list[dict]) -> list[dict]:
         by_push = padded_success(rs)
         cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
         success, success_se = mean_and_se([p["success"] for p in last])
+        start = [record_on_workspace(r) for r in rs]
+        start = mean_and_se(start) if None not in start else (None, None)
         rows.append(
             {
                 **dict(zip(GROUP_FIELDS, group, strict=True)),
@@ -159,6 +173,8 @@ def summarize(records: list[dict]) -> list[dict]:
                 "se_normalized_cost": cost_se,
                 "mean_success": success,
                 "se_success": success_se,
+                "mean_on_workspace_at_start": start[0],
+                "se_on_workspace_at_start": start[1],
                 "mean_success_by_push": by_push.mean(0).tolist(),
                 "se_success_by_push": [mean_and_se(c)[1] for c in by_push.T],
                 "median_planning_time": float(np.median(times)),
