@@ -31,16 +31,6 @@ def objects_in_goals(object_xy: np.ndarray, goals: list[dict]) -> np.ndarray:
     return inside
 
 
-def on_workspace(object_xy: np.ndarray, grid: Grid) -> np.ndarray:
-    """Boolean ``[K]``: whether each object's centre lies on the workspace (sides included),
-    where the field sees it and the blade's waypoints reach."""
-    xy = _xy(object_xy)
-    return (
-        (xy[:, 0] >= grid.x_min) & (xy[:, 0] <= grid.x_max)
-        & (xy[:, 1] >= grid.y_min) & (xy[:, 1] <= grid.y_max)
-    )  # fmt: skip
-
-
 def spread_counts(object_xy: np.ndarray, grid: Grid, cells: tuple[int, int]) -> np.ndarray:
     """Objects per coarse cell ``[cx, cy]`` (objects outside the workspace count nowhere)."""
     xy = _xy(object_xy)

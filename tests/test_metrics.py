@@ -104,12 +104,13 @@ def test_a_spread_object_just_either_side_of_a_cell_edge_lands_in_that_cell():
 
 
 def test_an_object_on_a_workspace_side_is_on_it_and_one_just_beyond_is_not():
+    # what a report's "objects on the workspace at reset" counts
     # the sides x = 0.3, 0.7 and y = -0.2, 0.2, each approached from both sides
     sides = [(0.3, 0.0, (-1, 0)), (0.7, 0.0, (1, 0)), (0.5, -0.2, (0, -1)), (0.5, 0.2, (0, 1))]
     on = [(x, y) for x, y, _ in sides]
     beyond = [(x + EPS * dx, y + EPS * dy) for x, y, (dx, dy) in sides]
     within = [(x - EPS * dx, y - EPS * dy) for x, y, (dx, dy) in sides]
-    assert metrics.on_workspace(np.array(on + within), GRID).all()
-    assert not metrics.on_workspace(np.array(beyond), GRID).any()
+    assert GRID.contains(np.array(on + within)).all()
+    assert not GRID.contains(np.array(beyond)).any()
     # a centre beyond a corner diagonally, or far off, is off the workspace
-    assert not metrics.on_workspace(np.array([(0.7 + EPS, 0.2 + EPS), (-0.27, -0.36)]), GRID).any()
+    assert not GRID.contains(np.array([(0.7 + EPS, 0.2 + EPS), (-0.27, -0.36)])).any()

@@ -493,3 +493,38 @@ def test_uniform_draws_ignore_the_mass_and_cover_the_workspace(model):
     assert float(near.float().mean()) > 0.9
     with pytest.raises(ValueError, match="sampler"):
         PlannerConfig(sampler="grid")
+
+
+@pytest.mark.parametrize("grid", [GRID, Grid.rect(0.5, 1.0, 0.00625)], ids=["square", "rect"])
+def test_the_side_term_charges_mass_within_its_band_of_a_side_outside_the_goals(grid):
+    """Hand-worked on the pixel centres: with a 1 cm band, the two outer pixel rows of a
+    6.25 mm grid are charged side_weight a unit of mass, the third is not, and neither is
+    a goal's pixel against the side; spread has no goals to spare."""
+    res = grid.resolution
+    h, w = grid.shape
+    goal = {"center": (grid.x_min + 0.06, grid.center[1]), "half_size": (0.06, 0.06)}
+    base = Task("gather", grid, [goal])
+    task = Task("gather", grid, [goal], weights=Weights(side_weight=3.0, side_band=0.01))
+    mid = w // 2 + w // 4  # a column far from the goal
+    for (i, j), charged in [((0, mid), True), ((1, mid), True), ((2, mid), False),
+                            ((h - 1, mid), True), ((h // 2, 0), True), ((h // 2, w - 2), True),
+                            ((h // 2, w - 3), False), ((h // 2, w // 2), False)]:  # fmt: skip
+        assert (min(i, h - 1 - i, j, w - 1 - j) + 0.5) * res < 0.01 or not charged
+        s = torch.zeros(grid.shape, dtype=torch.float64)
+        s[i, j] = 0.5
+        extra = float(task.terminal_cost(s[None]) - base.terminal_cost(s[None]))
+        assert extra == pytest.approx(1.5 if charged else 0.0, abs=1e-12), (i, j)
+    # the goal touches the side x_min: in a 3 cm band its rim is charged, its inset pixels
+    # (1 cm in from its edge) are spared
+    wide = Task("gather", grid, [goal], weights=Weights(side_weight=3.0, side_band=0.03))
+    j = int(grid.world_to_pixel(torch.tensor(goal["center"], dtype=torch.float64))[1])
+    inside = wide.plan_goal_masks[0]
+    charged = [float(wide._side_map[i, j]) for i in range(6)]
+    assert [bool(inside[i, j]) for i in range(6)] == [False, False, True, True, True, True]
+    assert charged == [3.0, 3.0, 0.0, 0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="side_weight"):
+        Task("spread", grid, [], weights=Weights(side_weight=1.0))
+    with pytest.raises(ValueError, match="side_weight"):
+        Weights(side_weight=-1.0)
+    with pytest.raises(ValueError, match="side_band"):
+        Weights(side_band=0.0)

@@ -95,14 +95,14 @@ def record_leftovers(record: dict) -> dict[str, int] | None:
 
 def record_on_workspace(record: dict) -> float | None:
     """The share of a trial's objects whose centres lie on the workspace at reset
-    (``metrics.on_workspace``): what the field shows the planner, so the most a planner that
+    (``Grid.contains``, sides included): what the field shows the planner, so the most a planner that
     pushes on the workspace gathers, but for an object swept in by the blade's ends or the
     pile. None where the record keeps no initial poses."""
     poses = (record.get("initial") or {}).get("object_poses")
     if not poses:
         return None
     grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
-    return float(metrics.on_workspace(np.asarray(poses, dtype=np.float64)[:, :2], grid).mean())
+    return float(grid.contains(np.asarray(poses, dtype=np.float64)[:, :2]).mean())
 
 
 GROUP_FIELDS = ("split", "setting", "scene", "model", "planner", "budget")  # what makes a row

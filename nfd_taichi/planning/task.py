@@ -58,12 +58,23 @@ class Weights:
     value_weight: float = 0.0
     value_reach: float = 0.24
     value_free: float = 0.0
+    # Mass within ``side_band`` (m) of a workspace side, outside the inset goals, costs
+    # ``side_weight`` pixels more a unit (gather and split; 0: off). The field ends at the
+    # sides and the model never saw an object cross one, so it predicts mass pushed at a
+    # side to stop there, where real objects slide on beyond it, out of every later field.
+    side_weight: float = 0.0
+    side_band: float = 0.01
 
     def __post_init__(self) -> None:
         if not (self.value_weight >= 0 and self.value_reach > 0 and self.value_free >= 0):
             raise ValueError(
                 "Weights need value_weight >= 0, value_reach > 0 and value_free >= 0, got "
                 f"{self.value_weight}, {self.value_reach} and {self.value_free}"
+            )
+        if not (self.side_weight >= 0 and self.side_band > 0):
+            raise ValueError(
+                f"Weights need side_weight >= 0 and side_band > 0 m, got {self.side_weight}"
+                f" and {self.side_band}"
             )
 
 
@@ -142,6 +153,15 @@ class Task:
             reach = self.weights.value_reach / self.grid.resolution
             pushes = torch.ceil(self._task_distance / reach - 1e-9) - self.weights.value_free
             self._value_map = reach * pushes.clamp(min=0)
+        # pixels charged per unit of mass near a side (None: no side term)
+        self._side_map = None
+        if self.weights.side_weight > 0:
+            if not self.goals:
+                raise ValueError(f"side_weight needs goal zones; task {self.kind!r} has none")
+            centres = torch.stack(self.grid.pixel_centers(torch.float64), -1)
+            band = ~self.grid.contains(centres, self.weights.side_band)
+            band = band & ~self.plan_goal_masks.any(0)
+            self._side_map = self.weights.side_weight * band.to(torch.float64)
         self._created_price = self._largest_decrease()
 
     @classmethod
@@ -161,6 +181,7 @@ class Task:
             "plan_distance",
             "_task_distance",
             "_value_map",
+            "_side_map",
         ):
             if getattr(self, name) is not None:
                 setattr(out, name, getattr(self, name).to(device))
@@ -194,6 +215,8 @@ class Task:
             return costs.spread_cost(s, self.grid, w.spread_cells)
         if self._value_map is not None:
             cost = cost + w.value_weight * (s * self._value_map.to(s.dtype)).sum((-2, -1))
+        if self._side_map is not None:
+            cost = cost + (s * self._side_map.to(s.dtype)).sum((-2, -1))
         return cost
 
     def plan_cost(
