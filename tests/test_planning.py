@@ -499,7 +499,7 @@ def test_uniform_draws_ignore_the_mass_and_cover_the_workspace(model):
 def test_the_side_term_charges_mass_within_its_band_of_a_side_outside_the_goals(grid):
     """Hand-worked on the pixel centres: with a 1 cm band, the two outer pixel rows of a
     6.25 mm grid are charged side_weight a unit of mass, the third is not, and neither is
-    a goal's pixel against the side; spread has no goals to spare."""
+    a goal's inset pixel against the side; spread, without goals, is charged on the band."""
     res = grid.resolution
     h, w = grid.shape
     goal = {"center": (grid.x_min + 0.06, grid.center[1]), "half_size": (0.06, 0.06)}
@@ -522,8 +522,14 @@ def test_the_side_term_charges_mass_within_its_band_of_a_side_outside_the_goals(
     charged = [float(wide._side_map[i, j]) for i in range(6)]
     assert [bool(inside[i, j]) for i in range(6)] == [False, False, True, True, True, True]
     assert charged == [3.0, 3.0, 0.0, 0.0, 0.0, 0.0]
-    with pytest.raises(ValueError, match="side_weight"):
-        Task("spread", grid, [], weights=Weights(side_weight=1.0))
+    # spread has no goals to spare: the whole band is charged, in the spread cost's units
+    spread = Task("spread", grid, [], weights=Weights(side_weight=3.0, side_band=0.01))
+    plain = Task("spread", grid, [])
+    for (i, j), charged in [((0, 0), True), ((1, w // 2), True), ((2, w // 2), False)]:
+        s = torch.zeros(grid.shape, dtype=torch.float64)
+        s[i, j] = 0.5
+        extra = float(spread.terminal_cost(s[None]) - plain.terminal_cost(s[None]))
+        assert extra == pytest.approx(1.5 if charged else 0.0, abs=1e-12), (i, j)
     with pytest.raises(ValueError, match="side_weight"):
         Weights(side_weight=-1.0)
     with pytest.raises(ValueError, match="side_band"):

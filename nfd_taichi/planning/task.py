@@ -59,7 +59,8 @@ class Weights:
     value_reach: float = 0.24
     value_free: float = 0.0
     # Mass within ``side_band`` (m) of a workspace side, outside the inset goals, costs
-    # ``side_weight`` pixels more a unit (gather and split; 0: off). The field ends at the
+    # ``side_weight`` more a unit (pixels for gather and split, the spread cost's units for
+    # spread; 0: off). The field ends at the
     # sides and the model never saw an object cross one, so it predicts mass pushed at a
     # side to stop there, where real objects slide on beyond it, out of every later field.
     side_weight: float = 0.0
@@ -156,11 +157,10 @@ class Task:
         # pixels charged per unit of mass near a side (None: no side term)
         self._side_map = None
         if self.weights.side_weight > 0:
-            if not self.goals:
-                raise ValueError(f"side_weight needs goal zones; task {self.kind!r} has none")
             centres = torch.stack(self.grid.pixel_centers(torch.float64), -1)
             band = ~self.grid.contains(centres, self.weights.side_band)
-            band = band & ~self.plan_goal_masks.any(0)
+            if self.goals:
+                band = band & ~self.plan_goal_masks.any(0)
             self._side_map = self.weights.side_weight * band.to(torch.float64)
         self._created_price = self._largest_decrease()
 
@@ -212,7 +212,7 @@ class Task:
                 s, self.plan_goal_masks, self.grid, w.alpha1, w.alpha2, distance=self._task_distance
             )
         else:
-            return costs.spread_cost(s, self.grid, w.spread_cells)
+            cost = costs.spread_cost(s, self.grid, w.spread_cells)
         if self._value_map is not None:
             cost = cost + w.value_weight * (s * self._value_map.to(s.dtype)).sum((-2, -1))
         if self._side_map is not None:
