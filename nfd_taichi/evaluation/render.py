@@ -43,6 +43,7 @@ def rollout_table(rows: list[dict]) -> str:
         "plan time / push: median / p90 / max (s)",
         "loop time / push with a robot, median (s)",
         "objects left outside (≤2 cm of goal, ≤3.5 cm of side)",
+        "objects pushed off the workspace",
         "paper cost / success",
     ]
     body = []
@@ -66,6 +67,7 @@ def rollout_table(rows: list[dict]) -> str:
                 times,
                 "–" if r.get("median_loop_time") is None else f"{r['median_loop_time']:.2f}",
                 left,
+                "–" if r.get("pushed_off_workspace") is None else r["pushed_off_workspace"],
                 paper,
             ]
         )
