@@ -156,7 +156,7 @@ def _trial_record(trial: int, success: float, cost: float) -> dict:
             "final_object_poses": [[0.55, 0.0, 0.0], [0.45, 0.12, 0.0]]}  # fmt: skip
 
 
-def test_a_row_gives_the_objects_on_the_workspace_at_reset_and_those_pushed_off_it(tmp_path):
+def test_a_row_gives_the_objects_on_the_workspace_at_reset_and_those_leaving_it(tmp_path):
     from nfd_taichi.evaluation.report import write_rollout_report
     from nfd_taichi.evaluation.summary import summarize
 
@@ -171,10 +171,10 @@ def test_a_row_gives_the_objects_on_the_workspace_at_reset_and_those_pushed_off_
     # trial 0: a cube pushed from the workspace to 1 cm beyond the side y = -0.2
     records[0]["final_object_poses"][1] = [0.5, -0.21, 0.0]
     (row,) = summarize(records)
-    assert row["pushed_off_workspace"] == 1  # trial 1's cube was off at reset: not pushed off
+    assert row["left_workspace"] == 1  # trial 1's cube was off at reset: it did not leave
     del records[2]["initial"]  # a record without its reset poses: the row does not guess
     (row,) = summarize(records)
-    assert row["mean_on_workspace_at_start"] is None and row["pushed_off_workspace"] is None
+    assert row["mean_on_workspace_at_start"] is None and row["left_workspace"] is None
 
 
 def test_worst_trial_is_the_lowest_success_with_its_episode_figure(tmp_path):

@@ -43,7 +43,7 @@ def rollout_table(rows: list[dict]) -> str:
         "plan time / push: median / p90 / max (s)",
         "loop time / push with a robot, median (s)",
         "objects left outside (≤2 cm of goal, ≤3.5 cm of side)",
-        "objects pushed off the workspace",
+        "objects on the workspace at reset, off it at the end",
         "paper cost / success",
     ]
     body = []
@@ -67,7 +67,7 @@ def rollout_table(rows: list[dict]) -> str:
                 times,
                 "–" if r.get("median_loop_time") is None else f"{r['median_loop_time']:.2f}",
                 left,
-                "–" if r.get("pushed_off_workspace") is None else r["pushed_off_workspace"],
+                "–" if r.get("left_workspace") is None else r["left_workspace"],
                 paper,
             ]
         )

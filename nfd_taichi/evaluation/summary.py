@@ -105,10 +105,10 @@ def record_on_workspace(record: dict) -> float | None:
     return float(grid.contains(np.asarray(poses, dtype=np.float64)[:, :2]).mean())
 
 
-def record_pushed_off(record: dict) -> int | None:
+def record_left_workspace(record: dict) -> int | None:
     """The objects of a trial on the workspace at reset and off it at the end (``Grid.contains``):
-    pushed beyond a side, out of every later field. None where the record keeps no initial
-    or final poses."""
+    pushed beyond a side, or sliding there on a slippery table, out of every later field. None
+    where the record keeps no initial or final poses."""
     start = (record.get("initial") or {}).get("object_poses")
     end = record.get("final_object_poses")
     if not start or end is None:
@@ -178,7 +178,7 @@ def summarize(records: list[dict]) -> list[dict]:
         success, success_se = mean_and_se([p["success"] for p in last])
         start = [record_on_workspace(r) for r in rs]
         start = mean_and_se(start) if None not in start else (None, None)
-        pushed_off = [record_pushed_off(r) for r in rs]
+        departed = [record_left_workspace(r) for r in rs]
         rows.append(
             {
                 **dict(zip(GROUP_FIELDS, group, strict=True)),
@@ -200,7 +200,7 @@ def summarize(records: list[dict]) -> list[dict]:
                 "blocked_pushes": int(sum(p["blocked"] for r in rs for p in r["pushes"])),
                 "leftover_objects": {k: sum(c[k] for c in left) for k in left[0]}
                 if left and None not in left else None,
-                "pushed_off_workspace": None if None in pushed_off else sum(pushed_off),
+                "left_workspace": None if None in departed else sum(departed),
                 "paper_cost": paper_cost,
                 "paper_success": paper_success,
                 "gain": gain_stats(rs),
