@@ -83,39 +83,48 @@ def mean_and_se(values) -> tuple[float, float]:
     return float(v.mean()), se
 
 
+def _record_grid(record: dict) -> Grid:
+    return Grid.from_dict(record["grid"]) if "grid" in record else Grid()
+
+
+def _centres(poses) -> np.ndarray:
+    return np.asarray(poses, dtype=np.float64)[:, :2]
+
+
 def record_leftovers(record: dict) -> dict[str, int] | None:
     """``metrics.leftover_counts`` of a trial record's final object poses; None where the
     record does not know them (a loop replayed from its records, ``optimism.stayed_at``)."""
     if record.get("final_object_poses") is None:
         return None
-    grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
-    xy = np.asarray(record["final_object_poses"], dtype=np.float64)[:, :2]
-    return metrics.leftover_counts(xy, record["goals"], grid)
+    xy = _centres(record["final_object_poses"])
+    return metrics.leftover_counts(xy, record["goals"], _record_grid(record))
+
+
+def _on_workspace(record: dict) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """Whether each object's centre lies on the workspace (``Grid.contains``, sides
+    included) at reset and at the end (None where the record keeps no final poses); None
+    where it keeps no initial poses."""
+    start = (record.get("initial") or {}).get("object_poses")
+    if not start:
+        return None
+    grid, end = _record_grid(record), record.get("final_object_poses")
+    return grid.contains(_centres(start)), None if end is None else grid.contains(_centres(end))
 
 
 def record_on_workspace(record: dict) -> float | None:
-    """The share of a trial's objects whose centres lie on the workspace at reset
-    (``Grid.contains``, sides included): what the field shows the planner, so the most a planner that
-    pushes on the workspace gathers, but for an object swept in by the blade's ends or the
-    pile. None where the record keeps no initial poses."""
-    poses = (record.get("initial") or {}).get("object_poses")
-    if not poses:
-        return None
-    grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
-    return float(grid.contains(np.asarray(poses, dtype=np.float64)[:, :2]).mean())
+    """The share of a trial's objects on the workspace at reset: what the field shows the
+    planner, so the most a planner that pushes on the workspace gathers, but for an object
+    brought back onto it. None where the record keeps no initial poses."""
+    on = _on_workspace(record)
+    return None if on is None else float(on[0].mean())
 
 
 def record_left_workspace(record: dict) -> int | None:
-    """The objects of a trial on the workspace at reset and off it at the end (``Grid.contains``):
-    pushed beyond a side, or sliding there on a slippery table, out of every later field. None
-    where the record keeps no initial or final poses."""
-    start = (record.get("initial") or {}).get("object_poses")
-    end = record.get("final_object_poses")
-    if not start or end is None:
-        return None
-    grid = Grid.from_dict(record["grid"]) if "grid" in record else Grid()
-    on = [grid.contains(np.asarray(p, dtype=np.float64)[:, :2]) for p in (start, end)]
-    return int((on[0] & ~on[1]).sum())
+    """The objects of a trial on the workspace at reset and off it at the end: pushed beyond
+    a side, or sliding there on a slippery table, out of every later field. None where the
+    record keeps no initial or final poses."""
+    on = _on_workspace(record)
+    return None if on is None or on[1] is None else int((on[0] & ~on[1]).sum())
 
 
 GROUP_FIELDS = ("split", "setting", "scene", "model", "planner", "budget")  # what makes a row
@@ -176,8 +185,8 @@ def summarize(records: list[dict]) -> list[dict]:
         by_push = padded_success(rs)
         cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
         success, success_se = mean_and_se([p["success"] for p in last])
-        start = [record_on_workspace(r) for r in rs]
-        start = mean_and_se(start) if None not in start else (None, None)
+        shares = [record_on_workspace(r) for r in rs]
+        start = mean_and_se(shares) if None not in shares else (None, None)
         departed = [record_left_workspace(r) for r in rs]
         rows.append(
             {

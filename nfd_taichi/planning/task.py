@@ -60,9 +60,9 @@ class Weights:
     value_free: float = 0.0
     # Mass within ``side_band`` (m) of a workspace side, outside the inset goals, costs
     # ``side_weight`` more a unit (pixels for gather and split, the spread cost's units for
-    # spread; 0: off). The field ends at the
-    # sides and the model never saw an object cross one, so it predicts mass pushed at a
-    # side to stop there, where real objects slide on beyond it, out of every later field.
+    # spread; 0: off). The field ends at the sides and the model never saw an object cross
+    # one, so it predicts mass pushed at a side to stop there, where real objects slide on
+    # beyond it, out of every later field.
     side_weight: float = 0.0
     side_band: float = 0.01
 
