@@ -26,15 +26,15 @@ def _fixture_scenes():
     for sc in data["scenes"]:
         field_ = np.frombuffer(base64.b64decode(sc["field_float32_b64"]), np.float32)
         mask = obstacle_mask(sc["obstacles"], GRID) if sc["obstacles"] else None
-        task = Task(sc["kind"], GRID, sc["goals"], mask)
+        task = Task(sc["kind"], GRID, sc["goals"], mask, Weights(spread_side_weight=0.0))
         scenes.append((field_.reshape(GRID.shape).copy(), task))
     return data, scenes
 
 
 def test_a_horizon_of_one_gives_the_recorded_one_push_plans(model):
     """The plans of the one-push planner on four env scenes (every task, every planner,
-    cropped and whole-field rollouts), recorded by tests/data/make_single_push_plans.py:
-    a horizon of 1 reproduces them exactly."""
+    cropped and whole-field rollouts; the paper's objective, spread's side term off),
+    recorded by tests/data/make_single_push_plans.py: a horizon of 1 reproduces them."""
     data, scenes = _fixture_scenes()
     for rec in data["plans"]:
         field_, task = scenes[rec["scene"]]
@@ -245,6 +245,11 @@ def test_record_filters_pick_rows_by_dotted_fields_with_defaults_for_newer_field
     both = record_filter(["setting=far|gather", "planner.planner=opt"])
     assert [both(r) for r in (old, new, gather)] == [True, True, False]
     assert record_filter(["weights.value_weight=0"])(old)  # the default, 0.0, as a number
+    # spread's side term, on by default, is off in a record that predates it, and read
+    # from side_weight in one that carries it there
+    assert record_filter(["weights.spread_side_weight=0"])(old)
+    carried = {**old, "weights": {"side_weight": 0.1}}
+    assert record_filter(["weights.spread_side_weight=0.1"])(carried)
     assert not record_filter(["nope.deeper=1"])(old)
     with pytest.raises(ValueError, match="FIELD=VALUE"):
         record_filter(["setting"])

@@ -522,15 +522,45 @@ def test_the_side_term_charges_mass_within_its_band_of_a_side_outside_the_goals(
     charged = [float(wide._side_map[i, j]) for i in range(6)]
     assert [bool(inside[i, j]) for i in range(6)] == [False, False, True, True, True, True]
     assert charged == [3.0, 3.0, 0.0, 0.0, 0.0, 0.0]
-    # spread has no goals to spare: the whole band is charged, in the spread cost's units
-    spread = Task("spread", grid, [], weights=Weights(side_weight=3.0, side_band=0.01))
-    plain = Task("spread", grid, [])
+    # spread reads its own weight (on by default) and has no goals to spare: the whole band
+    # is charged, in the spread cost's units; gather's weight does not reach it
+    spread = Task("spread", grid, [], weights=Weights(spread_side_weight=3.0, side_weight=7.0))
+    plain = Task("spread", grid, [], weights=Weights(spread_side_weight=0.0, side_weight=7.0))
+    default = Task("spread", grid, [])
     for (i, j), charged in [((0, 0), True), ((1, w // 2), True), ((2, w // 2), False)]:
         s = torch.zeros(grid.shape, dtype=torch.float64)
         s[i, j] = 0.5
         extra = float(spread.terminal_cost(s[None]) - plain.terminal_cost(s[None]))
         assert extra == pytest.approx(1.5 if charged else 0.0, abs=1e-12), (i, j)
+        extra = float(default.terminal_cost(s[None]) - plain.terminal_cost(s[None]))
+        assert extra == pytest.approx(0.05 if charged else 0.0, abs=1e-12), (i, j)
+    assert base._side_map is None  # gather's term is off by default
     with pytest.raises(ValueError, match="side_weight"):
         Weights(side_weight=-1.0)
+    with pytest.raises(ValueError, match="spread_side_weight"):
+        Weights(spread_side_weight=-1.0)
     with pytest.raises(ValueError, match="side_band"):
         Weights(side_band=0.0)
+
+
+def test_a_run_key_and_label_name_the_side_term_of_their_task_wherever_it_is_on():
+    """Spread's side term is on by default, so its default key and label name it (a trial
+    planned without it never matches); gather's default key has no tag, and neither task
+    names the other's weight."""
+    from nfd_taichi.evaluation.rollout_config import budget_label, record_weights, run_key
+
+    cfg = PlannerConfig()
+    assert run_key("dev", "gather", "opt", cfg, 0).endswith("edge0.008/trial0")
+    assert run_key("dev", "spread", "opt", cfg, 0).endswith("+spread_side_weight=0.1/trial0")
+    off = Weights(spread_side_weight=0.0)
+    assert "side" not in run_key("dev", "spread", "opt", cfg, 0, off)
+    gather_on = Weights(side_weight=2.0)
+    assert run_key("dev", "gather", "opt", cfg, 0, gather_on).endswith("+side_weight=2/trial0")
+    assert "+side_weight" not in run_key("dev", "spread", "opt", cfg, 0, gather_on)
+    assert budget_label("opt", cfg, None, "spread").endswith(", spread_side_weight 0.1")
+    assert "side" not in budget_label("opt", cfg, None, "gather")
+    # records: one that predates the term planned without it; one carrying spread's term in
+    # side_weight planned with it
+    assert record_weights({"weights": {}}).spread_side_weight == 0.0
+    assert record_weights({"weights": {"side_weight": 0.1}}).spread_side_weight == 0.1
+    assert record_weights({"weights": {"spread_cells": [2, 2]}}).spread_cells == (2, 2)

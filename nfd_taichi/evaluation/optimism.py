@@ -119,8 +119,8 @@ def stayed_at(record: dict, min_gain: float) -> dict | None:
     None). None for a record that cannot be replayed so: a planner without a predicted gain,
     a horizon of several pushes (its stay weighs the later pushes), or one recorded with a
     higher threshold than ``min_gain``."""
-    from ..planning import PlannerConfig, Weights
-    from .rollout_config import budget_label, run_key
+    from ..planning import PlannerConfig
+    from .rollout_config import budget_label, record_weights, run_key
 
     cfg = record.get("planner", {})
     recorded = cfg.get("min_gain", 0.0)
@@ -147,15 +147,13 @@ def stayed_at(record: dict, min_gain: float) -> dict | None:
     names = {f.name for f in fields(PlannerConfig)}
     planner = PlannerConfig(**{k: v for k, v in cfg.items() if k in names and k != "min_gain"},
                             min_gain=min_gain)  # fmt: skip
-    known = {f.name for f in fields(Weights)}
-    weights = Weights(**{k: tuple(v) if isinstance(v, list) else v  # JSON made tuples lists
-                         for k, v in (record.get("weights") or {}).items() if k in known})
+    weights = record_weights(record)
     keep_going = record["budget"].endswith(", on after success")
     out = {**record, "pushes": pushes, "planner": {**cfg, "min_gain": min_gain}}
     out["key"] = run_key(record.get("split", "dev"), record["setting"], record["planner_name"],
                          planner, record["trial"], weights, record.get("scene_options"),
                          keep_going)  # fmt: skip
-    out["budget"] = budget_label(record["planner_name"], planner, weights) + (
+    out["budget"] = budget_label(record["planner_name"], planner, weights, record["setting"]) + (
         ", on after success" if keep_going else ""
     )
     if cut:

@@ -136,7 +136,7 @@ def run_trial(config: RolloutConfig, model, env, t: Trial, commit: str | None) -
         model=planner_model_label(t.planner, model),
         # a planner with a model of its own does not plan with ``model``'s weights
         model_weights=None if own_model_label(t.planner) else weights_tag(model),
-        budget=budget_label(t.planner, t.cfg, config.weights)
+        budget=budget_label(t.planner, t.cfg, config.weights, t.setting)
         + (", on after success" if config.keep_going else ""),
         trial=t.trial,
         scene_options=dict(config.scene),

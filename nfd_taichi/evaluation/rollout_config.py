@@ -160,14 +160,35 @@ class RolloutConfig:
         return {**asdict(self), "weights": asdict(self.weights)}
 
 
-def weight_changes(weights: Weights) -> dict[str, object]:
-    """The fields of ``weights`` that differ from the defaults, formatted for labels."""
+def weight_changes(weights: Weights, setting: str | None = None) -> dict[str, object]:
+    """The fields of ``weights`` that differ from the defaults, formatted for labels. With
+    ``setting``, its task's side term is listed wherever it is on (spread's is on by
+    default) and the other task's never: a label then names every term beyond the paper's
+    objective, and a run key never matches a trial planned without it."""
     base = asdict(Weights())
+    own = Weights.side_field(SETTINGS[setting][0]) if setting in SETTINGS else None
+    sides = ("side_weight", "spread_side_weight")
+
+    def listed(k: str, v) -> bool:
+        if own is not None and k in sides:
+            return k == own and v > 0
+        return v != base[k]
+
     return {
         k: (f"{v:g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
         for k, v in asdict(weights).items()
-        if v != base[k]
+        if listed(k, v)
     }
+
+
+def record_weights(record: dict) -> Weights:
+    """The ``Weights`` a trial record was planned with. Records without
+    ``spread_side_weight`` carry spread's side term in ``side_weight`` (0 where absent)."""
+    given = dict(record.get("weights") or {})
+    given.setdefault("spread_side_weight", given.get("side_weight", 0.0))
+    known = {f.name for f in fields(Weights)}
+    return Weights(**{k: tuple(v) if isinstance(v, list) else v  # JSON made tuples lists
+                      for k, v in given.items() if k in known})  # fmt: skip
 
 
 def check_workspace(value) -> tuple[float, float]:
@@ -241,7 +262,7 @@ def run_key(
     if planner in PLANNERS and cfg.adapt_steps is not None:
         budget += f"+adapt{cfg.adapt_steps}lr{cfg.adapt_lr:g}"
     budget += "+go" if keep_going else ""
-    tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights()).items())
+    tag = "".join(f"+{k}={v}" for k, v in weight_changes(weights or Weights(), setting).items())
     where = f"[{label}]" if (label := scene_label(scene or {})) else ""
     return f"{split}/{setting}{where}/{planner}/{budget}{short}{edge}{tag}/trial{trial}"
 
@@ -260,8 +281,9 @@ def policy_tag(planner: str, cfg: PlannerConfig) -> str:
     return f"+{tag}" if planner == name else f"+init{cfg.init}{cfg.init_proposals}{tag}"
 
 
-def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
-    """The readable form of ``run_key``'s budget, push shape and changed weights."""
+def budget_label(planner: str, cfg: PlannerConfig, weights=None, setting: str | None = None) -> str:
+    """The readable form of ``run_key``'s budget, push shape and changed weights (those of
+    ``setting``'s task, as ``weight_changes`` lists them)."""
     search = search_of(planner)
 
     def group(c) -> str:
@@ -304,6 +326,6 @@ def budget_label(planner: str, cfg: PlannerConfig, weights=None) -> str:
             label += f" ({cfg.horizon_draws} draws a later push)"
         if cfg.horizon_weight:
             label += f" (intermediate costs × {cfg.horizon_weight:g})"
-    for k, v in weight_changes(weights or Weights()).items():
+    for k, v in weight_changes(weights or Weights(), setting).items():
         label += f", {k} {v}"
     return label

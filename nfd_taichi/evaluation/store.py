@@ -172,7 +172,12 @@ def record_filter(conditions: list[str]):
         have = record
         for part in path:
             if not isinstance(have, dict) or part not in have:
-                # a planner or weight field newer than the record: it ran at the default
+                # a planner or weight field newer than the record: it ran at the default,
+                # or for a weight, as ``record_weights`` reads the record
+                if len(path) == 2 and path[0] == "weights":
+                    from .rollout_config import record_weights
+
+                    return getattr(record_weights(record), path[1], None)
                 return DEFAULTS.get(path[0], {}).get(path[-1]) if len(path) == 2 else None
             have = have[part]
         return have

@@ -59,11 +59,12 @@ class Weights:
     value_reach: float = 0.24
     value_free: float = 0.0
     # Mass within ``side_band`` (m) of a workspace side, outside the inset goals, costs
-    # ``side_weight`` more a unit (pixels for gather and split, the spread cost's units for
-    # spread; 0: off). The field ends at the sides and the model never saw an object cross
-    # one, so it predicts mass pushed at a side to stop there, where real objects slide on
-    # beyond it, out of every later field.
+    # ``side_weight`` more a unit for gather and split (pixels; 0: off) and
+    # ``spread_side_weight`` for spread (the spread cost's units). The field ends at the
+    # sides and the model never saw an object cross one, so it predicts mass pushed at a
+    # side to stop there, where real objects slide on beyond it, out of every later field.
     side_weight: float = 0.0
+    spread_side_weight: float = 0.1
     side_band: float = 0.01
 
     def __post_init__(self) -> None:
@@ -72,11 +73,20 @@ class Weights:
                 "Weights need value_weight >= 0, value_reach > 0 and value_free >= 0, got "
                 f"{self.value_weight}, {self.value_reach} and {self.value_free}"
             )
-        if not (self.side_weight >= 0 and self.side_band > 0):
+        if not (self.side_weight >= 0 and self.spread_side_weight >= 0 and self.side_band > 0):
             raise ValueError(
-                f"Weights need side_weight >= 0 and side_band > 0 m, got {self.side_weight}"
-                f" and {self.side_band}"
+                "Weights need side_weight >= 0, spread_side_weight >= 0 and side_band > 0 m, "
+                f"got {self.side_weight}, {self.spread_side_weight} and {self.side_band}"
             )
+
+    @staticmethod
+    def side_field(kind: str) -> str:
+        """The name of the side term's weight a task of ``kind`` reads."""
+        return "spread_side_weight" if kind == "spread" else "side_weight"
+
+    def side_weight_for(self, kind: str) -> float:
+        """The side term's weight a unit of mass for a task of ``kind``."""
+        return getattr(self, self.side_field(kind))
 
 
 def _as_mask(mask, grid: Grid, name: str) -> torch.Tensor:
@@ -156,12 +166,13 @@ class Task:
             self._value_map = reach * pushes.clamp(min=0)
         # pixels charged per unit of mass near a side (None: no side term)
         self._side_map = None
-        if self.weights.side_weight > 0:
+        side = self.weights.side_weight_for(self.kind)
+        if side > 0:
             centres = torch.stack(self.grid.pixel_centers(torch.float64), -1)
             band = ~self.grid.contains(centres, self.weights.side_band)
             if self.goals:
                 band = band & ~self.plan_goal_masks.any(0)
-            self._side_map = self.weights.side_weight * band.to(torch.float64)
+            self._side_map = side * band.to(torch.float64)
         self._created_price = self._largest_decrease()
 
     @classmethod

@@ -14,9 +14,12 @@ import numpy as np
 import torch
 
 from nfd_taichi.models import load_model
-from nfd_taichi.planning import Task, config_for_model, plan_push
+from nfd_taichi.planning import Task, Weights, config_for_model, plan_push
 from nfd_taichi.scene import sample_scene
 from nfd_taichi.sim import EnvConfig, PileEnv
+
+# the paper's objective: spread's side term off
+PAPER = Weights(spread_side_weight=0.0)
 
 BUDGET = {"samples": 24, "refine": 12, "iters": 3, "seed": 7}
 SCENES = [("gather", False), ("gather", True), ("split", False), ("spread", False)]
@@ -39,7 +42,7 @@ def main() -> None:
                 "field_float32_b64": base64.b64encode(field_.tobytes()).decode(),
             }
         )
-        task = Task.from_info(kind, info, env.config.grid)
+        task = Task.from_info(kind, info, env.config.grid, PAPER)
         for planner in ("rs", "opt", "curve"):
             for crop in (32, None):
                 cfg = config_for_model(model, planner=planner, crop=crop, **BUDGET)
