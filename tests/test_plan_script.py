@@ -178,8 +178,9 @@ def test_rollout_evaluation_is_resumable(tmp_path, checkpoint):
     argv[4] = "2"  # one more trial: only the new ones run
     assert evaluate.main(argv) == 0
     records = read_records(out / "trials.jsonl")
+    side = {"gather": "", "spread": "+spread_side_weight=0.1"}  # spread's term is on
     assert sorted(r["key"] for r in records) == sorted(
-        f"dev/{s}[num_objects=6]/rs/s4r1i0p9c32m4+short4+edge0.008/trial{t}"
+        f"dev/{s}[num_objects=6]/rs/s4r1i0p9c32m4+short4+edge0.008{side[s]}/trial{t}"
         for s in ("gather", "spread")
         for t in (0, 1)
     )
