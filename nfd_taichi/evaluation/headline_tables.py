@@ -181,7 +181,7 @@ PREDICTION_ROWS = (
 
 DEFAULT_ROWS = (
     row("gather", "rollout_transport", setting="gather", scene="", planner="opt"),
-    row("gather+obstacle", "rollout_transport", setting="gather+obstacle", scene="", planner="opt"),
+    row("gather+obstacle", "rollout_obstacle_20", setting="gather+obstacle", scene="", planner="opt"),
     row("far (≥ 0.3 m)", "rollout_transport", setting="far", scene="", planner="opt"),
     row("0.6 × 0.6 m table", "rollout_transport", setting="gather", scene="workspace=0.6x0.6", planner="opt"),
     row("0.5 × 1 m table", "rollout_transport", setting="gather", scene="workspace=0.5x1", planner="opt"),
