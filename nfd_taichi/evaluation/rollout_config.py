@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 from ..planning import ALL_PLANNERS, PLANNERS, PlannerConfig, Weights, search_of
 from ..policies import check_task
-from ..scene import FAR_FRACTION
+from ..scene import FAR_FRACTION, TASKS
 from ..sim.env import EnvConfig
 from . import seeds
 
@@ -167,7 +167,7 @@ def weight_changes(weights: Weights, setting: str | None = None) -> dict[str, ob
     objective, and a run key never matches a trial planned without it."""
     base = asdict(Weights())
     own = Weights.side_field(SETTINGS[setting][0]) if setting in SETTINGS else None
-    sides = ("side_weight", "spread_side_weight")
+    sides = {Weights.side_field(kind) for kind in TASKS}
 
     def listed(k: str, v) -> bool:
         if own is not None and k in sides:

@@ -140,12 +140,12 @@ def unique_records(records: list[dict]) -> tuple[list[dict], int]:
 def _defaults() -> dict:
     from dataclasses import asdict
 
-    from ..planning import PlannerConfig, Weights
+    from ..planning import PlannerConfig
 
-    return {"planner": asdict(PlannerConfig()), "weights": asdict(Weights())}
+    return {"planner": asdict(PlannerConfig())}
 
 
-DEFAULTS = _defaults()
+DEFAULTS = _defaults()  # a record's weights are read by ``record_weights``
 
 
 def record_filter(conditions: list[str]):
@@ -172,8 +172,8 @@ def record_filter(conditions: list[str]):
         have = record
         for part in path:
             if not isinstance(have, dict) or part not in have:
-                # a planner or weight field newer than the record: it ran at the default,
-                # or for a weight, as ``record_weights`` reads the record
+                # a field newer than the record: a planner's ran at the default, a
+                # weight is what ``record_weights`` reads
                 if len(path) == 2 and path[0] == "weights":
                     from .rollout_config import record_weights
 

@@ -100,31 +100,19 @@ def record_leftovers(record: dict) -> dict[str, int] | None:
     return metrics.leftover_counts(xy, record["goals"], _record_grid(record))
 
 
-def _on_workspace(record: dict) -> tuple[np.ndarray, np.ndarray | None] | None:
-    """Whether each object's centre lies on the workspace (``Grid.contains``, sides
-    included) at reset and at the end (None where the record keeps no final poses); None
-    where it keeps no initial poses."""
+def record_workspace(record: dict) -> tuple[float | None, int | None]:
+    """A trial's objects on the workspace (``Grid.contains``, sides included): the share on
+    it at reset, what the field shows the planner and so the most a planner that pushes on
+    the workspace gathers, but for an object brought back onto it; and the count on it at
+    reset and off it at the end, pushed beyond a side or sliding there on a slippery table,
+    out of every later field. Each None where the record keeps no initial (or final) poses."""
     start = (record.get("initial") or {}).get("object_poses")
     if not start:
-        return None
+        return None, None
     grid, end = _record_grid(record), record.get("final_object_poses")
-    return grid.contains(_centres(start)), None if end is None else grid.contains(_centres(end))
-
-
-def record_on_workspace(record: dict) -> float | None:
-    """The share of a trial's objects on the workspace at reset: what the field shows the
-    planner, so the most a planner that pushes on the workspace gathers, but for an object
-    brought back onto it. None where the record keeps no initial poses."""
-    on = _on_workspace(record)
-    return None if on is None else float(on[0].mean())
-
-
-def record_left_workspace(record: dict) -> int | None:
-    """The objects of a trial on the workspace at reset and off it at the end: pushed beyond
-    a side, or sliding there on a slippery table, out of every later field. None where the
-    record keeps no initial or final poses."""
-    on = _on_workspace(record)
-    return None if on is None or on[1] is None else int((on[0] & ~on[1]).sum())
+    on = grid.contains(_centres(start))
+    left = None if end is None else int((on & ~grid.contains(_centres(end))).sum())
+    return float(on.mean()), left
 
 
 GROUP_FIELDS = ("split", "setting", "scene", "model", "planner", "budget")  # what makes a row
@@ -185,9 +173,8 @@ def summarize(records: list[dict]) -> list[dict]:
         by_push = padded_success(rs)
         cost, cost_se = mean_and_se([p["normalized_cost"] for p in last])
         success, success_se = mean_and_se([p["success"] for p in last])
-        shares = [record_on_workspace(r) for r in rs]
+        shares, departed = zip(*(record_workspace(r) for r in rs), strict=True)
         start = mean_and_se(shares) if None not in shares else (None, None)
-        departed = [record_left_workspace(r) for r in rs]
         rows.append(
             {
                 **dict(zip(GROUP_FIELDS, group, strict=True)),
