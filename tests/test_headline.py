@@ -105,6 +105,22 @@ def test_an_ambiguous_selector_fails_as_loudly(results):
         build(results)
 
 
+def test_a_ratio_cell_divides_the_row_by_the_record_it_names(results):
+    def gated_at_half(report: dict) -> None:
+        rows = report["results"]["planner"]["rows"]
+        pick = {"budget": "paper", "planner": "opt"}
+        (default, gated) = (
+            next(r for r in rows if r["implementation"] == name and pick.items() <= r.items())
+            for name in ("default", "gated")
+        )
+        gated["median_s"] = default["median_s"] / 2
+
+    _edit(results, "planner_speed", gated_at_half)
+    row = "| NFD-Opt a push, default model |"
+    (line,) = [x for x in build(results).splitlines() if x.startswith(row)]
+    assert "| 2.00× the time |" in line and "the U-Net, same run: 2.2 s" in line
+
+
 def test_a_missing_report_is_named(results):
     (results / "compute.json").unlink()
     with pytest.raises(ValueError, match=r"compute\.json does not exist"):

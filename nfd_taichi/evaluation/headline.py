@@ -61,14 +61,25 @@ class Beside:
 
 
 @dataclass(frozen=True)
+class Ratio:
+    """The row's value at ``path`` over the same field of another record of its report (picked
+    as ``Beside`` picks one), written with ``fmt``: the default model's time over the U-Net's."""
+
+    path: str
+    where: Mapping[str, Any]
+    same: tuple[str, ...] = ()
+    fmt: str = "{:.2f}×"
+
+
+@dataclass(frozen=True)
 class Row:
     label: str  # in words: what the README tells a reader the row is
     report: str  # the report's name in docs/results
     where: Mapping[str, Any]  # field -> value, or a tuple of values: one record each
-    cells: tuple[Cell, ...] = ()  # for the table's FromRow(i) columns
+    cells: tuple[Cell | Beside | Ratio, ...] = ()  # for the table's FromRow(i) columns
 
 
-def row(label: str, report: str, /, *cells: Cell, **where: Any) -> Row:
+def row(label: str, report: str, /, *cells: Cell | Beside | Ratio, **where: Any) -> Row:
     """The row of ``report`` that ``where`` picks; ``cells`` fill the ``FromRow`` columns."""
     return Row(label, report, where, cells)
 
@@ -77,7 +88,7 @@ def row(label: str, report: str, /, *cells: Cell, **where: Any) -> Row:
 class Table:
     title: str  # the caption's head
     caption: Callable[[Reports, Sequence[Record]], str]  # the rest, from the selected records
-    columns: tuple[tuple[str, Cell | FromRow | Beside], ...]  # header, cell; a link follows
+    columns: tuple[tuple[str, Cell | FromRow | Beside | Ratio], ...]  # header, cell; a link follows
     rows: tuple[Row, ...]
 
 
@@ -288,15 +299,17 @@ def load_reports(folder: str | Path, names: Sequence[str]) -> dict[str, Mapping]
     return reports
 
 
-def _text(cell: Cell | FromRow | Beside, r: Row, record: Record, reports: Reports) -> str:
+def _text(cell: Cell | FromRow | Beside | Ratio, r: Row, record: Record, reports: Reports) -> str:
     if isinstance(cell, FromRow):
         if cell.index is None:
             return r.label
         cell = r.cells[cell.index]
-    if isinstance(cell, Beside):
+    if isinstance(cell, (Beside, Ratio)):
         where = {**{k: record[k] for k in cell.same}, **cell.where}
-        (record,) = select(r.report, reports[r.report], where)
-        cell = cell.cell
+        (other,) = select(r.report, reports[r.report], where)
+        if isinstance(cell, Ratio):
+            return cell.fmt.format(field(record, cell.path) / field(other, cell.path))
+        record, cell = other, cell.cell
     return cell if isinstance(cell, str) else cell(record)
 
 

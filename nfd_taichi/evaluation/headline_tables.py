@@ -13,6 +13,7 @@ from .headline import (
     LINK,
     Beside,
     FromRow,
+    Ratio,
     Record,
     Reports,
     Table,
@@ -137,8 +138,12 @@ def PLAN_AND_LOOP(r: Record) -> str:  # noqa: N802 (a cell, named like the other
     return f"{seconds('median_planning_time')(r)} ({seconds('median_loop_time')(r)})"
 
 
-def BASELINE_REVISION(r: Record) -> str:  # noqa: N802 (a cell, named like the others)
-    return f"revision `{r['baseline']}`, same pushes"
+GATED = {"implementation": "gated"}  # the U-Net of the gated head in the planner benchmark
+
+
+def GATED_TIME(r: Record) -> str:  # noqa: N802 (a cell, named like the others)
+    return f"the U-Net, same run: {PUSH_TIME(r)}"
+
 
 CLOSED_LOOP_ROWS = (
     row("NFD-RS", "rollout_baselines", setting="gather", model=NFD, planner="rs"),
@@ -192,7 +197,8 @@ DEFAULT_ROWS = (
 )  # fmt: skip
 
 COMPUTE_ROWS = (
-    row("NFD-Opt a push, closed loop, default model", "planner_speed", PUSH_TIME, BASELINE_REVISION, FASTER, kind="closed loop", code="current", planner="opt"),
+    row("NFD-Opt a push, default model", "planner_speed", PUSH_TIME, Beside(GATED_TIME, GATED, ("budget", "planner")),
+        Ratio("median_s", GATED, ("budget", "planner"), "{:.2f}× the time"), implementation="default", budget="paper", planner="opt"),
     row("DPI-Opt, a push", "compute", PUSH_TIME, "the U-Net NFD-Opt, same run", TIME_OF_NFD, model="DPI", planner="opt"),
     row("render_pusher fwd + bwd, 2,560 poses", "benchmark_kernels", seconds("taichi_s"), "dense torch", FASTER, key="rasterizer", poses=2560),
     row("ξ: pybullet data / trained NFD / untrained MLP", "correlation", xi, DASH, DASH, name=("dataset", "NFD (trained)", "MLP (untrained)")),
