@@ -27,14 +27,13 @@ Record = Mapping[str, Any]
 Cell = Callable[[Record], str] | str  # a record's text, or a constant
 Reports = Mapping[str, Mapping]  # report name -> its JSON
 
-# Where a report keeps its records when not in "rows" (a dotted path, "" its top level, or
-# several paths whose records are joined); a mapping's entries become records that carry
-# their key as the field "key".
+# Where a report keeps its records when not in "rows" (a dotted path, "" its top level); a
+# mapping's entries become records that carry their key as the field "key".
 RECORDS = {
     "prediction_test": "",
     "prediction_sizes": "results",
     "compute": "results.models.rows",
-    "planner_speed": ("results.planner.rows", "results.planner.loop.rows"),
+    "planner_speed": "results.planner.rows",
     "benchmark_kernels": "results.kernels",
     "correlation": "curves",
 }
@@ -114,23 +113,16 @@ def _has(record: Record, path: str) -> bool:
 
 
 def records_of(name: str, report: Mapping) -> list[Record]:
-    """The records of report ``name`` (see ``RECORDS``); a path the report lacks holds none."""
-    paths = RECORDS.get(name, "rows")
-    out: list[Record] = []
-    for path in (paths,) if isinstance(paths, str) else paths:
-        node: Any = report
-        for part in filter(None, path.split(".")):
-            if not isinstance(node, Mapping) or part not in node:
-                if isinstance(paths, str):
-                    raise KeyError(path)
-                node = []
-                break
-            node = node[part]
-        if isinstance(node, Mapping):
-            out += [{"key": k, **v} for k, v in node.items() if isinstance(v, Mapping)]
-        else:
-            out += list(node)
-    return out
+    """The records of report ``name`` (see ``RECORDS``); ``KeyError`` where it lacks the path."""
+    path = RECORDS.get(name, "rows")
+    node: Any = report
+    for part in filter(None, path.split(".")):
+        if not isinstance(node, Mapping) or part not in node:
+            raise KeyError(path)
+        node = node[part]
+    if isinstance(node, Mapping):
+        return [{"key": k, **v} for k, v in node.items() if isinstance(v, Mapping)]
+    return list(node)
 
 
 def _matches(value: Any, wanted: Any) -> bool:
